@@ -1,0 +1,31 @@
+"""Agents: DDPG and NAF from shared code, chosen by `AgentConfig.algo`.
+
+  agent = make_agent(AgentConfig(algo="naf", dropout="sensor"), ("physical", "laser"))
+  state = agent.init(key)
+  action = agent.act(state, obs, mask)                  # one env, mask (M,) bool
+  state, metrics = agent.update(state, batch, key)      # batch: replay.Transition
+"""
+
+from mjx_racer import networks
+from mjx_racer.agents.common import (Agent, AgentConfig, TrainState, noise_scale, ou_init,
+                                     ou_reset, ou_step)
+from mjx_racer.agents.ddpg import make_ddpg
+from mjx_racer.agents.naf import make_naf
+
+__all__ = ["Agent", "AgentConfig", "TrainState", "make_agent", "noise_scale", "ou_init",
+           "ou_reset", "ou_step"]
+
+
+def make_agent(config: AgentConfig, sensors=networks.SENSORS) -> Agent:
+  """Builds the agent named by config.algo for a sensor subset.
+
+  Args:
+    config: AgentConfig (validated here).
+    sensors: non-empty subset of networks.SENSORS in canonical order.
+
+  Returns:
+    Agent (frozen dataclass of pure closures; jit them at the call site).
+  """
+  sensors = networks.check_sensors(sensors)
+  config.validate(len(sensors))
+  return make_ddpg(config, sensors) if config.algo == "ddpg" else make_naf(config, sensors)

@@ -1,0 +1,272 @@
+"""Code shared by the DDPG and NAF agents: config, train state, masks, losses
+helpers, Ornstein-Uhlenbeck exploration noise and the meta-controller baseline.
+"""
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_racer import networks, optim, sensor_dropout
+from mjx_racer.types import Params, PRNGKey
+
+ACTION_SIZE = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+  """Agent hyper-parameters (supplementary "Network Architecture" defaults)."""
+
+  algo: str = "ddpg"
+  """'ddpg' (actor-critic) or 'naf' (normalized advantage functions)."""
+  gamma: float = 0.99
+  """Discount; the training loop passes it to replay.sample (batch.discount)."""
+  tau: float = 1e-3
+  """Polyak rate of the target networks (DDPG paper value)."""
+  actor_lr: float = 1e-4
+  """Adam rate of the DDPG actor / the NAF mu network."""
+  critic_lr: float = 1e-3
+  """Adam rate of the DDPG critic / the NAF V-and-L network."""
+  hidden: int = 200
+  """Units in each of the two fully connected relu layers."""
+  batch_size: int = 16
+  """Minibatch size of the paper (used by the training loop)."""
+  dropout: str = "none"
+  """'none', 'standard' (Dropout on the fused state) or 'sensor' (Sensor Dropout)."""
+  dropout_probs: tuple | None = None
+  """Sensor Dropout configuration probabilities (see sensor_dropout.config_probs); None = uniform."""
+  standard_dropout_rate: float = 0.5
+  """Drop rate of the 'standard' baseline."""
+  aux_weight: float = 0.0
+  """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
+  bn_momentum: float = 0.99
+  """Batch-norm running-statistics momentum."""
+  reward_scale: float = 1.0
+  """Rewards are multiplied by this in the Bellman target."""
+  naf_min_diag: float = 1e-3
+  """Added to the sigmoid diagonal of NAF's L so that P = L L^T is positive definite."""
+  head_init_scale: float = 3e-3
+  """Output layers start in U(-scale, scale)."""
+
+  def validate(self, num_sensors: int = 3) -> "AgentConfig":
+    """Raises ValueError naming the bad field; returns self."""
+    if self.algo not in ("ddpg", "naf"):
+      raise ValueError(f"algo must be 'ddpg' or 'naf', got {self.algo!r}")
+    if self.dropout not in ("none", "standard", "sensor"):
+      raise ValueError(f"dropout must be 'none', 'standard' or 'sensor', got {self.dropout!r}")
+    for name in ("gamma", "tau"):
+      if not 0 <= getattr(self, name) <= 1:
+        raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+    for name in ("actor_lr", "critic_lr", "reward_scale", "naf_min_diag", "head_init_scale"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    if int(self.hidden) < 1 or int(self.batch_size) < 1:
+      raise ValueError(f"hidden and batch_size must be >= 1, got {self.hidden}, {self.batch_size}")
+    if not 0 <= self.standard_dropout_rate < 1:
+      raise ValueError(f"standard_dropout_rate must be in [0, 1), got {self.standard_dropout_rate}")
+    if not 0 <= self.bn_momentum < 1:
+      raise ValueError(f"bn_momentum must be in [0, 1), got {self.bn_momentum}")
+    if self.aux_weight < 0:
+      raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
+    if self.aux_weight > 0 and self.dropout != "sensor":
+      raise ValueError("aux_weight > 0 needs dropout='sensor': the auxiliary loss aligns "
+                       f"Sensor Dropout sub-policies, got dropout={self.dropout!r}")
+    if self.dropout_probs is not None and self.dropout != "sensor":
+      raise ValueError(f"dropout_probs is only used with dropout='sensor', got {self.dropout!r}")
+    sensor_dropout.config_probs(num_sensors, self.dropout_probs)
+    return self
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrainState:
+  """Everything an agent update changes.
+
+  Attributes:
+    params: {network name: params}, e.g. {"actor", "critic"} or {"mu", "value"}.
+    target_params: Polyak-averaged copy of `params`.
+    opt_state: {network name: optim.AdamState}.
+    bn_state: {network name: batch-norm running statistics}.
+    target_bn_state: Polyak-averaged copy of `bn_state`.
+    step: () int32 number of updates done.
+  """
+
+  params: dict
+  target_params: dict
+  opt_state: dict
+  bn_state: dict
+  target_bn_state: dict
+  step: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+  """An agent as pure closures (built by agents.make_agent).
+
+  Attributes:
+    init: key -> TrainState.
+    act: (train_state, obs, mask) -> (2,) deterministic action; obs is ONE
+      unbatched obs dict, mask (M,) bool.
+    act_batch: (train_state, obs, mask) -> (B, 2); batched obs, mask (B, M).
+    update: (train_state, batch: replay.Transition, key) -> (train_state, metrics).
+    q_value: (train_state, obs, action, mask) -> (B,) online Q in eval mode.
+    policy_features: (train_state, obs, mask) -> (fused (B, sum K), last hidden (B, H))
+      of the policy network (actor / mu) in eval mode.
+    loss_fns: named pure loss functions, for tests and analysis.
+    config: the validated AgentConfig.
+    sensors: sensor names in canonical order.
+    feature_widths: K_i of each sensor block.
+  """
+
+  init: Callable
+  act: Callable
+  act_batch: Callable
+  update: Callable
+  q_value: Callable
+  policy_features: Callable
+  loss_fns: dict
+  config: AgentConfig
+  sensors: tuple
+  feature_widths: tuple
+
+
+def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0):
+  """A networks.Network with the config's sizes, BN momentum and dropout rate."""
+  rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
+  return networks.make_network(sensors, head_size, extra_size, config.hidden, config.bn_momentum,
+                               rate, config.head_init_scale)
+
+
+def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
+  """Initial TrainState; targets start as exact copies of the online networks.
+
+  Args:
+    key: PRNG key.
+    nets: {name: networks.Network}.
+    lrs: {name: learning rate}.
+  """
+  keys = dict(zip(nets, jax.random.split(key, len(nets))))
+  params, bn_state = {}, {}
+  for name, net in nets.items():
+    params[name], bn_state[name] = net.init(keys[name])
+  opt_state = {name: optim.adam(lrs[name]).init(params[name]) for name in nets}
+  return TrainState(params=params, target_params=params, opt_state=opt_state, bn_state=bn_state,
+                    target_bn_state=bn_state, step=jnp.zeros((), jnp.int32))
+
+
+def adam_step(params: Params, grads: Params, opt_state, lr: float):
+  """One Adam step; returns (new params, new optimizer state)."""
+  updates, opt_state = optim.adam(lr).update(grads, opt_state)
+  return optim.apply_updates(params, updates), opt_state
+
+
+def update_targets(state: TrainState, tau: float) -> TrainState:
+  """Polyak update of target params and target batch-norm statistics."""
+  return dataclasses.replace(
+      state, target_params=optim.polyak(state.target_params, state.params, tau),
+      target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau))
+
+
+def training_masks(key: PRNGKey, config: AgentConfig, num_sensors: int, batch: int) -> jax.Array:
+  """Per-sample masks for an update: sampled configurations for 'sensor', else all on.
+
+  Returns:
+    (B, M) bool.
+  """
+  if config.dropout != "sensor":
+    return sensor_dropout.all_on(batch, num_sensors)
+  probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
+  return sensor_dropout.sample_masks(key, probs, batch)
+
+
+def dropout_keys(key: PRNGKey, config: AgentConfig, count: int) -> list:
+  """`count` keys for standard Dropout, or Nones when it is not used."""
+  if config.dropout != "standard":
+    return [None] * count
+  return list(jax.random.split(key, count))
+
+
+def weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
+  """sum(w x) / max(sum(w), 1) over the batch; w = 0 removes a sample."""
+  return jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def best_config_targets(actions: jax.Array, q: jax.Array, weight: jax.Array,
+                        probs: np.ndarray) -> tuple[jax.Array, jax.Array]:
+  """c* of the auxiliary loss: the configuration whose target sub-policy scores best.
+
+  Args:
+    actions: (N, B, A) target sub-policy actions mu~_{c_j}(s_i), every configuration.
+    q: (N, B) target Q~(s_i, mu~_{c_j}(s_i)).
+    weight: (B,) sample weights.
+    probs: (N,) configuration probabilities; only configurations with p_j > 0
+      (c_j ~ P in the paper) compete.
+
+  Returns:
+    (target actions (B, A) with stop_gradient, c* index ()).
+  """
+  score = jnp.sum(q * weight[None, :], axis=1)  # (N,)
+  score = jnp.where(jnp.asarray(probs) > 0, score, -jnp.inf)
+  best = jnp.argmax(score)
+  return jax.lax.stop_gradient(actions[best]), best
+
+
+def aux_loss(online_actions: jax.Array, target_actions: jax.Array, weight: jax.Array,
+             aux_weight: float) -> jax.Array:
+  """L_aux = lambda * mean_i ||mu_{c_j}(s_i) - stopgrad(mu~_{c*}(s_i))||^2 (section 4).
+
+  A weighted MEAN over the batch replaces the paper's sum (the weight of the term
+  then does not depend on the batch size); squared error is summed over actions.
+  """
+  sq = jnp.sum(jnp.square(online_actions - jax.lax.stop_gradient(target_actions)), axis=-1)
+  return aux_weight * weighted_mean(sq, weight)
+
+
+def all_config_masks(num_sensors: int, batch: int) -> jax.Array:
+  """(N, B, M) masks: every dropping configuration broadcast over the batch."""
+  table = jnp.asarray(sensor_dropout.dropping_configs(num_sensors))
+  return jnp.broadcast_to(table[:, None, :], (table.shape[0], batch, num_sensors))
+
+
+def unbatched_act(act_batch: Callable, state: TrainState, obs, mask) -> jax.Array:
+  """act_batch on ONE unbatched obs dict and an (M,) mask; returns (A,)."""
+  obs = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], dict(obs))
+  return act_batch(state, obs, jnp.asarray(mask)[None])[0]
+
+
+def ou_init(action_size: int = ACTION_SIZE) -> jax.Array:
+  """OU state of ONE env: zeros (action_size,) (vmap or broadcast for many envs)."""
+  return jnp.zeros((action_size,), jnp.float32)
+
+
+def ou_reset(state: jax.Array, is_first: jax.Array) -> jax.Array:
+  """Zeros the OU state of envs that start a new episode; is_first (...,) bool."""
+  return jnp.where(jnp.asarray(is_first)[..., None], 0.0, state)
+
+
+def ou_step(state: jax.Array, key: PRNGKey, theta: float = 0.15, sigma: float = 0.2,
+            scale: float | jax.Array = 1.0, mean: float | jax.Array = 0.0):
+  """One Ornstein-Uhlenbeck step x' = x + theta (mean - x) + sigma N(0, 1).
+
+  Args:
+    state: (..., A) OU state (any leading shape).
+    key: PRNG key.
+    theta: mean-reversion rate.
+    sigma: noise scale of the process.
+    scale: multiplies the returned noise (use `noise_scale(env_steps)`).
+    mean: long-run mean of the process.
+
+  Returns:
+    (new state (..., A), noise = scale * new state (..., A)).
+  """
+  new = state + theta * (mean - state) + sigma * jax.random.normal(key, state.shape, state.dtype)
+  return new, scale * new
+
+
+def noise_scale(env_steps: jax.Array, start: float = 1.0, end: float = 0.1,
+                decay_steps: int = 100_000) -> jax.Array:
+  """Linear decay of the exploration-noise scale from `start` to `end` over env steps."""
+  frac = jnp.clip(jnp.asarray(env_steps, jnp.float32) / decay_steps, 0.0, 1.0)
+  return start + frac * (end - start)

@@ -1,0 +1,111 @@
+"""DDPG (Lillicrap et al. 2016; paper supplementary A) with Sensor Dropout and the
+auxiliary loss of section 4.
+
+Networks: actor mu(s) = tanh(net(s)) and critic Q(s, a) = net(s, a), each with its
+own feature extractors; the action enters the critic after the fused state.
+One update (all with the SAME per-sample dropping configuration c_i):
+  1. critic: minimise mean_i w_i (Q(s_i, a_i) - y_i)^2,
+     y_i = reward_scale r_i + discount_i Q~(s'_i, mu~(s'_i))  (targets, eval mode);
+  2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux, with the updated
+     critic and stop-gradient on its parameters;
+  3. targets: Polyak with tau.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from mjx_racer import sensor_dropout
+from mjx_racer.agents import common
+from mjx_racer.replay import Transition
+from mjx_racer.types import Metrics, PRNGKey
+
+
+def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
+  """Builds a DDPG agent (config must be validated)."""
+  actor = common.make_net(config, sensors, common.ACTION_SIZE)
+  critic = common.make_net(config, sensors, 1, extra_size=common.ACTION_SIZE)
+  nets, lrs = {"actor": actor, "critic": critic}, {"actor": config.actor_lr, "critic": config.critic_lr}
+  num_sensors = len(actor.sensors)
+  probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
+
+  def policy(params, bn, obs, mask, train, key=None):
+    out, new_bn = actor.apply(params, bn, obs, mask, train, dropout_key=key)
+    return jnp.tanh(out), new_bn
+
+  def q_fn(params, bn, obs, action, mask, train, key=None):
+    out, new_bn = critic.apply(params, bn, obs, mask, train, extra=action, dropout_key=key)
+    return out[:, 0], new_bn
+
+  def critic_loss(critic_params, state, batch: Transition, mask, key):
+    tp, tb = state.target_params, state.target_bn_state
+    next_a, _ = policy(tp["actor"], tb["actor"], batch.next_obs, mask, False)
+    next_q, _ = q_fn(tp["critic"], tb["critic"], batch.next_obs, next_a, mask, False)
+    y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
+    q, new_bn = q_fn(critic_params, state.bn_state["critic"], batch.obs, batch.action, mask, True, key)
+    loss = common.weighted_mean(jnp.square(q - y), batch.weight)
+    return loss, (new_bn, dict(q_mean=common.weighted_mean(q, batch.weight),
+                               target_q_mean=common.weighted_mean(y, batch.weight)))
+
+  def aux_term(actions, state, batch: Transition):
+    tp, tb = state.target_params, state.target_bn_state
+    b = batch.reward.shape[0]
+    feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
+    sub = jax.vmap(lambda m: jnp.tanh(actor.trunk(tp["actor"], actor.fuse(feats, m))[0]))(
+        common.all_config_masks(num_sensors, b))  # (N, B, A)
+    cfeats, _ = critic.extract(tp["critic"], tb["critic"], batch.obs, False)
+    fused = critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors))
+    q = jax.vmap(lambda a: critic.trunk(tp["critic"], fused, a)[0][:, 0])(sub)  # (N, B)
+    target, best = common.best_config_targets(sub, q, batch.weight, probs)
+    return common.aux_loss(actions, target, batch.weight, config.aux_weight), best
+
+  def actor_loss(params, state, batch: Transition, mask, key):
+    """Loss of the actor; the critic's parameters are behind stop_gradient."""
+    actions, new_bn = policy(params["actor"], state.bn_state["actor"], batch.obs, mask, True, key)
+    critic_params = jax.lax.stop_gradient(params["critic"])
+    q, _ = q_fn(critic_params, state.bn_state["critic"], batch.obs, actions, mask, True)
+    pg_loss = -common.weighted_mean(q, batch.weight)
+    aux, best = (aux_term(actions, state, batch) if config.aux_weight > 0
+                 else (jnp.zeros(()), jnp.full((), -1, jnp.int32)))
+    return pg_loss + aux, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
+
+  def update(state: common.TrainState, batch: Transition, key: PRNGKey):
+    key_mask, key_drop = jax.random.split(key)
+    key_critic, key_actor = common.dropout_keys(key_drop, config, 2)
+    mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
+    (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.params["critic"], state, batch, mask, key_critic)
+    c_params, c_opt = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
+                                       config.critic_lr)
+    state = dataclasses.replace(state, params=dict(state.params, critic=c_params),
+                                opt_state=dict(state.opt_state, critic=c_opt),
+                                bn_state=dict(state.bn_state, critic=c_bn))
+    (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        state.params, state, batch, mask, key_actor)
+    a_params, a_opt = common.adam_step(state.params["actor"], a_grads["actor"],
+                                       state.opt_state["actor"], config.actor_lr)
+    state = dataclasses.replace(state, params=dict(state.params, actor=a_params),
+                                opt_state=dict(state.opt_state, actor=a_opt),
+                                bn_state=dict(state.bn_state, actor=a_bn), step=state.step + 1)
+    metrics = dict(critic_loss=c_loss, **c_metrics, **a_metrics)
+    return common.update_targets(state, config.tau), metrics
+
+  def act_batch(state: common.TrainState, obs, mask):
+    return policy(state.params["actor"], state.bn_state["actor"], obs, mask, False)[0]
+
+  def q_value(state: common.TrainState, obs, action, mask):
+    return q_fn(state.params["critic"], state.bn_state["critic"], obs, action, mask, False)[0]
+
+  def policy_features(state: common.TrainState, obs, mask):
+    feats, _ = actor.extract(state.params["actor"], state.bn_state["actor"], obs, False)
+    fused = actor.fuse(feats, mask)
+    return fused, actor.trunk(state.params["actor"], fused)[1]
+
+  return common.Agent(
+      init=lambda key: common.init_train_state(key, nets, lrs),
+      act=lambda state, obs, mask: common.unbatched_act(act_batch, state, obs, mask),
+      act_batch=act_batch, update=update, q_value=q_value, policy_features=policy_features,
+      loss_fns=dict(critic=critic_loss, actor=actor_loss), config=config,
+      sensors=actor.sensors, feature_widths=actor.feature_widths)
+

@@ -1,0 +1,85 @@
+"""The `mjx-racer` command line (host code).
+
+    mjx-racer track show NAME_OR_PATH [--out preview.png]
+    mjx-racer bench [--num-envs 64] [--json OUT]
+    mjx-racer train ...        (see `mjx-racer train --help`)
+
+Bad input (a broken track file, an unknown option) prints one line on stderr and
+exits with status 2, with no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, status 2, like every other input error
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _track_show(args) -> int:
+    from mjx_racer.track import load_track
+    from mjx_racer.viz import track_preview
+
+    track = load_track(args.track)
+    print(f"track    {track.name}  ({track.source})")
+    print(f"length   {track.length:.1f} m")
+    print(f"width    {track.width:g} m")
+    print(f"min corner radius {track.min_radius:.1f} m")
+    if args.out:
+        track_preview(track).save(args.out)
+        print(f"preview  {args.out}")
+    return 0
+
+
+def _bench(args) -> int:
+    from mjx_racer.bench import run_bench
+
+    return run_bench(args)
+
+
+def _train(args) -> int:
+    from mjx_racer.train import main as train_main
+
+    return train_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mjx-racer", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    track = sub.add_parser("track", help="inspect tracks").add_subparsers(dest="track_command", required=True,
+                                                                           parser_class=_Parser)
+    show = track.add_parser("show", help="print length, width, minimum corner radius; draw a preview PNG")
+    show.add_argument("track", help="shipped track name or path to a track JSON file")
+    show.add_argument("--out", help="write a top-down PNG preview here")
+    show.set_defaults(func=_track_show)
+    bench = sub.add_parser("bench", help="measure simulator and training throughput")
+    from mjx_racer.bench import add_arguments as bench_args
+
+    bench_args(bench)
+    bench.set_defaults(func=_bench)
+    try:
+        from mjx_racer.train import add_arguments as train_args
+    except ImportError:  # the training module is optional while it is being written
+        train_args = None
+    if train_args is not None:
+        train = sub.add_parser("train", help="train a DDPG or NAF policy")
+        train_args(train)
+        train.set_defaults(func=_train)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as e:  # TrackError, EnvConfigError, config errors: one line, status 2
+        print(f"mjx-racer: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

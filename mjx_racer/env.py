@@ -1,0 +1,358 @@
+"""The racing environment: an MJX car on a track with the paper's three sensors, as a brax Env.
+
+    state = env.reset(key)           # brax State; obs is a dict keyed by sensor
+    state = env.step(state, action)  # action [steer, accel] in [-1, 1]^2
+
+Each control step runs `substeps` MJX physics steps (env.dt = substeps * timestep),
+then the selected sensors from the new pose, the reward of the paper's
+supplementary (Lau's TORCS reward with the side-drift penalty) and the
+termination tests. Everything the episode needs lives in `pipeline_state` (a
+RacerState), so brax's AutoResetWrapper resets it whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Dict, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from mjx_racer import raycast, scene as scene_lib
+from mjx_racer.track import Track, load_track, make_projector, wrap_angle
+
+SENSORS = ("physical", "laser", "camera")
+STACK = 4
+
+
+class EnvConfigError(ValueError):
+    """An environment option is invalid."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Options of the racing environment (all static)."""
+
+    timestep: float = 0.025
+    """MuJoCo physics timestep, seconds."""
+    substeps: int = 4
+    """Physics steps per control step; env.dt = substeps * timestep."""
+    max_steps: int = 2000
+    """Episode length limit in control steps (truncation)."""
+    lidar_range: float = 100.0
+    """Laser ranges are clipped here, meters."""
+    image_size: int = 64
+    """Camera images are image_size x image_size RGB."""
+    stall_speed: float = 1.0
+    """Forward speed (m/s) below which the car counts as stalled."""
+    stall_steps: int = 50
+    """Control steps stalled in a row (after the first stall_steps) that end the episode."""
+    backward_cos: float = 0.0
+    """The episode ends when cos(heading error) drops below this (driving backwards)."""
+    random_start: bool = False
+    """Start at a uniformly random point of the centerline instead of points[0]."""
+    start_speed: float = 0.0
+    """Initial forward speed, m/s."""
+
+    def validate(self) -> None:
+        checks = [
+            (self.timestep > 0, f"timestep must be > 0, got {self.timestep}"),
+            (isinstance(self.substeps, int) and self.substeps >= 1, f"substeps must be an int >= 1, got {self.substeps}"),
+            (isinstance(self.max_steps, int) and self.max_steps >= 1, f"max_steps must be an int >= 1, got {self.max_steps}"),
+            (self.lidar_range > 0, f"lidar_range must be > 0, got {self.lidar_range}"),
+            (isinstance(self.image_size, int) and 8 <= self.image_size <= 512, f"image_size must be an int in [8, 512], got {self.image_size}"),
+            (self.stall_steps >= 1, f"stall_steps must be >= 1, got {self.stall_steps}"),
+            (0 <= self.start_speed <= 80, f"start_speed must be in [0, 80] m/s, got {self.start_speed}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise EnvConfigError(msg)
+
+
+def check_sensors(sensors: Sequence[str]) -> Tuple[str, ...]:
+    """Validates a sensor selection and returns it in canonical order."""
+    if isinstance(sensors, str):
+        sensors = [x for x in sensors.split(",") if x]
+    sensors = tuple(sensors)
+    unknown = [s for s in sensors if s not in SENSORS]
+    if unknown:
+        raise EnvConfigError(f"unknown sensor {unknown[0]!r}; allowed: {', '.join(SENSORS)}")
+    if not sensors:
+        raise EnvConfigError(f"the sensor set is empty; choose a non-empty subset of {', '.join(SENSORS)}")
+    if len(set(sensors)) != len(sensors):
+        raise EnvConfigError(f"sensor listed twice in {','.join(sensors)}")
+    return tuple(s for s in SENSORS if s in sensors)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RacerState:
+    """Everything that changes during an episode (brax's pipeline_state)."""
+
+    data: mjx.Data
+    laser_ring: jax.Array  # (4, 19) float32, row 0 newest; (0,) if laser is off
+    camera_ring: jax.Array  # (4, H, W, 3) uint8, index 0 newest; (0,) if camera is off
+    s: jax.Array  # arc length of the car on the centerline, m
+    progress: jax.Array  # signed distance driven along the centerline since reset, m
+    laps: jax.Array  # completed laps, int32
+    lap_start: jax.Array  # sim time the current lap started, s
+    last_lap_time: jax.Array  # duration of the last completed lap, s (0 before)
+    steps: jax.Array  # control steps since reset, int32
+    stalled: jax.Array  # consecutive stalled control steps, int32
+    bad_actions: jax.Array  # non-finite actions replaced by 0 this episode, int32
+
+
+class RacerEnv(Env):
+    """A car on a track with physical / laser / camera sensors (brax Env)."""
+
+    def __init__(self, track, sensors: Sequence[str] = SENSORS, config: Optional[EnvConfig] = None, **options):
+        config = dataclasses.replace(config or EnvConfig(), **options)
+        config.validate()
+        self.config = config
+        self.sensors = check_sensors(sensors)
+        self.track: Track = load_track(track)
+        self.scene = scene_lib.build_scene(self.track, config.timestep)
+        self._model = mjx.put_model(self.scene.physics, impl="jax")
+        self._project = make_projector(self.track)
+        self._ids = _model_ids(self.scene.physics)
+        self._lidar = raycast.make_lidar(self.scene, 19, config.lidar_range) if "laser" in self.sensors else None
+        self._camera = (raycast.make_camera(self.scene, config.image_size, config.image_size)
+                        if "camera" in self.sensors else None)
+
+    # --- brax Env interface -------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.config.timestep * self.config.substeps
+
+    @property
+    def observation_size(self) -> Dict[str, Tuple[int, ...]]:
+        sizes = {"physical": (10,), "laser": (STACK, 19),
+                 "camera": (STACK, self.config.image_size, self.config.image_size, 3)}
+        return {k: sizes[k] for k in self.sensors}
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def lidar_range(self) -> float:
+        return self.config.lidar_range
+
+    def reset(self, rng: jax.Array) -> State:
+        key_start, = jax.random.split(rng, 1)
+        qpos, qvel = self._start_state(key_start)
+        data = mjx.make_data(self._model).replace(qpos=qpos, qvel=qvel)
+        data = mjx.forward(self._model, data)
+        s, _, _ = self._project(qpos[:2])
+        laser, frame = self._sense(qpos, s)
+        zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
+        rstate = RacerState(
+            data=data,
+            laser_ring=jnp.repeat(laser[None], STACK, 0) if laser is not None else jnp.zeros((0,)),
+            camera_ring=jnp.repeat(frame[None], STACK, 0) if frame is not None else jnp.zeros((0,), jnp.uint8),
+            s=s, progress=zero_f, laps=zero_i, lap_start=zero_f, last_lap_time=zero_f,
+            steps=zero_i, stalled=zero_i, bad_actions=zero_i)
+        obs = self._observe(rstate)
+        metrics = {k: zero_f for k in _METRIC_NAMES}
+        info = {"truncation": zero_f, "termination": zero_f}
+        return State(rstate, obs, zero_f, zero_f, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        rs: RacerState = state.pipeline_state
+        finite = jnp.isfinite(action)
+        action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
+        data = self._physics(rs.data, action)
+        qpos, qvel = data.qpos, data.qvel
+        s, lateral, tangent = self._project(qpos[:2])
+        laser, frame = self._sense(qpos, s)
+        rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0)
+        track_pos = lateral / (0.5 * self.track.width)
+        yaw = _yaw(qpos[3:7])
+        theta = wrap_angle(yaw - tangent)
+        v = _body_velocity(qpos[3:7], qvel[:3])
+        reward_terms = {"progress": v[0] * jnp.cos(theta), "side_drift": -jnp.abs(v[0] * jnp.sin(theta)),
+                        "off_center": -v[0] * jnp.abs(track_pos)}
+        reward = sum(reward_terms.values())
+        nonfinite = ~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)))
+        off_track = jnp.abs(track_pos) > 1.0
+        backwards = jnp.cos(theta) < self.config.backward_cos
+        stall = rs.stalled >= self.config.stall_steps
+        truncated = rs.steps >= self.config.max_steps
+        terminated = off_track | backwards | stall | nonfinite
+        done = terminated | truncated
+        reward = jnp.where(nonfinite, 0.0, reward)
+        metrics = {f"reward/{k}": jnp.where(nonfinite, 0.0, x) for k, x in reward_terms.items()}
+        metrics.update(progress=rs.progress, laps=rs.laps.astype(jnp.float32), lap_time=rs.last_lap_time,
+                       speed=v[0], track_pos=track_pos, bad_actions=rs.bad_actions.astype(jnp.float32),
+                       nonfinite=nonfinite.astype(jnp.float32), off_track=off_track.astype(jnp.float32),
+                       backwards=backwards.astype(jnp.float32), stalled=stall.astype(jnp.float32))
+        info = dict(state.info, truncation=(truncated & ~terminated).astype(jnp.float32),
+                    termination=terminated.astype(jnp.float32))
+        return state.replace(pipeline_state=rs, obs=self._observe(rs), reward=reward.astype(jnp.float32),
+                             done=done.astype(jnp.float32), metrics=metrics, info=info)
+
+    # --- pieces -------------------------------------------------------------
+    def _start_state(self, key):
+        tr = self.track
+        if self.config.random_start:
+            i = jax.random.randint(key, (), 0, len(tr.xy))
+            xy, yaw = jnp.asarray(tr.xy, jnp.float32)[i], jnp.asarray(tr.heading, jnp.float32)[i]
+        else:
+            p, h = tr.start_pose
+            xy, yaw = jnp.asarray(p, jnp.float32), jnp.float32(h)
+        qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32)
+        qpos = qpos.at[:2].set(xy).at[3:7].set(jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
+        qvel = jnp.zeros(self.scene.physics.nv, jnp.float32)
+        v = self.config.start_speed
+        qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
+        qvel = qvel.at[jnp.asarray(self._ids["spin_dofs"])].set(v / scene_lib.WHEEL_RADIUS)
+        return qpos, qvel
+
+    def _physics(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        steer, accel = action[0], action[1]
+        ctrl = jnp.concatenate([jnp.full(2, steer * scene_lib.MAX_STEER), jnp.full(2, jnp.maximum(accel, 0.0)),
+                                jnp.full(4, jnp.maximum(-accel, 0.0))])
+        data = data.replace(ctrl=ctrl)
+
+        def physics_substep(d, _):
+            return mjx.step(self._model, d), None
+
+        data, _ = jax.lax.scan(physics_substep, data, None, length=self.config.substeps)
+        return data
+
+    def _sense(self, qpos, s):
+        rot = _quat_to_mat(qpos[3:7])
+        laser = frame = None
+        if self._lidar is not None:
+            site_rot = rot @ self._ids["lidar_rot"]
+            origin = qpos[:3] + rot @ self._ids["lidar_pos"]
+            laser = self._lidar(origin, site_rot, s, jnp.arctan2(site_rot[1, 0], site_rot[0, 0]))
+        if self._camera is not None:
+            cam_rot = rot @ self._ids["cam_rot"]
+            origin = qpos[:3] + rot @ self._ids["cam_pos"]
+            frame = self._camera(origin, cam_rot, s, jnp.arctan2(-cam_rot[1, 2], -cam_rot[0, 2]))
+        return laser, frame
+
+    def _advance(self, rs: RacerState, data, s, laser, frame, bad) -> RacerState:
+        length = self.track.length
+        ds = jnp.mod(s - rs.s + 0.5 * length, length) - 0.5 * length
+        progress = rs.progress + ds
+        time = (rs.steps + 1) * self.dt
+        laps = jnp.maximum(rs.laps, jnp.floor(progress / length).astype(jnp.int32))
+        new_lap = laps > rs.laps
+        speed = _body_velocity(data.qpos[3:7], data.qvel[:3])[0]
+        grace = rs.steps >= self.config.stall_steps
+        stalled = jnp.where(grace & (speed < self.config.stall_speed), rs.stalled + 1, 0)
+        return dataclasses.replace(
+            rs, data=data, s=s, progress=progress, laps=laps,
+            laser_ring=_push(rs.laser_ring, laser), camera_ring=_push(rs.camera_ring, frame),
+            lap_start=jnp.where(new_lap, time, rs.lap_start),
+            last_lap_time=jnp.where(new_lap, time - rs.lap_start, rs.last_lap_time),
+            steps=rs.steps + 1, stalled=stalled, bad_actions=rs.bad_actions + bad.astype(jnp.int32))
+
+    def _observe(self, rs: RacerState) -> Dict[str, jax.Array]:
+        obs = {}
+        if "physical" in self.sensors:
+            obs["physical"] = self._physical(rs)
+        if "laser" in self.sensors:
+            obs["laser"] = rs.laser_ring
+        if "camera" in self.sensors:
+            obs["camera"] = rs.camera_ring
+        return obs
+
+    def _physical(self, rs: RacerState) -> jax.Array:
+        qpos, qvel = rs.data.qpos, rs.data.qvel
+        _, lateral, tangent = self._project(qpos[:2])
+        v = _body_velocity(qpos[3:7], qvel[:3])
+        theta = wrap_angle(_yaw(qpos[3:7]) - tangent)
+        spins = qvel[jnp.asarray(self._ids["spin_dofs"])]
+        motor = jnp.mean(spins[2:])
+        vec = jnp.concatenate([v, jnp.stack([lateral / (0.5 * self.track.width), theta]), spins, motor[None]])
+        return vec.astype(jnp.float32)
+
+    # --- host side ----------------------------------------------------------
+    def to_mujoco(self, state) -> Tuple[mujoco.MjModel, mujoco.MjData]:
+        """The full scene (walls, texture, camera) at one unbatched state's pose, after mj_forward."""
+        rs = state.pipeline_state if isinstance(state, State) else state
+        qpos = np.asarray(rs.data.qpos, np.float64)
+        if qpos.ndim != 1:
+            raise ValueError(f"to_mujoco takes one unbatched state; got qpos of shape {qpos.shape}")
+        m = self.scene.full
+        d = mujoco.MjData(m)
+        d.qpos[:] = qpos
+        d.qvel[:] = np.asarray(rs.data.qvel, np.float64)
+        d.ctrl[:] = np.asarray(rs.data.ctrl, np.float64)
+        mujoco.mj_forward(m, d)
+        return m, d
+
+
+_METRIC_NAMES = ("reward/progress", "reward/side_drift", "reward/off_center", "progress", "laps", "lap_time",
+                 "speed", "track_pos", "bad_actions", "nonfinite", "off_track", "backwards", "stalled")
+
+
+def _push(ring, new):
+    if new is None:
+        return ring
+    return jnp.concatenate([new[None].astype(ring.dtype), ring[:-1]], axis=0)
+
+
+def _model_ids(m: mujoco.MjModel) -> dict:
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    spin = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"spin_{w}")] for w in ("fl", "fr", "rl", "rr")]
+    car = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "car")
+    body_rot = d.xmat[car].reshape(3, 3)
+
+    def local(pos, mat):
+        return body_rot.T @ (pos - d.xpos[car]), body_rot.T @ mat.reshape(3, 3)
+
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
+    lidar_pos, lidar_rot = local(d.site_xpos[site], d.site_xmat[site])
+    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "front")
+    cam_pos, cam_rot = local(d.cam_xpos[cam], d.cam_xmat[cam])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return {"spin_dofs": np.array(spin), "lidar_pos": f32(lidar_pos), "lidar_rot": f32(lidar_rot),
+            "cam_pos": f32(cam_pos), "cam_rot": f32(cam_rot)}
+
+
+def _quat_to_mat(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _yaw(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _body_velocity(q, v_world):
+    return _quat_to_mat(q).T @ v_world
+
+
+def make_env(track, sensors: Sequence[str] = SENSORS, **options) -> RacerEnv:
+    """Builds the racing environment.
+
+    Args:
+      track: a shipped track name, a path to a track JSON file, a dict or a Track.
+      sensors: any non-empty subset of ("physical", "laser", "camera").
+      **options: fields of EnvConfig (timestep, substeps, max_steps, lidar_range, ...).
+    Returns:
+      A brax Env whose observations are dicts keyed by sensor name.
+    """
+    unknown = [k for k in options if k not in {f.name for f in dataclasses.fields(EnvConfig)}]
+    if unknown:
+        allowed = ", ".join(f.name for f in dataclasses.fields(EnvConfig))
+        raise EnvConfigError(f"unknown env option {unknown[0]!r}; allowed: {allowed}")
+    return RacerEnv(track, sensors, **options)

@@ -1,0 +1,355 @@
+"""Multimodal policy / value networks (paper section 3 and supplementary
+"Network Architecture") as pure-JAX init/apply pairs.
+
+Each sensor has its own feature-extraction path, fed RAW observations and scaled
+by fixed constants inside the network:
+
+  physical (B, 10)            / PHYSICAL_SCALE -> identity             K = 10
+  laser    (B, 4, 19) meters  / 100 -> (B, 19, 4) beams x scans
+           conv1d 4 filters size 4 -> BN -> relu   (B, 16, 4)
+           conv1d 4 filters size 4 -> BN -> relu   (B, 13, 4)  flatten  K = 52
+  camera   (B, 4, 64, 64, 3) uint8 / 255 -> (B, 64, 64, 12) frames x RGB
+           conv2d 16 4x4 stride 4 -> BN -> relu    (B, 16, 16, 16)
+           conv2d 32 2x2 stride 2 -> BN -> relu    (B, 8, 8, 32)
+           conv2d 32 2x2 stride 2 -> BN -> relu    (B, 4, 4, 32)  flatten  K = 512
+
+The flattened blocks are concatenated in canonical sensor order into the fused
+state; Sensor Dropout multiplies block i by alpha_c * delta_c^(i) (section 4), the
+"standard dropout" baseline applies inverted Dropout to the fused state instead.
+Then [fused, extra] (extra = the action for a critic) -> fc 200 relu -> fc 200 relu
+-> linear head. Convolutions have no bias (batch norm's shift replaces it).
+Batch norm keeps running mean/var in a separate `bn_state` pytree: train mode
+normalises with batch statistics and returns updated running statistics, eval mode
+uses the running statistics and returns `bn_state` unchanged.
+"""
+
+import dataclasses
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_racer import sensor_dropout
+from mjx_racer.types import Obs, Params, PRNGKey
+
+SENSORS = ("physical", "laser", "camera")
+"""Canonical sensor order; a network uses any non-empty subset in this order."""
+
+PHYSICAL_SCALE = np.array([60.0, 60.0, 60.0, 1.0, np.pi, 200.0, 200.0, 200.0, 200.0, 200.0],
+                          np.float32)
+"""Divisors for [vx, vy, vz, trackPos, heading, 4 wheel spins, motor speed]."""
+LASER_SCALE = 100.0
+CAMERA_SCALE = 255.0
+BN_EPS = 1e-5
+
+# (kernel, stride, filters) per convolution layer.
+LASER_CONVS = ((4, 1, 4), (4, 1, 4))
+CAMERA_CONVS = ((4, 4, 16), (2, 2, 32), (2, 2, 32))
+
+
+@dataclasses.dataclass(frozen=True)
+class Network:
+  """A multimodal network as pure closures plus its static description.
+
+  Attributes:
+    init: key -> (params, bn_state).
+    apply: (params, bn_state, obs, mask, train, *, extra=None, dropout_key=None)
+      -> (out (B, head_size), new_bn_state).
+    extract: (params, bn_state, obs, train) -> (features dict of (B, K_i), new_bn_state).
+    fuse: (features, mask, dropout_key=None) -> fused state (B, sum K_i).
+    trunk: (params, fused, extra=None) -> (out (B, head_size), last hidden (B, hidden)).
+    sensors: the sensor names, canonical order.
+    feature_widths: K_i per sensor (Python ints).
+    head_size: output width.
+  """
+
+  init: Callable
+  apply: Callable
+  extract: Callable
+  fuse: Callable
+  trunk: Callable
+  sensors: tuple
+  feature_widths: tuple
+  head_size: int
+
+
+def check_sensors(sensors: Sequence[str]) -> tuple:
+  """Validates a sensor subset; returns it as a tuple in canonical order."""
+  sensors = tuple(sensors)
+  unknown = [s for s in sensors if s not in SENSORS]
+  if not sensors or unknown or len(set(sensors)) != len(sensors):
+    raise ValueError(f"sensors must be a non-empty subset of {SENSORS} without repeats, got {sensors}")
+  if sensors != tuple(s for s in SENSORS if s in sensors):
+    raise ValueError(f"sensors must be in canonical order {SENSORS}, got {sensors}")
+  return sensors
+
+
+def _conv_out(size: int, convs) -> int:
+  """Spatial size after VALID convolutions."""
+  for kernel, stride, _ in convs:
+    size = (size - kernel) // stride + 1
+  return size
+
+
+def feature_width(sensor: str) -> int:
+  """K_i, the flattened feature width of one sensor's extractor (Python int)."""
+  if sensor == "physical":
+    return 10
+  if sensor == "laser":
+    return _conv_out(19, LASER_CONVS) * LASER_CONVS[-1][2]
+  return _conv_out(64, CAMERA_CONVS) ** 2 * CAMERA_CONVS[-1][2]
+
+
+def _param_specs(sensors, convs, n_fused: int, hidden: int, head_size: int,
+                 head_init_scale: float) -> list:
+  """Static list of (path, shape, uniform bound) for every random weight.
+
+  Convolutions use He-uniform bounds sqrt(6 / fan_in); dense layers the DDPG
+  U(-1/sqrt(fan_in), 1/sqrt(fan_in)); the head U(-head_init_scale, head_init_scale).
+  """
+  specs = []
+  for s in sensors:
+    if s == "physical":
+      continue
+    layers, in_channels, ndim = convs[s]
+    for i, (kernel, _, filters) in enumerate(layers):
+      fan_in = kernel ** ndim * in_channels
+      specs.append(((s, f"conv{i}", "w"), (kernel,) * ndim + (in_channels, filters),
+                    np.sqrt(6.0 / fan_in)))
+      in_channels = filters
+  for name, n_in, n_out in (("fc0", n_fused, hidden), ("fc1", hidden, hidden)):
+    specs += [((name, "w"), (n_in, n_out), 1 / np.sqrt(n_in)), ((name, "b"), (n_out,), 1 / np.sqrt(n_in))]
+  specs += [(("head", "w"), (hidden, head_size), head_init_scale),
+            (("head", "b"), (head_size,), head_init_scale)]
+  return specs
+
+
+def _draw_params(key: PRNGKey, specs: list) -> Params:
+  """All random weights from ONE uniform draw (one RNG kernel keeps compiles fast)."""
+  sizes = [int(np.prod(shape)) for _, shape, _ in specs]
+  flat = jax.random.uniform(key, (sum(sizes),), jnp.float32, -1.0, 1.0)
+  params, offset = {}, 0
+  for (path, shape, bound), size in zip(specs, sizes):
+    node = params
+    for part in path[:-1]:
+      node = node.setdefault(part, {})
+    node[path[-1]] = flat[offset:offset + size].reshape(shape) * bound
+    offset += size
+  return params
+
+
+def _bn_init(sensors, convs) -> tuple[Params, Params]:
+  """Batch-norm affine parameters (scale 1, shift 0) and running stats (0, 1)."""
+  params, state = {}, {}
+  for s in sensors:
+    params[s], state[s] = {}, {}
+    if s == "physical":
+      continue
+    for i, (_, _, filters) in enumerate(convs[s][0]):
+      params[s][f"bn{i}"] = {"scale": jnp.ones(filters), "bias": jnp.zeros(filters)}
+      state[s][f"bn{i}"] = {"mean": jnp.zeros(filters), "var": jnp.ones(filters)}
+  return params, state
+
+
+def batch_norm(params: Params, state: Params, x: jax.Array, train: bool,
+               momentum: float) -> tuple[jax.Array, Params]:
+  """Batch norm over all axes but the last (channels).
+
+  Args:
+    params: {"scale": (C,), "bias": (C,)}.
+    state: {"mean": (C,), "var": (C,)} running statistics.
+    x: (B, ..., C) activations.
+    train: Python bool; True uses batch statistics and updates `state`.
+    momentum: running = momentum * running + (1 - momentum) * batch.
+
+  Returns:
+    (normalised x, new state).
+  """
+  if train:
+    axes = tuple(range(x.ndim - 1))
+    mean, var = jnp.mean(x, axes), jnp.var(x, axes)
+    state = {"mean": momentum * state["mean"] + (1 - momentum) * mean,
+             "var": momentum * state["var"] + (1 - momentum) * var}
+  else:
+    mean, var = state["mean"], state["var"]
+  y = (x - mean) * jax.lax.rsqrt(var + BN_EPS)
+  return y * params["scale"] + params["bias"], state
+
+
+def _extractor_apply(params, state, x, convs, train, momentum):
+  """Runs conv -> BN -> relu layers on channels-last x; returns (flat (B, K), state)."""
+  ndim = x.ndim - 2
+  spatial = "HW"[:ndim] if ndim == 2 else "W"
+  dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
+  new_state = {}
+  for i, (_, stride, _) in enumerate(convs):
+    x = jax.lax.conv_general_dilated(x, params[f"conv{i}"]["w"], (stride,) * ndim, "VALID",
+                                     dimension_numbers=dims)
+    x, new_state[f"bn{i}"] = batch_norm(params[f"bn{i}"], state[f"bn{i}"], x, train, momentum)
+    x = jax.nn.relu(x)
+  return x.reshape(x.shape[0], -1), new_state
+
+
+def preprocess(sensor: str, x: jax.Array) -> jax.Array:
+  """Raw batched observation -> scaled float32, channels last.
+
+  Args:
+    sensor: sensor name.
+    x: physical (B, 10); laser (B, 4, 19); camera (B, 4, 64, 64, 3) uint8.
+
+  Returns:
+    physical (B, 10); laser (B, 19, 4); camera (B, 64, 64, 12).
+  """
+  x = jnp.asarray(x).astype(jnp.float32)
+  if sensor == "physical":
+    return x / PHYSICAL_SCALE
+  if sensor == "laser":
+    return jnp.swapaxes(x / LASER_SCALE, 1, 2)
+  b, s, h, w, c = x.shape
+  return jnp.transpose(x / CAMERA_SCALE, (0, 2, 3, 1, 4)).reshape(b, h, w, s * c)
+
+
+def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hidden: int = 200,
+                 bn_momentum: float = 0.99, dropout_rate: float = 0.0,
+                 head_init_scale: float = 3e-3, stack: int = 4) -> Network:
+  """Builds a multimodal network.
+
+  Args:
+    sensors: non-empty subset of SENSORS in canonical order.
+    head_size: width of the linear output.
+    extra_size: width of an extra input concatenated after the fused state (the
+      action, for a critic); 0 for none.
+    hidden: units of each of the two fully connected relu layers.
+    bn_momentum: batch-norm running-statistics momentum in [0, 1).
+    dropout_rate: standard inverted-Dropout rate on the fused state, used only
+      when apply/fuse get a dropout_key.
+    head_init_scale: head weights start in U(-scale, scale).
+    stack: frames per stacked sensor (input channels of the extractors).
+
+  Returns:
+    Network.
+  """
+  sensors = check_sensors(sensors)
+  if not 0 <= dropout_rate < 1:
+    raise ValueError(f"dropout_rate must be in [0, 1), got {dropout_rate}")
+  if not 0 <= bn_momentum < 1:
+    raise ValueError(f"bn_momentum must be in [0, 1), got {bn_momentum}")
+  widths = tuple(feature_width(s) for s in sensors)
+  convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
+
+  specs = _param_specs(sensors, convs, sum(widths) + extra_size, hidden, head_size, head_init_scale)
+
+  def init(key: PRNGKey) -> tuple[Params, Params]:
+    params, bn_state = _bn_init(sensors, convs)
+    drawn = _draw_params(key, specs)
+    for s in sensors:
+      params[s].update(drawn.pop(s, {}))
+    return {**params, **drawn}, bn_state
+
+  def extract(params: Params, bn_state: Params, obs: Obs, train: bool):
+    features, new_state = {}, {}
+    for s in sensors:
+      x = preprocess(s, obs[s])
+      if s == "physical":
+        features[s], new_state[s] = x, {}
+      else:
+        features[s], new_state[s] = _extractor_apply(params[s], bn_state[s], x, convs[s][0],
+                                                     train, bn_momentum)
+    return features, new_state
+
+  def fuse(features, mask: jax.Array, dropout_key: PRNGKey | None = None) -> jax.Array:
+    scales = sensor_dropout.block_scales(mask, widths)  # (B, M)
+    fused = jnp.concatenate([features[s] * scales[:, i:i + 1] for i, s in enumerate(sensors)],
+                            axis=-1)  # (B, sum K_i)
+    if dropout_key is not None and dropout_rate > 0:
+      keep = jax.random.bernoulli(dropout_key, 1.0 - dropout_rate, fused.shape)
+      fused = jnp.where(keep, fused / (1.0 - dropout_rate), 0.0)
+    return fused
+
+  def trunk(params: Params, fused: jax.Array, extra: jax.Array | None = None):
+    x = fused if extra is None else jnp.concatenate([fused, extra], axis=-1)  # (B, sum K + E)
+    x = jax.nn.relu(x @ params["fc0"]["w"] + params["fc0"]["b"])
+    last = jax.nn.relu(x @ params["fc1"]["w"] + params["fc1"]["b"])
+    return last @ params["head"]["w"] + params["head"]["b"], last
+
+  def apply(params, bn_state, obs, mask, train, *, extra=None, dropout_key=None):
+    features, new_state = extract(params, bn_state, obs, train)
+    out, _ = trunk(params, fuse(features, mask, dropout_key), extra)
+    return out, new_state
+
+  return Network(init=init, apply=apply, extract=extract, fuse=fuse, trunk=trunk,
+                 sensors=sensors, feature_widths=widths, head_size=head_size)
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaController:
+  """Meta-controller baseline (paper section 5.2): picks one of K uni-modal policies.
+
+  Attributes:
+    init: key -> params.
+    apply: (params, states) -> logits (B, K); states is a list of K arrays (B, D_k),
+      the processed states of the K trained uni-modal policies.
+  """
+
+  init: Callable
+  apply: Callable
+
+
+def make_meta_controller(state_widths: Sequence[int], hidden: int = 200) -> MetaController:
+  """An MLP [states concatenated] -> fc hidden relu -> K logits (softmax = choice).
+
+  Args:
+    state_widths: D_k of each uni-modal policy's processed state (e.g. its last
+      hidden layer from Agent.policy_features).
+    hidden: units of the hidden layer.
+
+  Returns:
+    MetaController.
+  """
+  widths = tuple(int(w) for w in state_widths)
+  if len(widths) < 2 or min(widths) < 1:
+    raise ValueError(f"state_widths needs >= 2 positive widths, got {state_widths}")
+  specs = [(("fc0", "w"), (sum(widths), hidden), 1 / np.sqrt(sum(widths))),
+           (("fc0", "b"), (hidden,), 1 / np.sqrt(sum(widths))),
+           (("head", "w"), (hidden, len(widths)), 1 / np.sqrt(hidden)),
+           (("head", "b"), (len(widths),), 1 / np.sqrt(hidden))]
+
+  def apply(params: Params, states: Sequence[jax.Array]) -> jax.Array:
+    x = jnp.concatenate(list(states), axis=-1)  # (B, sum D_k)
+    x = jax.nn.relu(x @ params["fc0"]["w"] + params["fc0"]["b"])
+    return x @ params["head"]["w"] + params["head"]["b"]
+
+  return MetaController(init=lambda key: _draw_params(key, specs), apply=apply)
+
+
+def meta_controller_loss(logits: jax.Array, q_values: jax.Array, weight: jax.Array | None = None,
+                         kind: str = "expected_q") -> jax.Array:
+  """Training objective of the meta-controller.
+
+  Args:
+    logits: (B, K) meta-controller outputs.
+    q_values: (B, K) critic estimates Q_k(s, mu_k(s)) of each uni-modal policy's action
+      (treated as constants).
+    weight: optional (B,) sample weights.
+    kind: 'expected_q' maximises sum_k softmax_k Q_k; 'xent' is cross-entropy
+      against argmax_k Q_k.
+
+  Returns:
+    () scalar loss to minimise.
+  """
+  q = jax.lax.stop_gradient(q_values)
+  logp = jax.nn.log_softmax(logits, axis=-1)
+  if kind == "expected_q":
+    per_sample = -jnp.sum(jnp.exp(logp) * q, axis=-1)
+  elif kind == "xent":
+    per_sample = -jnp.take_along_axis(logp, jnp.argmax(q, axis=-1)[:, None], axis=-1)[:, 0]
+  else:
+    raise ValueError(f"kind must be 'expected_q' or 'xent', got {kind!r}")
+  w = jnp.ones(q.shape[:1]) if weight is None else weight
+  return jnp.sum(w * per_sample) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def meta_select(logits: jax.Array, actions: jax.Array) -> jax.Array:
+  """Action of the chosen policy: logits (B, K), actions (B, K, A) -> (B, A)."""
+  return jnp.take_along_axis(actions, jnp.argmax(logits, -1)[:, None, None], axis=1)[:, 0]

@@ -1,0 +1,194 @@
+"""Raycasters specialised to the static track scene: the lidar and the front camera.
+
+Only the car moves, so everything about the world is static and prepared once in
+NumPy: the wall faces as 2-D segments (walls are vertical boxes of height
+WALL_HEIGHT), the baked ground texture, and culling tables that list, for each
+stretch of the track and each heading sector, the few wall segments a sensor
+there can see. Per step the sensors gather those K segments and intersect rays
+with them in closed form; no per-geom loop, no BVH.
+
+- Lidar: rays in the `lidar` site's x-y plane, intersected exactly with the
+  vertical wall faces (the same faces mujoco.mj_ray hits on the full scene).
+- Camera: a pinhole with MuJoCo's conventions (looks along -z, y up). Walls are
+  vertical, so a 1-D table of inverse wall depth over the horizontal image
+  coordinate u = lateral/forward, cast once per frame, gives every pixel's wall
+  hit by linear interpolation (exact along a planar wall); the ground is the
+  plane z=0 with the texture looked up at the hit point; everything else is sky.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_racer import scene as scene_lib
+from mjx_racer.track import Track, wrap_angle
+
+N_SECTORS = 16
+BIN_LENGTH = 5.0  # m of centerline per culling bin
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Culling:
+    """Static culling table: candidates[bin, sector] lists wall segment ids (padded)."""
+
+    candidates: np.ndarray  # (n_bins, N_SECTORS, K) int32; id len(walls) = dummy
+    bin_length: float
+
+    @property
+    def k(self) -> int:
+        return self.candidates.shape[-1]
+
+
+def build_culling(track: Track, walls: np.ndarray, half_fov: float, max_range: float,
+                  origin_offset: float, bin_length: float = BIN_LENGTH) -> Culling:
+    """Lists, per (bin, sector), every wall segment a sensor there could see.
+
+    A sensor is anywhere within `origin_offset` m of an on-track point of the bin,
+    looking within `half_fov` of the sector's heading, up to `max_range` m. The
+    test is conservative (points along each segment, with angular slack for the
+    size of the region), so no visible segment is ever culled.
+    """
+    n_bins = max(1, int(math.ceil(track.length / bin_length)))
+    centers = np.array([_at_arc(track, (b + 0.5) * bin_length) for b in range(n_bins)])
+    rho = math.hypot(0.5 * bin_length, 0.5 * track.width) + origin_offset + 1.0
+    pts, ids = _sample_segments(walls, 1.0)
+    sectors = 2 * np.pi * np.arange(N_SECTORS) / N_SECTORS
+    delta = np.pi / N_SECTORS + half_fov
+    table = []
+    for c in centers:
+        v = pts - c
+        dist = np.hypot(v[:, 0], v[:, 1])
+        near = dist <= max_range + rho
+        slack = np.arcsin(np.clip((rho + 0.5) / np.maximum(dist, 1e-9), 0.0, 1.0))
+        ang = np.arctan2(v[:, 1], v[:, 0])
+        diff = np.abs(wrap_angle(ang[None, :] - sectors[:, None]))
+        seen = near[None, :] & ((diff <= delta + slack[None, :]) | (dist[None, :] <= rho + 0.5))
+        table.append([np.unique(ids[row]) for row in seen])
+    k = max(1, max(len(x) for row in table for x in row))
+    out = np.full((n_bins, N_SECTORS, k), len(walls), np.int32)
+    for b, row in enumerate(table):
+        for j, x in enumerate(row):
+            out[b, j, :len(x)] = x
+    return Culling(out, float(bin_length))
+
+
+def _at_arc(track: Track, s: float) -> np.ndarray:
+    i = int(s / track.ds) % len(track.xy)
+    return track.xy[i]
+
+
+def _sample_segments(walls: np.ndarray, step: float):
+    pts, ids = [], []
+    for i, (a, b) in enumerate(walls):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
+        t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        pts.append(a + t * (b - a))
+        ids.append(np.full(n + 1, i))
+    return np.concatenate(pts), np.concatenate(ids)
+
+
+def _padded_walls(walls: np.ndarray) -> jnp.ndarray:
+    dummy = np.full((1, 2, 2), 1e7)  # zero-length, never hit
+    return jnp.asarray(np.concatenate([walls, dummy]), jnp.float32)
+
+
+def _candidates(culling: Culling, walls_j, s, yaw):
+    table = jnp.asarray(culling.candidates)
+    b = jnp.clip((s / culling.bin_length).astype(jnp.int32), 0, table.shape[0] - 1)
+    k = jnp.mod(jnp.round(yaw / (2 * np.pi / N_SECTORS)).astype(jnp.int32), N_SECTORS)
+    return walls_j[table[b, k]]  # (K, 2, 2)
+
+
+def _ray_segments(o_xy, d_xy, segs):
+    """Distance along 2-D rays to segments: o (2,), d (R, 2), segs (K,2,2) -> t (R, K), inf if missed."""
+    a, e = segs[:, 0], segs[:, 1] - segs[:, 0]  # (K, 2)
+    w = a - o_xy  # (K, 2)
+    den = d_xy[:, None, 0] * e[None, :, 1] - d_xy[:, None, 1] * e[None, :, 0]  # (R, K)
+    safe = jnp.where(jnp.abs(den) > 1e-9, den, 1.0)
+    t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / safe
+    u = (w[None, :, 0] * d_xy[:, None, 1] - w[None, :, 1] * d_xy[:, None, 0]) / safe
+    ok = (jnp.abs(den) > 1e-9) & (t > 0.0) & (u >= 0.0) & (u <= 1.0)
+    return jnp.where(ok, t, jnp.inf)
+
+
+def make_lidar(scene: scene_lib.Scene, n_beams: int = 19, max_range: float = 100.0) -> Callable:
+    """Returns lidar(origin (3,), rot (3,3), s, yaw) -> ranges (n_beams,) float32.
+
+    Beams at angles linspace(-90, 90, n_beams) degrees from the site's +x axis,
+    counter-clockwise about its +z, in the site's x-y plane; ranges in meters,
+    clipped at max_range.
+    """
+    walls_j = _padded_walls(scene.walls)
+    culling = build_culling(scene.track, scene.walls, math.radians(92.0), max_range, 3.0)
+    ang = np.radians(np.linspace(-90.0, 90.0, n_beams))
+    local = jnp.asarray(np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1), jnp.float32)
+    height = scene_lib.WALL_HEIGHT
+
+    def lidar(origin, rot, s, yaw):
+        segs = _candidates(culling, walls_j, s, yaw)
+        d = local @ rot.T  # (R, 3) world directions, unit length
+        t = _ray_segments(origin[:2], d[:, :2], segs)
+        z = origin[2] + t * d[:, 2:3]
+        t = jnp.where((z >= 0.0) & (z <= height), t, jnp.inf)
+        return jnp.minimum(jnp.min(t, axis=-1), max_range).astype(jnp.float32)
+
+    lidar.culling = culling
+    return lidar
+
+
+def make_camera(scene: scene_lib.Scene, width: int = 64, height: int = 64, fovy: float = scene_lib.CAMERA_FOVY,
+                view_range: float = 150.0, n_bins: int = 96) -> Callable:
+    """Returns camera(origin (3,), rot (3,3) camera-to-world, s, yaw) -> image (H, W, 3) uint8."""
+    tan_y = math.tan(math.radians(fovy) / 2)
+    tan_x = tan_y * width / height
+    xs = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * tan_x
+    ys = (1.0 - 2.0 * (np.arange(height) + 0.5) / height) * tan_y
+    xs_j, ys_j = jnp.asarray(xs, jnp.float32), jnp.asarray(ys, jnp.float32)
+    u_max = tan_x / max(math.cos(math.radians(30.0)) - tan_y * math.sin(math.radians(30.0)), 0.2)
+    bins = np.linspace(-u_max, u_max, n_bins)
+    bins_j = jnp.asarray(bins, jnp.float32)
+    walls_j = _padded_walls(scene.walls)
+    half_fov = math.atan(u_max) + math.radians(2.0)
+    culling = build_culling(scene.track, scene.walls, half_fov, view_range, 3.0)
+    g = scene.ground
+    labels = jnp.asarray(g.labels.reshape(-1))
+    palette = jnp.asarray(scene_lib.PALETTE)
+    sky, wall = jnp.asarray(scene_lib.SKY_RGB), jnp.asarray(scene_lib.WALL_RGB)
+    rows, cols = g.labels.shape
+    wall_h = scene_lib.WALL_HEIGHT
+
+    def camera(origin, rot, s, yaw):
+        fwd = jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
+        lat = jnp.array([-fwd[1], fwd[0]])
+        segs = _candidates(culling, walls_j, s, yaw)
+        t = _ray_segments(origin[:2], fwd[None, :] + bins_j[:, None] * lat[None, :], segs)
+        tmin = jnp.min(t, axis=-1)
+        inv = jnp.where(tmin <= view_range, 1.0 / tmin, 0.0)  # (n_bins,) inverse wall depth
+        # pixel rays in world coordinates (H, W) per component
+        d = [rot[k, 0] * xs_j[None, :] + rot[k, 1] * ys_j[:, None] - rot[k, 2] for k in range(3)]
+        f = d[0] * fwd[0] + d[1] * fwd[1]
+        u = (d[0] * lat[0] + d[1] * lat[1]) / jnp.where(f > 1e-6, f, 1.0)
+        x = jnp.clip((u - bins[0]) / (bins[1] - bins[0]), 0.0, n_bins - 1.001)
+        i0 = x.astype(jnp.int32)
+        q = inv[i0] + (x - i0) * (inv[i0 + 1] - inv[i0])
+        zw = origin[2] + d[2] * (1.0 / jnp.where(q > 0, q, 1.0)) / jnp.where(f > 1e-6, f, 1.0)
+        hit_wall = (f > 1e-6) & (q > 0) & (zw >= 0.0) & (zw <= wall_h)
+        tg = -origin[2] / jnp.where(d[2] < 0, d[2], -1.0)
+        gx = (origin[0] + tg * d[0] - g.lo[0]) / g.texel
+        gy = (origin[1] + tg * d[1] - g.lo[1]) / g.texel
+        on_ground = (d[2] < 0) & (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
+        cidx = jnp.clip(gx.astype(jnp.int32), 0, cols - 1)
+        ridx = jnp.clip(rows - 1 - gy.astype(jnp.int32), 0, rows - 1)
+        lab = labels[ridx * cols + cidx]
+        ground_rgb = palette[lab]  # (H, W, 3)
+        rgb = jnp.where(on_ground[..., None], ground_rgb, sky)
+        return jnp.where(hit_wall[..., None], wall, rgb).astype(jnp.uint8)
+
+    camera.culling = culling
+    return camera

@@ -1,0 +1,269 @@
+"""On-device replay ring buffer that stores every frame once and rebuilds stacks.
+
+Layout: every leaf is (capacity, num_envs, ...). All envs insert together at each
+vectorized env step, so one insert pointer is shared. A stored step t holds
+
+  obs_t     the NEWEST frame of each sensor only: physical (10,), laser row 0
+            (19,), camera index 0 (64, 64, 3) uint8 -- each leaf keeps its dtype;
+  action_t  the action taken at obs_t;
+  reward_t  the reward for that action;
+  done_t    True when the action terminated the episode (no bootstrap);
+  truncation_t  True when the episode was cut by the time limit after that action;
+  is_first_t    True when obs_t is the first observation of an episode.
+
+Transition t is (obs_t, a_t, r_t, obs_{t+1}) with obs_{t+1} the next stored step of
+the same env. Stacked sensors (laser, camera) are rebuilt at sample time: row k is
+the frame at t-k, except that the walk back stops at the episode's first step (or
+at the oldest stored step), whose frame is repeated -- the env fills its stack at
+reset with copies of the first frame, so this reproduces its observations exactly.
+
+Sampling is uniform over steps that have a successor (age >= 1) and whose stack
+predecessors are still stored (ages <= capacity - 4 once the ring has wrapped).
+Weights: truncated transitions get weight 0 (their true final frame is not stored);
+terminated ones get discount 0.
+"""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_racer.types import Obs, PRNGKey
+
+STACKED_SENSORS = ("laser", "camera")
+"""Sensors whose observation is a stack of frames, newest at index 0."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StepData:
+  """What the training loop inserts after one vectorized env step (E envs).
+
+  Attributes:
+    obs: env observation dict the action was taken at, batched over envs, exactly
+      as the env emits it: physical (E, 10), laser (E, 4, 19), camera
+      (E, 4, 64, 64, 3) uint8. Only the newest frame of stacked sensors is kept.
+    action: (E, 2) action applied at `obs`.
+    reward: (E,) reward received for `action`.
+    done: (E,) bool, the step terminated the episode.
+    truncation: (E,) bool, the step ended the episode by time limit.
+    is_first: (E,) bool, `obs` is the first observation of its episode.
+  """
+
+  obs: Obs
+  action: jax.Array
+  reward: jax.Array
+  done: jax.Array
+  truncation: jax.Array
+  is_first: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Transition:
+  """A batch of B transitions as consumed by the agents.
+
+  Attributes:
+    obs: observation dict with leading batch dim B (stacks rebuilt).
+    action: (B, 2) action taken.
+    reward: (B,) reward.
+    discount: (B,) 0 at termination, gamma otherwise.
+    next_obs: observation dict of the successor state, leading dim B.
+    weight: (B,) 0 to ignore the sample in the loss, 1 otherwise.
+  """
+
+  obs: Obs
+  action: jax.Array
+  reward: jax.Array
+  discount: jax.Array
+  next_obs: Obs
+  weight: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ReplayBuffer:
+  """Ring buffer state; every data leaf is (capacity, num_envs, ...).
+
+  Attributes:
+    frames: newest frame per sensor, e.g. camera (C, E, 64, 64, 3) uint8.
+    action: (C, E, A) float32.
+    reward: (C, E) float32.
+    done: (C, E) bool.
+    truncation: (C, E) bool.
+    is_first: (C, E) bool.
+    insert_pos: () int32 slot the next insert writes to.
+    count: () int32 total number of inserts so far (not capped).
+    stack_depths: static ((sensor, depth), ...) for stacked sensors.
+  """
+
+  frames: dict
+  action: jax.Array
+  reward: jax.Array
+  done: jax.Array
+  truncation: jax.Array
+  is_first: jax.Array
+  insert_pos: jax.Array
+  count: jax.Array
+  stack_depths: tuple = dataclasses.field(metadata=dict(static=True))
+
+
+def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2) -> ReplayBuffer:
+  """Creates an empty buffer.
+
+  Args:
+    capacity: steps stored per env (Python int, >= 5).
+    num_envs: number of envs inserting each step (Python int, >= 1).
+    example_obs: ONE unbatched obs dict (only shapes and dtypes are used), e.g.
+      physical (10,), laser (4, 19), camera (4, 64, 64, 3) uint8.
+    action_size: action dimension.
+
+  Returns:
+    An empty ReplayBuffer.
+  """
+  if int(capacity) < 5:
+    raise ValueError(f"capacity must be >= 5 (stack of 4 plus a successor), got {capacity}")
+  if int(num_envs) < 1:
+    raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+  if not example_obs:
+    raise ValueError("example_obs must contain at least one sensor")
+  frames, depths = {}, []
+  for name, value in example_obs.items():
+    shape, dtype = np.shape(value), jnp.asarray(value).dtype
+    if name in STACKED_SENSORS:
+      depths.append((name, int(shape[0])))
+      shape = shape[1:]
+    frames[name] = jnp.zeros((capacity, num_envs) + tuple(shape), dtype)
+  cn = (capacity, num_envs)
+  return ReplayBuffer(
+      frames=frames,
+      action=jnp.zeros(cn + (action_size,), jnp.float32),
+      reward=jnp.zeros(cn, jnp.float32),
+      done=jnp.zeros(cn, bool),
+      truncation=jnp.zeros(cn, bool),
+      is_first=jnp.zeros(cn, bool),
+      insert_pos=jnp.zeros((), jnp.int32),
+      count=jnp.zeros((), jnp.int32),
+      stack_depths=tuple(depths),
+  )
+
+
+def insert(buffer: ReplayBuffer, step: StepData) -> ReplayBuffer:
+  """Writes one vectorized env step at the insert pointer (overwriting the oldest).
+
+  Args:
+    buffer: the ring buffer.
+    step: StepData for all E envs (leading dim E on every leaf).
+
+  Returns:
+    The buffer with the step written and the pointer advanced.
+  """
+  depths = dict(buffer.stack_depths)
+  pos = buffer.insert_pos
+
+  def write(store, value):
+    return store.at[pos].set(jnp.asarray(value).astype(store.dtype))
+
+  frames = {}
+  for name, store in buffer.frames.items():
+    value = jnp.asarray(step.obs[name])
+    if value.dtype != store.dtype:
+      raise ValueError(f"obs[{name!r}] has dtype {value.dtype}, the buffer stores {store.dtype}")
+    frames[name] = write(store, value[:, 0] if name in depths else value)
+  capacity = buffer.reward.shape[0]
+  return dataclasses.replace(
+      buffer,
+      frames=frames,
+      action=write(buffer.action, step.action),
+      reward=write(buffer.reward, step.reward),
+      done=write(buffer.done, step.done),
+      truncation=write(buffer.truncation, step.truncation),
+      is_first=write(buffer.is_first, step.is_first),
+      insert_pos=(pos + 1) % capacity,
+      count=buffer.count + 1,
+  )
+
+
+def num_sampleable(buffer: ReplayBuffer) -> jax.Array:
+  """Number of (step, env) pairs sample() draws from; () int32, 0 = cannot sample."""
+  return _max_age(buffer) * buffer.reward.shape[1]
+
+
+def _max_age(buffer: ReplayBuffer) -> jax.Array:
+  """Oldest sampleable age: all stored steps before wrap, else capacity - 4."""
+  capacity = buffer.reward.shape[0]
+  max_depth = max([d for _, d in buffer.stack_depths], default=1)
+  wrapped_max = capacity - max_depth
+  return jnp.maximum(jnp.where(buffer.count <= capacity, buffer.count - 1, wrapped_max), 0)
+
+
+def _stack_ages(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, depth: int) -> jax.Array:
+  """Ages (B, depth) of the frames forming the stack whose newest frame is at `age`."""
+  capacity = buffer.reward.shape[0]
+  oldest = jnp.minimum(buffer.count, capacity) - 1
+  ages, blocked = [age], jnp.zeros_like(age, dtype=bool)
+  for k in range(1, depth):
+    prev = ages[-1]
+    prev_first = buffer.is_first[_slot(buffer, prev), env]
+    blocked = blocked | prev_first | (age + k > oldest)
+    ages.append(jnp.where(blocked, prev, age + k))
+  return jnp.stack(ages, axis=1)
+
+
+def _slot(buffer: ReplayBuffer, age: jax.Array) -> jax.Array:
+  """Slot index of the step `age` inserts ago (age 0 = newest)."""
+  capacity = buffer.reward.shape[0]
+  return (buffer.insert_pos - 1 - age) % capacity
+
+
+def _gather_obs(buffer: ReplayBuffer, age: jax.Array, env: jax.Array) -> dict:
+  """Rebuilt observation dict for steps at `age` (B,) of envs `env` (B,)."""
+  depths = dict(buffer.stack_depths)
+  obs = {}
+  for name, store in buffer.frames.items():
+    if name in depths:
+      slots = _slot(buffer, _stack_ages(buffer, age, env, depths[name]))  # (B, depth)
+      obs[name] = store[slots, env[:, None]]  # (B, depth, *frame)
+    else:
+      obs[name] = store[_slot(buffer, age), env]
+  return obs
+
+
+def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99) -> Transition:
+  """Samples transitions uniformly (with replacement) from the valid range.
+
+  Args:
+    buffer: the ring buffer.
+    key: PRNG key.
+    batch_size: B (Python int).
+    gamma: discount factor put in `discount` for non-terminal transitions.
+
+  Returns:
+    Transition with leading dim B. If nothing can be sampled yet (fewer than 2
+    stored steps) every weight is 0.
+  """
+  num_envs = buffer.reward.shape[1]
+  total = num_sampleable(buffer)
+  index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(total, 1))
+  age = 1 + index // num_envs
+  env = index % num_envs
+  slot = _slot(buffer, age)
+  done = buffer.done[slot, env]
+  weight = (total > 0) & ~buffer.truncation[slot, env]
+  return Transition(
+      obs=_gather_obs(buffer, age, env),
+      action=buffer.action[slot, env],
+      reward=buffer.reward[slot, env],
+      discount=jnp.where(done, 0.0, gamma).astype(jnp.float32),
+      next_obs=_gather_obs(buffer, age - 1, env),
+      weight=weight.astype(jnp.float32),
+  )
+
+
+def bytes_per_transition(buffer: ReplayBuffer) -> int:
+  """Bytes stored per (step, env) entry, summed over all data leaves (Python int)."""
+  leaves = jax.tree_util.tree_leaves(
+      (buffer.frames, buffer.action, buffer.reward, buffer.done, buffer.truncation, buffer.is_first))
+  return sum(math.prod(x.shape[2:]) * x.dtype.itemsize for x in leaves)

@@ -1,0 +1,273 @@
+"""Tests for mjx_racer.agents (DDPG, NAF, shared code) and the meta-controller."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_racer import agents, networks, replay
+from mjx_racer.agents import common, naf
+
+ALGOS = ["ddpg", "naf"]
+SMALL = dict(hidden=16)
+
+
+def _obs(seed, batch, sensors=("physical", "laser")):
+  rng = np.random.default_rng(seed)
+  full = dict(physical=rng.uniform(-50, 200, (batch, 10)).astype(np.float32),
+              laser=rng.uniform(0, 100, (batch, 4, 19)).astype(np.float32),
+              camera=rng.integers(0, 256, (batch, 4, 64, 64, 3)).astype(np.uint8))
+  return {s: full[s] for s in sensors}
+
+
+def _batch(seed, batch=8, sensors=("physical", "laser"), reward=1.0, discount=0.99):
+  rng = np.random.default_rng(seed + 100)
+  return replay.Transition(
+      obs=_obs(seed, batch, sensors),
+      action=rng.uniform(-1, 1, (batch, 2)).astype(np.float32),
+      reward=np.full(batch, reward, np.float32), discount=np.full(batch, discount, np.float32),
+      next_obs=_obs(seed + 1, batch, sensors), weight=np.ones(batch, np.float32))
+
+
+SD = dict(dropout="sensor", aux_weight=0.3, head_init_scale=1.0, hidden=16)
+"""The config most tests share (one compile per algo for the whole module)."""
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled(config, sensors=("physical", "laser")):
+  """(agent, jitted init, jitted update), cached: compiling an update takes seconds."""
+  agent = agents.make_agent(config, sensors)
+  return agent, jax.jit(agent.init), jax.jit(agent.update)
+
+
+def _leaves_close(a, b):
+  """All leaves allclose, compared on the host (eager jnp ops compile per shape)."""
+  a, b = jax.device_get((a, b))
+  return all(np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                jax.tree_util.tree_leaves(b)))
+
+
+def _leaves_equal(a, b):
+  a, b = jax.device_get((a, b))
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                  jax.tree_util.tree_leaves(b)))
+
+
+def test_naf_p_positive_definite_and_advantage_peaks_at_mu():
+  rng = np.random.default_rng(0)
+  raw = jnp.asarray(rng.normal(0, 5, (200, 3)), jnp.float32)
+  l = naf.lower_triangular(raw, 1e-3)
+  assert np.allclose(np.triu(np.asarray(l), 1), 0)
+  p = np.einsum("bij,bkj->bik", l, l)
+  assert (np.linalg.eigvalsh(p) > 0).all()
+  mu = jnp.asarray(rng.uniform(-1, 1, (200, 2)), jnp.float32)
+  a = jnp.asarray(rng.uniform(-1, 1, (200, 2)), jnp.float32)
+  np.testing.assert_array_equal(naf.advantage(mu, mu, l), 0.0)
+  adv = np.asarray(naf.advantage(a, mu, l))
+  assert (adv < 0).all()
+  d = np.asarray(a - mu)
+  np.testing.assert_allclose(adv, -0.5 * np.einsum("bi,bij,bj->b", d, p, d), rtol=1e-4)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_agent_q_is_max_at_policy_for_naf_and_shapes(algo):
+  agent = agents.make_agent(agents.AgentConfig(algo=algo, **SMALL), ("physical", "laser"))
+  state = jax.jit(agent.init)(jax.random.key(0))
+  obs = _obs(0, 5)
+  mask = np.ones((5, 2), bool)
+  act = jax.jit(agent.act_batch)(state, obs, mask)
+  assert act.shape == (5, 2) and (np.abs(act) <= 1).all()
+  single = jax.jit(agent.act)(state, {k: v[2] for k, v in obs.items()}, mask[2])
+  np.testing.assert_allclose(single, act[2], rtol=1e-5, atol=1e-7)
+  if algo == "naf":
+    q_value = jax.jit(agent.q_value)
+    q_mu = q_value(state, obs, act, mask)
+    q_other = q_value(state, obs, np.clip(act + 0.3, -1, 1), mask)
+    assert (np.asarray(q_mu) > np.asarray(q_other)).all()
+
+
+def _train(agent, state, batch, steps):
+  def body(carry, key):
+    return agent.update(carry, batch, key)
+  return jax.jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, steps)))(
+      state, jax.random.key(7))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("discount,tau,expected", [(0.0, 1e-3, 0.5), (0.5, 0.1, 1.0)])
+def test_probe_critic_converges(algo, discount, tau, expected):
+  """Constant reward 0.5; discount 0 -> Q = r; discount 0.5 and s' = s -> Q = r / (1 - g)."""
+  config = agents.AgentConfig(algo=algo, tau=tau, hidden=32)
+  agent = agents.make_agent(config, ("physical",))
+  batch = _batch(1, batch=32, sensors=("physical",), reward=0.5, discount=discount)
+  # Two states, each with actions spread over [-1, 1]^2, so that Q(s, .) is pinned
+  # down everywhere the actor can look (no over-estimation to exploit).
+  obs = {"physical": np.repeat(batch.obs["physical"][:2], 16, axis=0)}
+  batch = dataclasses.replace(batch, obs=obs, next_obs=obs)
+  state, metrics = _train(agent, agent.init(jax.random.key(0)), batch, 400)
+  q = agent.q_value(state, batch.obs, batch.action, np.ones((32, 1), bool))
+  assert abs(float(jnp.mean(q)) - expected) < 0.03 * expected
+  np.testing.assert_allclose(q, expected, rtol=0.15)  # Adam at lr 1e-3 still jitters per sample
+  assert metrics["critic_loss"][-1] < 0.1 * metrics["critic_loss"][0]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_two_seeds_differ_and_update_deterministic(algo):
+  _, init, update = _compiled(agents.AgentConfig(algo=algo, **SD))
+  a, b = init(jax.random.key(0)), init(jax.random.key(1))
+  assert not _leaves_close(a.params, b.params)
+  assert _leaves_close(a.params, a.target_params)
+  batch = _batch(2)
+  s1, m1 = update(a, batch, jax.random.key(5))
+  s2, m2 = update(a, batch, jax.random.key(5))
+  s3, _ = update(a, batch, jax.random.key(6))
+  assert _leaves_equal(s1, s2) and _leaves_equal(m1, m2)
+  assert not _leaves_close(s1.params, s3.params)  # different masks
+  assert int(s1.step) == 1 and set(m1) >= {"critic_loss", "actor_loss", "aux_loss", "q_mean"}
+  assert all(np.shape(v) == () for v in m1.values())
+  assert not _leaves_close(s1.params, a.params) and not _leaves_close(s1.target_params, a.target_params)
+
+
+def _zero_policy_fc0(state, name):
+  """Policy output independent of features -> every sub-policy agrees."""
+  def zero(params):
+    net = dict(params[name])
+    net["fc0"] = dict(net["fc0"], w=jnp.zeros_like(net["fc0"]["w"]))
+    return dict(params, **{name: net})
+  return dataclasses.replace(state, params=zero(state.params), target_params=zero(state.target_params))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_aux_loss_zero_iff_sub_policies_agree(algo):
+  _, init, update = _compiled(agents.AgentConfig(algo=algo, **SD))
+  state = init(jax.random.key(3))
+  batch = _batch(3)
+  _, metrics = update(state, batch, jax.random.key(0))
+  assert float(metrics["aux_loss"]) > 1e-4
+  assert 0 <= int(metrics["best_config"]) < 3
+  agreeing = _zero_policy_fc0(state, "actor" if algo == "ddpg" else "mu")
+  _, metrics = update(agreeing, batch, jax.random.key(0))
+  assert float(metrics["aux_loss"]) == 0.0
+
+
+def test_ddpg_actor_loss_gradient_does_not_touch_critic():
+  config = agents.AgentConfig(dropout="sensor", aux_weight=0.5, head_init_scale=1.0, **SMALL)
+  agent = agents.make_agent(config, ("physical", "laser"))
+  state = agent.init(jax.random.key(0))
+  batch, mask = _batch(4), np.array([[True, False]] * 4 + [[True, True]] * 4)
+  grads = jax.jit(jax.grad(lambda p: agent.loss_fns["actor"](p, state, batch, mask, None)[0]))(
+      state.params)
+  assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["critic"]))
+  assert float(jnp.abs(grads["actor"]["fc0"]["w"]).max()) > 0.0
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_sensor_mask_reaches_every_network(algo):
+  """Only 'physical' ever on: laser inputs (obs AND next_obs) cannot change the update."""
+  config = agents.AgentConfig(algo=algo, dropout_probs=(1, 0, 0), **SD)
+  _, init, update = _compiled(config)
+  state = init(jax.random.key(0))
+  batch = _batch(5)
+  other = dataclasses.replace(batch, obs=dict(batch.obs, laser=_obs(9, 8)["laser"]),
+                              next_obs=dict(batch.next_obs, laser=_obs(10, 8)["laser"]))
+  s1, m1 = update(state, batch, jax.random.key(1))
+  s2, m2 = update(state, other, jax.random.key(1))
+  for k in m1:
+    np.testing.assert_allclose(m1[k], m2[k], rtol=1e-5)
+  for name in s1.params:
+    np.testing.assert_allclose(s1.params[name]["fc0"]["w"], s2.params[name]["fc0"]["w"], rtol=1e-5)
+  # Control: with all configurations possible the laser input matters.
+  _, _, update_full = _compiled(dataclasses.replace(config, dropout_probs=None))
+  f1, _ = update_full(state, batch, jax.random.key(1))
+  f2, _ = update_full(state, other, jax.random.key(1))
+  assert not _leaves_close(f1.params, f2.params)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_zero_weight_samples_are_ignored(algo):
+  _, init, update = _compiled(agents.AgentConfig(algo=algo, **SD))
+  state = init(jax.random.key(0))
+  batch = _batch(6)
+  weight = np.array([1, 0] * 4, np.float32)
+  a = dataclasses.replace(batch, weight=weight)
+  b = dataclasses.replace(a, reward=np.where(weight > 0, batch.reward, 1e6).astype(np.float32))
+  (sa, ma), (sb, mb) = update(state, a, jax.random.key(0)), update(state, b, jax.random.key(0))
+  np.testing.assert_allclose(ma["critic_loss"], mb["critic_loss"], rtol=1e-6)
+  assert _leaves_close(sa.params, sb.params)
+  _, mc = update(state, dataclasses.replace(b, weight=np.ones(8, np.float32)), jax.random.key(0))
+  assert float(mc["critic_loss"]) > 1e9
+
+
+def test_standard_dropout_uses_key_and_all_sensors():
+  _, init, update = _compiled(agents.AgentConfig(dropout="standard", **SMALL))
+  state = init(jax.random.key(0))
+  s1, _ = update(state, _batch(7), jax.random.key(0))
+  s2, _ = update(state, _batch(7), jax.random.key(1))
+  assert not _leaves_close(s1.params, s2.params)
+  _, _, update_none = _compiled(agents.AgentConfig(**SMALL))
+  n1, metrics = update_none(state, _batch(7), jax.random.key(0))
+  n2, _ = update_none(state, _batch(7), jax.random.key(1))
+  assert _leaves_close(n1.params, n2.params)
+  # aux_weight 0 skips the auxiliary loss.
+  assert float(metrics["aux_loss"]) == 0.0 and int(metrics["best_config"]) == -1
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(algo="sac"), "algo"), (dict(dropout="block"), "dropout"), (dict(tau=2.0), "tau"),
+    (dict(aux_weight=0.1), "aux_weight"), (dict(dropout="sensor", dropout_probs=(0.5, 0.5)), "entries"),
+    (dict(actor_lr=0.0), "actor_lr"), (dict(standard_dropout_rate=1.0), "standard_dropout_rate"),
+])
+def test_config_validation(kwargs, match):
+  with pytest.raises(ValueError, match=match):
+    agents.make_agent(agents.AgentConfig(**kwargs))
+
+
+def test_ou_noise_statistics_and_seeds():
+  theta, sigma, envs = 0.15, 0.2, 256
+  def body(x, key):
+    x, noise = agents.ou_step(x, key, theta, sigma, scale=2.0)
+    return x, (x, noise)
+  init = jnp.broadcast_to(agents.ou_init(), (envs, 2))
+  _, (xs, noise) = jax.jit(lambda k: jax.lax.scan(body, init, jax.random.split(k, 300)))(
+      jax.random.key(0))
+  np.testing.assert_allclose(noise, 2.0 * xs, rtol=1e-6)
+  stationary = sigma ** 2 / (1 - (1 - theta) ** 2)
+  assert abs(float(jnp.var(xs[100:])) / stationary - 1) < 0.1
+  lag1 = float(jnp.mean(xs[101:] * xs[100:-1]) / jnp.mean(xs[100:] ** 2))
+  assert abs(lag1 - (1 - theta)) < 0.03
+  x_a, _ = agents.ou_step(init, jax.random.key(1))
+  x_b, _ = agents.ou_step(init, jax.random.key(2))
+  assert not np.allclose(x_a, x_b)
+  reset = agents.ou_reset(x_a, np.arange(envs) % 2 == 0)
+  assert (np.asarray(reset[::2]) == 0).all() and np.allclose(reset[1::2], x_a[1::2])
+  assert float(agents.noise_scale(0)) == 1.0 and float(agents.noise_scale(10**9)) == pytest.approx(0.1)
+  assert float(agents.noise_scale(50_000)) == pytest.approx(0.55)
+
+
+def test_meta_controller_shapes_gradients_and_objective():
+  meta = networks.make_meta_controller((6, 4, 5), hidden=8)
+  params = jax.jit(meta.init)(jax.random.key(0))
+  rng = np.random.default_rng(0)
+  states = [jnp.asarray(rng.normal(size=(10, w)), jnp.float32) for w in (6, 4, 5)]
+  q = jnp.asarray(rng.normal(size=(10, 3)), jnp.float32)
+
+  @functools.partial(jax.jit, static_argnums=1)
+  def grad(p, kind="expected_q"):
+    return jax.grad(lambda p: networks.meta_controller_loss(meta.apply(p, states), q, kind=kind))(p)
+
+  logits = jax.jit(meta.apply)(params, states)
+  assert logits.shape == (10, 3)
+  for kind in ("expected_q", "xent"):
+    assert all(float(np.abs(g).max()) > 0 for g in jax.tree_util.tree_leaves(grad(params, kind)))
+
+  def body(p, _):
+    return jax.tree_util.tree_map(lambda a, b: a - 0.5 * b, p, grad(p)), None
+  trained, _ = jax.jit(lambda p: jax.lax.scan(body, p, None, 1000))(params)
+  chosen = np.argmax(jax.jit(meta.apply)(trained, states), axis=-1)
+  np.testing.assert_array_equal(chosen, np.argmax(q, axis=-1))
+  actions = rng.uniform(-1, 1, (10, 3, 2)).astype(np.float32)
+  np.testing.assert_array_equal(jax.jit(networks.meta_select)(logits, actions),
+                                actions[np.arange(10), np.argmax(logits, -1)])

@@ -1,0 +1,134 @@
+"""Tests for mjx_racer.replay: wrap-around, stack rebuild, weights, dtypes, size."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_racer import replay
+
+CAPACITY, NUM_ENVS, STACK = 11, 3, 4
+
+
+def _frame(uid):
+  """Known frame contents for a unique frame id."""
+  return dict(physical=np.array([uid, -uid, 0.5], np.float32),
+              laser=np.full((5,), uid, np.float32),
+              camera=np.full((2, 2, 3), uid % 251, np.uint8))
+
+
+def _stacked(frames):
+  """Env-style obs from a list of frames, newest first."""
+  return dict(physical=frames[0]["physical"],
+              laser=np.stack([f["laser"] for f in frames]),
+              camera=np.stack([f["camera"] for f in frames]))
+
+
+def _simulate(num_steps, seed):
+  """Runs a fake env with random resets; returns per-step records and StepData list."""
+  rng = np.random.default_rng(seed)
+  uid = iter(range(1, 10**6))
+  stacks = [[_frame(next(uid))] * STACK for _ in range(NUM_ENVS)]
+  first = [True] * NUM_ENVS
+  records, steps = {}, []
+  for t in range(num_steps):
+    obs = [_stacked(s) for s in stacks]
+    done = rng.random(NUM_ENVS) < 0.12
+    trunc = ~done & (rng.random(NUM_ENVS) < 0.08)
+    action = rng.uniform(-1, 1, (NUM_ENVS, 2)).astype(np.float32)
+    reward = rng.normal(size=NUM_ENVS).astype(np.float32)
+    for e in range(NUM_ENVS):
+      records[int(obs[e]["physical"][0])] = dict(obs=obs[e], done=done[e], trunc=trunc[e],
+                                                 action=action[e], reward=reward[e], t=t, e=e)
+    steps.append(replay.StepData(
+        obs={k: np.stack([o[k] for o in obs]) for k in obs[0]}, action=action, reward=reward,
+        done=done, truncation=trunc, is_first=np.array(first)))
+    for e in range(NUM_ENVS):
+      new = _frame(next(uid))
+      if done[e] or trunc[e]:
+        stacks[e], first[e] = [new] * STACK, True
+      else:
+        stacks[e], first[e] = [new] + stacks[e][:STACK - 1], False
+      records.setdefault(("next", t, e), _stacked(stacks[e]))
+  return records, steps
+
+
+def _fill(steps):
+  buf = replay.init(CAPACITY, NUM_ENVS, {k: v[0] for k, v in steps[0].obs.items()})
+  insert = jax.jit(replay.insert)
+  for s in steps:
+    buf = insert(buf, s)
+  return buf
+
+
+def test_wrap_around_matches_python_list():
+  records, steps = _simulate(27, seed=0)
+  buf = replay.init(CAPACITY, NUM_ENVS, {k: v[0] for k, v in steps[0].obs.items()})
+  model, insert = [], jax.jit(replay.insert)
+  for s in steps:
+    buf = insert(buf, s)
+    model.append(s)
+    host = jax.tree_util.tree_map(np.asarray, buf)
+    for age, old in enumerate(reversed(model[-CAPACITY:])):
+      slot = (int(buf.insert_pos) - 1 - age) % CAPACITY
+      np.testing.assert_array_equal(host.frames["camera"][slot], old.obs["camera"][:, 0])
+      np.testing.assert_array_equal(host.reward[slot], old.reward)
+      np.testing.assert_array_equal(host.is_first[slot], old.is_first)
+  assert int(buf.count) == 27 and int(buf.insert_pos) == 27 % CAPACITY
+
+
+@pytest.mark.parametrize("num_steps", [7, 40])
+def test_rebuilt_stacks_equal_env_stacks(num_steps):
+  records, steps = _simulate(num_steps, seed=num_steps)
+  buf = _fill(steps)
+  batch = jax.jit(replay.sample, static_argnums=2)(buf, jax.random.key(1), 1500)
+  batch = jax.tree_util.tree_map(np.asarray, batch)
+  seen = set()
+  for i in range(1500):
+    uid = int(batch.obs["physical"][i, 0])
+    rec = records[uid]
+    seen.add((rec["t"], rec["e"]))
+    for k in ("physical", "laser", "camera"):
+      np.testing.assert_array_equal(batch.obs[k][i], rec["obs"][k])
+    np.testing.assert_array_equal(batch.action[i], rec["action"])
+    assert batch.discount[i] == pytest.approx(0.0 if rec["done"] else 0.99)
+    assert batch.weight[i] == (0.0 if rec["trunc"] else 1.0)
+    if not (rec["done"] or rec["trunc"]):
+      nxt = records[("next", rec["t"], rec["e"])]
+      for k in ("physical", "laser", "camera"):
+        np.testing.assert_array_equal(batch.next_obs[k][i], nxt[k])
+  # Exactly the valid range is sampled: no newest step, no step missing predecessors.
+  newest = num_steps - 1
+  oldest = 0 if num_steps <= CAPACITY else num_steps - CAPACITY + STACK - 1
+  expected = {(t, e) for t in range(oldest, newest) for e in range(NUM_ENVS)}
+  assert seen == expected
+
+
+def test_cannot_sample_empty_gives_zero_weight():
+  _, steps = _simulate(1, seed=3)
+  buf = _fill(steps)
+  assert int(replay.num_sampleable(buf)) == 0
+  assert float(replay.sample(buf, jax.random.key(0), 8).weight.sum()) == 0.0
+
+
+def test_dtypes_kept_and_size_budget():
+  example = dict(physical=np.zeros(10, np.float32), laser=np.zeros((4, 19), np.float32),
+                 camera=np.zeros((4, 64, 64, 3), np.uint8))
+  buf = replay.init(8, 2, example)
+  assert buf.frames["camera"].dtype == jnp.uint8
+  assert buf.frames["camera"].shape == (8, 2, 64, 64, 3)
+  assert buf.frames["laser"].shape == (8, 2, 19)
+  assert buf.done.dtype == jnp.bool_
+  assert replay.bytes_per_transition(buf) <= 13000
+  assert replay.bytes_per_transition(buf) == 64 * 64 * 3 + 19 * 4 + 10 * 4 + 2 * 4 + 4 + 3
+  step = replay.StepData(obs={k: np.stack([v, v]) for k, v in example.items()},
+                         action=np.zeros((2, 2)), reward=np.zeros(2), done=np.zeros(2),
+                         truncation=np.zeros(2), is_first=np.ones(2))
+  buf = replay.insert(buf, step)
+  sampled = replay.sample(buf, jax.random.key(0), 3)
+  assert sampled.obs["camera"].dtype == jnp.uint8 and sampled.obs["camera"].shape == (3, 4, 64, 64, 3)
+  bad = dataclasses.replace(step, obs=dict(step.obs, camera=step.obs["camera"].astype(np.float32)))
+  with pytest.raises(ValueError, match="camera"):
+    replay.insert(buf, bad)
