@@ -4,6 +4,16 @@
     policy = mjx_racer.load_policy("runs/default")
 """
 
+import contextlib
+import io
+import os
+
+if "DISPLAY" not in os.environ:  # headless: MuJoCo's offscreen renderer needs EGL (read when mujoco is imported)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints a notice when MuJoCo Warp (GPU) is absent
+    from mujoco import mjx  # noqa: F401
+
 from mjx_racer.env import EnvConfig, EnvConfigError, RacerEnv, SENSORS, make_env
 from mjx_racer.track import Track, TrackError, load_track, shipped_tracks
 

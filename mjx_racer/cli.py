@@ -11,6 +11,7 @@ exits with status 2, with no traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -72,7 +73,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_device_per_core() -> None:
+    """On a CPU, XLA runs one jitted program on one core; one host device per core lets the bench shard."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:  # read when the backend starts
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:
+        _one_device_per_core()
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

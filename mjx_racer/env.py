@@ -97,7 +97,9 @@ class RacerState:
     data: mjx.Data
     laser_ring: jax.Array  # (4, 19) float32, row 0 newest; (0,) if laser is off
     camera_ring: jax.Array  # (4, H, W, 3) uint8, index 0 newest; (0,) if camera is off
+    physical: jax.Array  # (10,) the physical sensor at this step
     s: jax.Array  # arc length of the car on the centerline, m
+    track_index: jax.Array  # nearest centerline sample, int32 (search hint for the next step)
     progress: jax.Array  # signed distance driven along the centerline since reset, m
     laps: jax.Array  # completed laps, int32
     lap_start: jax.Array  # sim time the current lap started, s
@@ -152,11 +154,11 @@ class RacerEnv(Env):
         qpos, qvel = self._start_state(key_start)
         data = mjx.make_data(self._model).replace(qpos=qpos, qvel=qvel)
         data = mjx.forward(self._model, data)
-        s, _, _ = self._project(qpos[:2])
+        s, lateral, tangent, index = self._project(qpos[:2])
         laser, frame = self._sense(qpos, s)
         zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
         rstate = RacerState(
-            data=data,
+            data=data, physical=self._physical(qpos, qvel, lateral, tangent), track_index=index,
             laser_ring=jnp.repeat(laser[None], STACK, 0) if laser is not None else jnp.zeros((0,)),
             camera_ring=jnp.repeat(frame[None], STACK, 0) if frame is not None else jnp.zeros((0,), jnp.uint8),
             s=s, progress=zero_f, laps=zero_i, lap_start=zero_f, last_lap_time=zero_f,
@@ -172,13 +174,12 @@ class RacerEnv(Env):
         action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
         data = self._physics(rs.data, action)
         qpos, qvel = data.qpos, data.qvel
-        s, lateral, tangent = self._project(qpos[:2])
+        s, lateral, tangent, index = self._project(qpos[:2], rs.track_index)
         laser, frame = self._sense(qpos, s)
+        physical = self._physical(qpos, qvel, lateral, tangent)
         rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0)
-        track_pos = lateral / (0.5 * self.track.width)
-        yaw = _yaw(qpos[3:7])
-        theta = wrap_angle(yaw - tangent)
-        v = _body_velocity(qpos[3:7], qvel[:3])
+        rs = dataclasses.replace(rs, physical=physical, track_index=index)
+        v, track_pos, theta = physical[:3], physical[3], physical[4]
         reward_terms = {"progress": v[0] * jnp.cos(theta), "side_drift": -jnp.abs(v[0] * jnp.sin(theta)),
                         "off_center": -v[0] * jnp.abs(track_pos)}
         reward = sum(reward_terms.values())
@@ -190,7 +191,8 @@ class RacerEnv(Env):
         terminated = off_track | backwards | stall | nonfinite
         done = terminated | truncated
         reward = jnp.where(nonfinite, 0.0, reward)
-        metrics = {f"reward/{k}": jnp.where(nonfinite, 0.0, x) for k, x in reward_terms.items()}
+        metrics = dict(state.metrics)  # wrappers may keep their own entries here
+        metrics.update({f"reward/{k}": jnp.where(nonfinite, 0.0, x) for k, x in reward_terms.items()})
         metrics.update(progress=rs.progress, laps=rs.laps.astype(jnp.float32), lap_time=rs.last_lap_time,
                        speed=v[0], track_pos=track_pos, bad_actions=rs.bad_actions.astype(jnp.float32),
                        nonfinite=nonfinite.astype(jnp.float32), off_track=off_track.astype(jnp.float32),
@@ -262,16 +264,15 @@ class RacerEnv(Env):
     def _observe(self, rs: RacerState) -> Dict[str, jax.Array]:
         obs = {}
         if "physical" in self.sensors:
-            obs["physical"] = self._physical(rs)
+            obs["physical"] = rs.physical
         if "laser" in self.sensors:
             obs["laser"] = rs.laser_ring
         if "camera" in self.sensors:
             obs["camera"] = rs.camera_ring
         return obs
 
-    def _physical(self, rs: RacerState) -> jax.Array:
-        qpos, qvel = rs.data.qpos, rs.data.qvel
-        _, lateral, tangent = self._project(qpos[:2])
+    def _physical(self, qpos, qvel, lateral, tangent) -> jax.Array:
+        """[car-frame velocity (3), trackPos, heading error, 4 wheel spins, motor speed] (10,)."""
         v = _body_velocity(qpos[3:7], qvel[:3])
         theta = wrap_angle(_yaw(qpos[3:7]) - tangent)
         spins = qvel[jnp.asarray(self._ids["spin_dofs"])]

@@ -109,12 +109,41 @@ def _ray_segments(o_xy, d_xy, segs):
     """Distance along 2-D rays to segments: o (2,), d (R, 2), segs (K,2,2) -> t (R, K), inf if missed."""
     a, e = segs[:, 0], segs[:, 1] - segs[:, 0]  # (K, 2)
     w = a - o_xy  # (K, 2)
+    w_x_e = w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]  # (K,) per segment, not per pair
     den = d_xy[:, None, 0] * e[None, :, 1] - d_xy[:, None, 1] * e[None, :, 0]  # (R, K)
-    safe = jnp.where(jnp.abs(den) > 1e-9, den, 1.0)
-    t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / safe
-    u = (w[None, :, 0] * d_xy[:, None, 1] - w[None, :, 1] * d_xy[:, None, 0]) / safe
-    ok = (jnp.abs(den) > 1e-9) & (t > 0.0) & (u >= 0.0) & (u <= 1.0)
+    inv = 1.0 / jnp.where(jnp.abs(den) > 1e-9, den, jnp.inf)
+    t = w_x_e[None, :] * inv
+    u = (w[None, :, 0] * d_xy[:, None, 1] - w[None, :, 1] * d_xy[:, None, 0]) * inv
+    ok = (t > 0.0) & (u >= 0.0) & (u <= 1.0)
     return jnp.where(ok, t, jnp.inf)
+
+
+def _wall_inverse_depth(origin_xy, fwd, lat, segs, bins, near: float = 0.05):
+    """Nearest-wall inverse depth 1/f for 2-D rays along fwd + u * lat, u in bins (n,).
+
+    Each segment is taken into the (forward, lateral) frame, clipped to f >= near,
+    and projected to an interval of u over which its inverse depth is affine in u;
+    the table is the per-bin maximum over segments (0 where no wall).
+    """
+    rel = segs - origin_xy  # (K, 2, 2)
+    f = rel @ fwd  # (K, 2)
+    l = rel @ lat
+    fa, fb, la, lb = f[:, 0], f[:, 1], l[:, 0], l[:, 1]
+    visible = (fa >= near) | (fb >= near)
+    t = (near - fa) / jnp.where(jnp.abs(fb - fa) > 1e-9, fb - fa, 1e-9)
+    clip_a, clip_b = fa < near, fb < near
+    la = jnp.where(clip_a, la + t * (lb - la), la)
+    lb = jnp.where(clip_b, la + t * (lb - la), lb)
+    fa, fb = jnp.maximum(fa, near), jnp.maximum(fb, near)
+    ua, ub = la / fa, lb / fb
+    ia, ib = 1.0 / fa, 1.0 / fb
+    du = ub - ua
+    slope = (ib - ia) / jnp.where(jnp.abs(du) > 1e-9, du, 1e-9)
+    lo, hi = jnp.minimum(ua, ub), jnp.maximum(ua, ub)
+    u = bins[:, None]  # (n, 1)
+    covered = visible[None, :] & (u >= lo[None, :]) & (u <= hi[None, :])
+    inv = jnp.where(covered, ia[None, :] + (u - ua[None, :]) * slope[None, :], 0.0)
+    return jnp.max(inv, axis=-1)
 
 
 def make_lidar(scene: scene_lib.Scene, n_beams: int = 19, max_range: float = 100.0) -> Callable:
@@ -167,9 +196,8 @@ def make_camera(scene: scene_lib.Scene, width: int = 64, height: int = 64, fovy:
         fwd = jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
         lat = jnp.array([-fwd[1], fwd[0]])
         segs = _candidates(culling, walls_j, s, yaw)
-        t = _ray_segments(origin[:2], fwd[None, :] + bins_j[:, None] * lat[None, :], segs)
-        tmin = jnp.min(t, axis=-1)
-        inv = jnp.where(tmin <= view_range, 1.0 / tmin, 0.0)  # (n_bins,) inverse wall depth
+        inv = _wall_inverse_depth(origin[:2], fwd, lat, segs, bins_j)
+        inv = jnp.where(inv >= 1.0 / view_range, inv, 0.0)  # (n_bins,) inverse wall depth
         # pixel rays in world coordinates (H, W) per component
         d = [rot[k, 0] * xs_j[None, :] + rot[k, 1] * ys_j[:, None] - rot[k, 2] for k in range(3)]
         f = d[0] * fwd[0] + d[1] * fwd[1]

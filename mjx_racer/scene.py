@@ -149,13 +149,9 @@ def _car_xml() -> str:
         geom = (f'<geom name="wheel_{name}" type="sphere" size="{WHEEL_RADIUS}" mass="20" contype="1" '
                 f'conaffinity="0" condim="3" group="2" rgba="0.1 0.1 0.1 1" solref="0.04 1"/>')
         spin = f'<joint name="spin_{name}" type="hinge" axis="0 1 0" damping="0.5" armature="0.5"/>'
-        if steer:
-            wheels.append(
-                f'<body name="steer_{name}" pos="{x} {y} {WHEEL_Z}"><inertial pos="0 0 0" mass="5" diaginertia="0.5 0.5 0.5"/>'
-                f'<joint name="steer_{name}" type="hinge" axis="0 0 1" damping="50" armature="1"/>'
-                f'<body name="wheel_{name}">{spin}{geom}</body></body>')
-        else:
-            wheels.append(f'<body name="wheel_{name}" pos="{x} {y} {WHEEL_Z}">{spin}{geom}</body>')
+        steer_joint = (f'<joint name="steer_{name}" type="hinge" axis="0 0 1" damping="50" armature="1"/>'
+                       if steer else "")
+        wheels.append(f'<body name="wheel_{name}" pos="{x} {y} {WHEEL_Z}">{steer_joint}{spin}{geom}</body>')
     cp, cy = math.sin(CAMERA_PITCH), math.cos(CAMERA_PITCH)
     return f"""
     <body name="car" pos="0 0 {CHASSIS_Z0}">

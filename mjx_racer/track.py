@@ -241,21 +241,31 @@ def wrap_angle(x):
     return (x + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def make_projector(track: Track) -> Callable[[jnp.ndarray], Tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]]:
-    """Returns project(xy) -> (s, lateral, tangent_heading) for one position (2,).
+def make_projector(track: Track, window: int | None = None) -> Callable:
+    """Returns project(xy, hint=None) -> (s, lateral, tangent_heading, index) for one position (2,).
 
-    The nearest centerline sample is found by brute force; the position is then
-    projected onto that sample's osculating circle, which is exact on circular
-    arcs and on straights. `lateral` is signed, positive to the left, in meters.
+    The nearest centerline sample is found by brute force, or, given the previous
+    sample index as `hint`, among the `window` samples on either side of it (a car
+    moves a few meters per control step). The position is then projected onto
+    that sample's osculating circle, which is exact on circular arcs and on
+    straights. `lateral` is signed, positive to the left, in meters.
     """
     xy = jnp.asarray(track.xy, jnp.float32)
     s0 = jnp.asarray(track.s, jnp.float32)
     th = jnp.asarray(track.heading, jnp.float32)
     kappa = jnp.asarray(track.curvature, jnp.float32)
-    length = float(track.length)
+    length, n = float(track.length), len(track.xy)
+    window = window or int(math.ceil(20.0 / track.ds))
+    offsets = jnp.arange(-window, window + 1) if 2 * window + 1 < n else None
 
-    def project(pos: jnp.ndarray):
-        i = jnp.argmin(jnp.sum((xy - pos) ** 2, axis=-1))
+    def nearest(pos, hint):
+        if hint is None or offsets is None:
+            return jnp.argmin(jnp.sum((xy - pos) ** 2, axis=-1))
+        cand = jnp.mod(hint + offsets, n)
+        return cand[jnp.argmin(jnp.sum((xy[cand] - pos) ** 2, axis=-1))]
+
+    def project(pos: jnp.ndarray, hint=None):
+        i = nearest(pos, hint)
         k, h = kappa[i], th[i]
         rel = pos - xy[i]
         a = rel[0] * jnp.cos(h) + rel[1] * jnp.sin(h)  # along the tangent
@@ -264,9 +274,8 @@ def make_projector(track: Track) -> Callable[[jnp.ndarray], Tuple[jnp.ndarray, j
         root = jnp.sqrt((k * a) ** 2 + e**2)
         lateral = (2.0 * b - k * (a**2 + b**2)) / (1.0 + root)
         small = jnp.abs(k) < 1e-6
-        ang = jnp.arctan2(k * a, e)
-        along = jnp.where(small, a, ang / jnp.where(small, 1.0, k))
+        along = jnp.where(small, a, jnp.arctan2(k * a, e) / jnp.where(small, 1.0, k))
         s = jnp.mod(s0[i] + along, length)
-        return s, lateral, h + k * along
+        return s, lateral, h + k * along, i.astype(jnp.int32)
 
     return project

@@ -1,0 +1,84 @@
+"""Learner rows of `mjx-racer bench`: replay memory, and our training loop against brax SAC (host code).
+
+Both learners run on the same environment with flat `physical`+`laser`
+observations, the same number of environments, minibatch size and gradient
+updates per vectorized environment step, on one device; steps/s excludes
+compilation (brax: its own `training/sps` of the epochs after the first).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Wrapper
+
+FLAT_SENSORS = ("physical", "laser")
+
+
+class FlatObsWrapper(Wrapper):
+    """Concatenates the dict observation into one float vector (what brax's trainers expect)."""
+
+    def reset(self, rng):
+        state = self.env.reset(rng)
+        return state.replace(obs=self._flat(state.obs))
+
+    def step(self, state, action):
+        state = self.env.step(state, action)
+        return state.replace(obs=self._flat(state.obs))
+
+    @property
+    def observation_size(self) -> int:
+        return int(sum(math.prod(s) for s in self.env.observation_size.values()))
+
+    @staticmethod
+    def _flat(obs):
+        return jnp.concatenate([obs[k].reshape(obs[k].shape[:-2] + (-1,)) if k == "laser" else obs[k]
+                                for k in sorted(obs, key=FLAT_SENSORS.index)], axis=-1)
+
+
+def _patch_device_put_replicated() -> None:
+    """brax 0.14.2 calls jax.device_put_replicated, which jax 0.10 removed: stack and place with pmap."""
+    if hasattr(jax, "device_put_replicated"):
+        return
+
+    def device_put_replicated(x, devices):
+        stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+        return jax.pmap(lambda y: y, devices=devices)(stacked)
+
+    jax.device_put_replicated = device_put_replicated
+
+
+def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, steps: int, max_steps: int) -> float:
+    """Environment steps/s of brax.training.agents.sac.train (best epoch after the first)."""
+    from brax.training.agents.sac import train as sac
+
+    from mjx_racer.env import make_env
+
+    _patch_device_put_replicated()
+    env = FlatObsWrapper(make_env(track, FLAT_SENSORS, max_steps=max_steps, random_start=True))
+    rates = []
+    sac.train(environment=env, num_timesteps=steps, episode_length=max_steps, num_envs=num_envs,
+              num_eval_envs=num_envs, batch_size=batch_size, grad_updates_per_step=updates, num_evals=4,
+              min_replay_size=batch_size * 4, max_replay_size=50_000, max_devices_per_host=1,
+              progress_fn=lambda step, m: rates.append(m["training/sps"]) if "training/sps" in m else None)
+    return max(rates[1:] or rates)
+
+
+def learn_rows(args):
+    """Rows (key, value, goal, format, note) for the learner part of the bench."""
+    from mjx_racer import train as train_lib
+
+    rows = []
+    bytes_per = train_lib.replay_bytes_per_transition(("physical", "laser", "camera"))
+    rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}", "all sensors; goal <= 13 KB"))
+    num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
+    ours = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
+                                updates_per_step=updates, steps=steps)
+    rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}", f"DDPG, {num_envs} envs, batch {batch}, U={updates}"))
+    sac_rate = brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000)
+    rows.append(("brax_sac_env_steps_per_s", sac_rate, None, "{:,.0f}", "same env, envs, batch, updates"))
+    rows.append(("train_speedup_vs_brax_sac", ours / sac_rate, lambda v: v >= 1.5, "{:.2f}x", "goal >= 1.5x"))
+    return rows
