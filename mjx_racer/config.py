@@ -1,0 +1,271 @@
+"""Training configuration: one frozen TrainConfig, named presets and validation.
+
+    config = resolve("cpu-default", steps=50_000, algo="naf")   # preset, then overrides
+    config.validate()                                            # ValueError naming the field
+
+Resolution order: the preset's TrainConfig, then overrides through
+`dataclasses.replace` (agent fields such as `algo`, `dropout`, `aux_weight`,
+`batch_size` go into the nested AgentConfig). Derived values (chunks, per-env
+buffer capacity) are computed by functions here, never written back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+
+from mjx_racer import env as env_lib, sensor_dropout
+from mjx_racer.agents import AgentConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """Everything a training run needs (static; recorded in RUN/config.json)."""
+
+  track: str = "training"
+  """Shipped track name or path to a track JSON file."""
+  sensors: tuple = ("physical", "laser", "camera")
+  """Non-empty subset of physical, laser, camera (canonical order)."""
+  max_steps: int = 1000
+  """Training episode limit in control steps (EnvConfig.max_steps; truncation)."""
+  random_start: bool = True
+  """Training resets start at a uniformly random centerline point (EnvConfig.random_start)."""
+  start_speed: float = 0.0
+  """Initial forward speed of training episodes, m/s (EnvConfig.start_speed)."""
+  eval_max_steps: int = 2500
+  """Control-step limit of the deterministic evaluation episode (fixed start, speed 0)."""
+  agent: AgentConfig = AgentConfig(algo="ddpg", dropout="sensor")
+  """Agent hyper-parameters; `agent.batch_size` is the minibatch size of every update."""
+  num_envs: int = 16
+  """Environments stepped together (vmapped) per seed."""
+  steps: int = 300_000
+  """Total env steps per seed, summed over envs; rounded UP to whole chunks."""
+  updates_per_step: int = 1
+  """U: gradient updates after each vectorized step of all num_envs envs."""
+  buffer_capacity: int = 65_536
+  """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
+  warmup_steps: int = 5_000
+  """Env steps (summed over envs) of uniformly random actions before learning starts."""
+  seeds: int = 1
+  """K seeds trained together in one jit (vmap over seeds)."""
+  seed: int = 0
+  """S: seed k uses jax.random.fold_in(PRNGKey(S), k)."""
+  chunk_steps: int = 100
+  """Vectorized steps per jitted lax.scan chunk (Python runs only between chunks)."""
+  log_every: int = 8_000
+  """Env steps between metrics rows (rounded to chunk boundaries)."""
+  eval_every: int = 40_000
+  """Env steps between evaluation episodes (rounded to chunk boundaries; the last chunk always
+  evaluates); 0 = never evaluate."""
+  checkpoint_every: int = 100_000
+  """Env steps between checkpoints (rounded to chunk boundaries); the end always checkpoints."""
+  noise_start: float = 1.0
+  """Exploration-noise scale at env step 0 (multiplies the OU process)."""
+  noise_end: float = 0.1
+  """Exploration-noise scale after noise_decay_steps."""
+  noise_decay_steps: int = 200_000
+  """Env steps (per seed, summed over envs) of the linear noise-scale decay."""
+  ou_theta: float = 0.15
+  """Mean reversion of the Ornstein-Uhlenbeck noise (supplementary B)."""
+  ou_sigma: float = 0.2
+  """Volatility of the Ornstein-Uhlenbeck noise."""
+  ou_mean_accel: float = 0.0
+  """Long-run mean of the OU noise on the accelerator (0 = unbiased; > 0 pushes throttle)."""
+
+  def validate(self) -> "TrainConfig":
+    """Raises ValueError naming the bad field and what is allowed; returns self."""
+    _check(isinstance(self.track, str) and self.track, "track", "a shipped track name or a JSON path", self.track)
+    try:
+      sensors = env_lib.check_sensors(self.sensors)
+    except ValueError as e:
+      raise ValueError(f"sensors: {e}") from None
+    if sensors != tuple(self.sensors):
+      raise ValueError(f"sensors must be in canonical order {sensors}, got {tuple(self.sensors)}")
+    for name in ("max_steps", "eval_max_steps", "num_envs", "steps", "updates_per_step", "buffer_capacity",
+                 "seeds", "chunk_steps", "log_every", "noise_decay_steps"):
+      value = getattr(self, name)
+      _check(_is_int(value) and value >= 1, name, "an int >= 1", value)
+    for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
+      value = getattr(self, name)
+      _check(_is_int(value) and value >= 0, name, "an int >= 0", value)
+    _check(isinstance(self.agent, AgentConfig), "agent", "an AgentConfig", type(self.agent).__name__)
+    try:
+      self.agent.validate(len(sensors))
+    except ValueError as e:
+      raise ValueError(f"agent.{e}") from None
+    per_env = self.buffer_capacity // self.num_envs
+    _check(per_env >= 5, "buffer_capacity", f"at least 5 * num_envs = {5 * self.num_envs}", self.buffer_capacity)
+    usable = (per_env - 4) * self.num_envs
+    _check(self.agent.batch_size <= usable, "batch_size",
+           f"<= the usable replay size {usable} (buffer_capacity {self.buffer_capacity}, num_envs {self.num_envs})",
+           self.agent.batch_size)
+    _check(self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned",
+           self.warmup_steps)
+    for name in ("noise_start", "noise_end", "ou_sigma"):
+      _check(math.isfinite(getattr(self, name)) and getattr(self, name) >= 0, name, "a finite number >= 0",
+             getattr(self, name))
+    _check(0 <= self.ou_theta <= 1, "ou_theta", "in [0, 1]", self.ou_theta)
+    _check(-1 <= self.ou_mean_accel <= 1, "ou_mean_accel", "in [-1, 1]", self.ou_mean_accel)
+    try:
+      env_lib.EnvConfig(**env_options(self)).validate()
+    except ValueError as e:
+      raise ValueError(f"env option {e}") from None
+    return self
+
+
+def _is_int(x) -> bool:
+  return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check(ok, field: str, allowed: str, got) -> None:
+  if not ok:
+    raise ValueError(f"{field} must be {allowed}, got {got!r}")
+
+
+# --- derived values (computed, never stored) --------------------------------------
+def env_options(config: TrainConfig) -> dict:
+  """EnvConfig fields of the training env."""
+  return dict(max_steps=config.max_steps, random_start=config.random_start, start_speed=config.start_speed)
+
+
+def eval_env_options(config: TrainConfig) -> dict:
+  """EnvConfig fields of the evaluation env: fixed start at points[0], speed 0."""
+  return dict(max_steps=config.eval_max_steps, random_start=False, start_speed=0.0)
+
+
+def chunk_env_steps(config: TrainConfig) -> int:
+  """Env steps per chunk, summed over envs."""
+  return config.chunk_steps * config.num_envs
+
+
+def num_chunks(config: TrainConfig) -> int:
+  """Chunks the run takes: steps rounded up to whole chunks."""
+  return -(-config.steps // chunk_env_steps(config))
+
+
+def per_env_capacity(config: TrainConfig) -> int:
+  """Ring-buffer length of each env."""
+  return config.buffer_capacity // config.num_envs
+
+
+def crossed(interval: int, before: int, after: int) -> bool:
+  """True when a multiple of `interval` lies in (before, after]; interval 0 = never."""
+  return interval > 0 and after // interval > before // interval
+
+
+# --- presets ------------------------------------------------------------------------
+SMOKE = TrainConfig(
+    track="tiny", sensors=("physical", "laser"), max_steps=300, eval_max_steps=400,
+    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=64, batch_size=64, reward_scale=0.1, tau=0.01,
+                      actor_lr=1e-3, critic_lr=1e-3),
+    num_envs=8, steps=24_000, updates_per_step=2, buffer_capacity=16_000, warmup_steps=2_000,
+    chunk_steps=100, log_every=4_000, eval_every=12_000, checkpoint_every=12_000,
+    noise_start=0.6, noise_end=0.1, noise_decay_steps=16_000, ou_mean_accel=0.3)
+"""Tiny track, physical + laser, small networks: a fast end-to-end check."""
+
+CPU_DEFAULT = TrainConfig(
+    track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
+    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.005,
+                      actor_lr=3e-4, critic_lr=1e-3),
+    num_envs=16, steps=320_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
+    chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=96_000,
+    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.3)
+"""DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU."""
+
+PAPER = TrainConfig(
+    track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,
+    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, actor_lr=1e-4, critic_lr=1e-3,
+                      tau=1e-3, gamma=0.99),
+    num_envs=1, steps=2_000_000, updates_per_step=1, buffer_capacity=100_000, warmup_steps=1_000,
+    chunk_steps=1_000, log_every=10_000, eval_every=100_000, checkpoint_every=100_000,
+    noise_start=1.0, noise_end=0.1, noise_decay_steps=1_000_000)
+"""Supplementary B hyper-parameters: minibatch 16, Adam 1e-4 / 1e-3, one env, OU noise."""
+
+PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "paper": PAPER}
+
+AGENT_FIELDS = frozenset(f.name for f in dataclasses.fields(AgentConfig))
+TRAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(TrainConfig))
+
+
+def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
+  """The preset's config with overrides applied (None values are skipped), validated.
+
+  Args:
+    preset: a name in PRESETS.
+    **overrides: TrainConfig fields or AgentConfig fields (algo, dropout, aux_weight, batch_size, ...).
+  Returns:
+    A validated TrainConfig.
+  """
+  if preset not in PRESETS:
+    raise ValueError(f"config must be one of {', '.join(PRESETS)}, got {preset!r}")
+  overrides = {k: v for k, v in overrides.items() if v is not None}
+  unknown = sorted(set(overrides) - TRAIN_FIELDS - AGENT_FIELDS)
+  if unknown:
+    raise ValueError(f"unknown config field {unknown[0]!r}")
+  agent_over = {k: v for k, v in overrides.items() if k in AGENT_FIELDS and k not in TRAIN_FIELDS}
+  train_over = {k: v for k, v in overrides.items() if k in TRAIN_FIELDS}
+  config = PRESETS[preset]
+  agent = dataclasses.replace(train_over.pop("agent", config.agent), **agent_over)
+  if "sensors" in train_over:
+    train_over["sensors"] = _sensor_tuple(train_over["sensors"])
+  config = dataclasses.replace(config, agent=agent, **train_over)
+  return config.validate()
+
+
+def _sensor_tuple(sensors) -> tuple:
+  if isinstance(sensors, str):
+    sensors = [s.strip() for s in sensors.split(",") if s.strip()]
+  try:
+    return env_lib.check_sensors(sensors)
+  except ValueError as e:
+    raise ValueError(f"sensors: {e}") from None
+
+
+# --- JSON round trip ---------------------------------------------------------------
+def to_dict(config: TrainConfig) -> dict:
+  """Plain JSON-able dict (agent nested, tuples as lists); `track` is the track reference string."""
+  return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def run_record(config: TrainConfig, track_json: dict, preset: str) -> dict:
+  """What RUN/config.json holds: the resolved config with `track` = the track's JSON dict
+  (name, width, points), the original reference in `track_source`, and the preset name."""
+  record = to_dict(config)
+  record.update(track=track_json, track_source=config.track, preset=preset)
+  return record
+
+
+def from_record(record: dict) -> tuple:
+  """Inverse of run_record: (TrainConfig, track JSON dict)."""
+  data = dict(record)
+  track_json = data.pop("track")
+  if not isinstance(track_json, dict):
+    raise ValueError("config.json: key 'track' must hold the track's JSON dict (name, width, points)")
+  data["track"] = data.pop("track_source", track_json.get("name", "track"))
+  return from_dict(data), track_json
+
+
+def from_dict(data: dict) -> TrainConfig:
+  """Inverse of to_dict (extra keys such as `preset` are ignored)."""
+  agent = dict(data["agent"])
+  if agent.get("dropout_probs") is not None:
+    agent["dropout_probs"] = tuple(agent["dropout_probs"])
+  fields = {k: v for k, v in data.items() if k in TRAIN_FIELDS and k != "agent"}
+  fields["sensors"] = tuple(fields["sensors"])
+  unknown = sorted(set(agent) - AGENT_FIELDS)
+  if unknown:
+    raise ValueError(f"config.json: unknown agent field {unknown[0]!r}")
+  return TrainConfig(agent=AgentConfig(**agent), **fields).validate()
+
+
+def config_hash(config: TrainConfig, track_json: dict) -> str:
+  """Short stable hash of the configuration (all but `steps`, which a resume may extend) and the track."""
+  text = json.dumps([dict(to_dict(config), steps=None), track_json], sort_keys=True)
+  return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def dropout_probs(config: TrainConfig):
+  """(N,) acting/training configuration probabilities (uniform when dropout_probs is None)."""
+  return sensor_dropout.config_probs(len(config.sensors), config.agent.dropout_probs)

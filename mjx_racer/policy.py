@@ -1,0 +1,79 @@
+"""Trained policies from a run folder (host code that builds jittable closures).
+
+    policy = load_policy("runs/default")            # seed 0 of the run's last checkpoint
+    env = policy.make_env()                          # the env it trained in (or make_env("testing"))
+    state = env.reset(key)
+    action = jax.jit(policy.act)(state.obs, mask)    # deterministic (2,) action, mask (M,) bool
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_racer import agents, checkpoint, config as config_lib
+from mjx_racer.env import make_env as make_racer_env
+from mjx_racer.track import load_track
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+  """A deterministic policy of one trained seed.
+
+  Attributes:
+    sensors: sensor names in canonical order; `act` takes a mask of this length.
+    act: (obs, mask) -> (2,) action; obs is ONE unbatched obs dict, mask (M,) bool. Jittable.
+    make_env: (track=None, **env options) -> the run's env (training episode options), or the
+      same sensors on another track.
+    config: the run's TrainConfig.
+    train_state: the seed's agents.TrainState.
+    seed: which of the run's seeds this is.
+  """
+
+  sensors: tuple
+  act: Callable
+  make_env: Callable
+  config: config_lib.TrainConfig
+  train_state: agents.TrainState
+  seed: int
+
+
+def load_policy(run_dir: str, seed: int = 0) -> Policy:
+  """Loads seed `seed` of the last checkpoint of `run_dir`.
+
+  Args:
+    run_dir: a folder written by `mjx-racer train` (config.json, checkpoint.npz).
+    seed: index in [0, K) of the run's seeds.
+  Returns:
+    Policy. Raises ValueError for a missing / damaged checkpoint or a bad seed index.
+  """
+  path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(path):
+    raise ValueError(f"{run_dir}: no config.json (not a training run)")
+  with open(path) as f:
+    config, track_json = config_lib.from_record(json.load(f))
+  if not 0 <= int(seed) < config.seeds:
+    raise ValueError(f"seed must be in [0, {config.seeds}) for this run, got {seed}")
+  agent = agents.make_agent(config.agent, config.sensors)
+  shapes = jax.eval_shape(agent.init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  template = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((config.seeds,) + s.shape, s.dtype), shapes)
+  expect = dict(sensors=list(config.sensors), algo=config.agent.algo)
+  stacked, _ = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), template, expect, prefix=".train_state")
+  train_state = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[int(seed)]), stacked)
+  track = load_track(track_json)
+
+  def act(obs, mask) -> jax.Array:
+    return agent.act(train_state, obs, mask)
+
+  def make_env(track_name=None, **options):
+    options = {**config_lib.env_options(config), **options}
+    return make_racer_env(track if track_name is None else track_name, config.sensors, **options)
+
+  return Policy(sensors=config.sensors, act=act, make_env=make_env, config=config,
+                train_state=train_state, seed=int(seed))

@@ -1,0 +1,452 @@
+"""Off-policy training loop (DDPG or NAF, with or without Sensor Dropout), fully jitted per chunk.
+
+Outline (K seeds are vmapped; one seed shown):
+
+  carry = init_carry(key)                         # agent, replay, N env states, OU, masks, keys
+  for chunk in range(num_chunks):                 # Python: logging, evaluation, checkpoints only
+    carry, summary = train_chunk(carry, chunk)    # jit: lax.scan of chunk_steps train_step's
+      train_step:                                 # one vectorized step of all N envs
+        a = act_batch(params, obs, mask) + noise_scale(t) * OU   (uniform random during warmup)
+        env.step (vmapped) -> replay.insert -> episode stats
+        auto-reset of finished envs (fresh random-start state, new mask, OU zeroed)
+        U x update_step: replay.sample -> agent.update          (after warmup)
+    evaluate(train_state)                         # jit: one deterministic episode, all sensors on
+
+Exploration: OU noise per env (theta, sigma, long-run accelerator mean
+`ou_mean_accel`), scaled by a linear decay from noise_start to noise_end.
+Sensor Dropout while acting: one dropping configuration per env per EPISODE,
+drawn from P at every reset (the updates draw their own per-sample masks).
+Keys: seed k starts from fold_in(PRNGKey(S), k); the carry's key is split at each
+step and the used halves are never stored back, so a run resumed from a checkpoint
+(taken at a chunk boundary) continues bit for bit.
+
+Status: `main` returns 0 when training completes and 130 after Ctrl-C (SIGINT),
+which finishes the running chunk, writes a checkpoint and exits; `--resume RUN`
+continues from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import State
+
+from mjx_racer import agents, checkpoint, config as config_lib, replay, sensor_dropout
+from mjx_racer.agents import TrainState
+from mjx_racer.env import make_env
+from mjx_racer.logger import Logger
+from mjx_racer.track import load_track
+from mjx_racer.types import PRNGKey
+
+INTERRUPTED = 130
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Carry:
+  """Everything one seed's training changes (the lax.scan carry; checkpointed whole).
+
+  Attributes:
+    train_state: agent parameters, targets, optimizer and batch-norm state.
+    buffer: replay ring buffer.
+    env_state: brax State of the N envs (leading dim N).
+    ou: (N, 2) Ornstein-Uhlenbeck state per env.
+    mask: (N, M) bool acting dropping configuration per env (fixed for an episode).
+    is_first: (N,) bool, env_state.obs is the first observation of its episode.
+    episode_return: (N,) return of the running episode.
+    last_return: (N,) return of each env's last completed episode.
+    last_laps: (N,) laps of each env's last completed episode.
+    last_progress: (N,) meters driven in each env's last completed episode.
+    episodes: (N,) int32 completed episodes per env.
+    key: PRNG key (split before every use).
+  """
+
+  train_state: TrainState
+  buffer: replay.ReplayBuffer
+  env_state: State
+  ou: jax.Array
+  mask: jax.Array
+  is_first: jax.Array
+  episode_return: jax.Array
+  last_return: jax.Array
+  last_laps: jax.Array
+  last_progress: jax.Array
+  episodes: jax.Array
+  key: PRNGKey
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+  """Jitted pieces of a run, all over a leading seed axis K.
+
+  Attributes:
+    init: keys (K, 2) -> Carry with leading K.
+    chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)}).
+    evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps}: (K,).
+    agent, env, eval_env: the built objects.
+  """
+
+  init: Callable
+  chunk: Callable
+  evaluate: Callable
+  agent: agents.Agent
+  env: object
+  eval_env: object
+
+
+def seed_keys(config: config_lib.TrainConfig) -> jax.Array:
+  """(K, 2) uint32 keys; seed k gets fold_in(PRNGKey(S), k)."""
+  base = jax.random.PRNGKey(config.seed)
+  return jnp.stack([jax.random.fold_in(base, k) for k in range(config.seeds)])
+
+
+def _where_done(done: jax.Array, new, old):
+  """Per-env select over a pytree: leaves of `new` where done (N,), else `old`."""
+  def pick(a, b):
+    return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
+
+  return jax.tree_util.tree_map(pick, new, old)
+
+
+def _acting_masks(config, key: PRNGKey, n: int) -> jax.Array:
+  """(n, M) acting masks: a Sensor Dropout configuration per env, else all sensors on."""
+  m = len(config.sensors)
+  if config.agent.dropout != "sensor":
+    return sensor_dropout.all_on(n, m)
+  return sensor_dropout.sample_masks(key, config_lib.dropout_probs(config), n)
+
+
+def make_init(config, agent, env) -> Callable:
+  """key -> Carry of one seed."""
+  n = config.num_envs
+
+  def init_carry(key: PRNGKey) -> Carry:
+    key, key_agent, key_env, key_mask = jax.random.split(key, 4)
+    env_state = jax.vmap(env.reset)(jax.random.split(key_env, n))
+    example = jax.tree_util.tree_map(lambda x: x[0], env_state.obs)
+    zeros = jnp.zeros((n,), jnp.float32)
+    return Carry(
+        train_state=agent.init(key_agent),
+        buffer=replay.init(config_lib.per_env_capacity(config), n, example),
+        env_state=env_state, ou=jnp.zeros((n, 2), jnp.float32), mask=_acting_masks(config, key_mask, n),
+        is_first=jnp.ones((n,), bool), episode_return=zeros, last_return=zeros + jnp.nan,
+        last_laps=zeros + jnp.nan, last_progress=zeros + jnp.nan, episodes=jnp.zeros((n,), jnp.int32),
+        key=key)
+
+  return init_carry
+
+
+def make_update_step(config, agent) -> Callable:
+  """The gradient-update scan body: ((TrainState, buffer), key) -> (.., metrics)."""
+  def update_step(ts_buf, key):
+    train_state, buffer = ts_buf
+    key_sample, key_update = jax.random.split(key)
+    batch = replay.sample(buffer, key_sample, config.agent.batch_size, config.agent.gamma)
+    train_state, metrics = agent.update(train_state, batch, key_update)
+    metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items() if k != "best_config"}
+    return (train_state, buffer), metrics
+
+  return update_step
+
+
+def _updates(config, agent, train_state, buffer, key, learning):
+  """U updates when learning (lax.cond), else the state unchanged and zero metrics."""
+  update_step = make_update_step(config, agent)
+  keys = jax.random.split(key, config.updates_per_step)
+
+  def run(ts):
+    (ts, _), metrics = jax.lax.scan(update_step, (ts, buffer), keys)
+    return ts, jax.tree_util.tree_map(jnp.mean, metrics)
+
+  shapes = jax.eval_shape(run, train_state)[1]
+  skip = lambda ts: (ts, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
+  return jax.lax.cond(learning, run, skip, train_state)
+
+
+def _explore(config, agent, carry: Carry, t, key):
+  """(new OU state (N, 2), action (N, 2)): policy + decayed OU noise, or uniform during warmup."""
+  key_noise, key_random = jax.random.split(key)
+  env_steps = t * config.num_envs
+  scale = agents.noise_scale(env_steps, config.noise_start, config.noise_end, config.noise_decay_steps)
+  mean = jnp.array([0.0, config.ou_mean_accel], jnp.float32)
+  ou, noise = agents.ou_step(carry.ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
+  policy = agent.act_batch(carry.train_state, carry.env_state.obs, carry.mask)
+  uniform = jax.random.uniform(key_random, policy.shape, minval=-1.0, maxval=1.0)
+  action = jnp.where(env_steps >= config.warmup_steps, jnp.clip(policy + noise, -1.0, 1.0), uniform)
+  return ou, action
+
+
+def make_train_step(config, agent, env) -> Callable:
+  """The env-step scan body: (Carry, t) -> (Carry, per-step metrics); t = global vectorized step."""
+  n = config.num_envs
+
+  def train_step(carry: Carry, t):
+    key, key_act, key_reset, key_mask, key_update = jax.random.split(carry.key, 5)
+    ou, action = _explore(config, agent, carry, t, key_act)
+    state = jax.vmap(env.step)(carry.env_state, action)
+    done = state.done > 0
+    buffer = replay.insert(carry.buffer, replay.StepData(
+        obs=carry.env_state.obs, action=action, reward=state.reward, done=state.info["termination"] > 0,
+        truncation=state.info["truncation"] > 0, is_first=carry.is_first))
+    ret = carry.episode_return + state.reward
+
+    def reset_done(s):
+      return _where_done(done, jax.vmap(env.reset)(jax.random.split(key_reset, n)), s)
+
+    env_state = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, state)
+    learning = t * n >= config.warmup_steps
+    train_state, metrics = _updates(config, agent, carry.train_state, buffer, key_update, learning)
+    carry = dataclasses.replace(
+        carry, train_state=train_state, buffer=buffer, env_state=env_state, ou=agents.ou_reset(ou, done),
+        mask=jnp.where(done[:, None], _acting_masks(config, key_mask, n), carry.mask), is_first=done,
+        episode_return=jnp.where(done, 0.0, ret), last_return=jnp.where(done, ret, carry.last_return),
+        last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
+        last_progress=jnp.where(done, state.metrics["progress"], carry.last_progress),
+        episodes=carry.episodes + done.astype(jnp.int32), key=key)
+    metrics.update(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(state.reward),
+                   learn_steps=learning.astype(jnp.float32))
+    return carry, metrics
+
+  return train_step
+
+
+def _finished_mean(x: jax.Array, episodes: jax.Array) -> jax.Array:
+  """Mean over envs that completed at least one episode (NaN when none has)."""
+  ok = episodes > 0
+  return jnp.where(jnp.any(ok), jnp.sum(jnp.where(ok, x, 0.0)) / jnp.maximum(jnp.sum(ok), 1), jnp.nan)
+
+
+def make_train_chunk(config, agent, env) -> Callable:
+  """(Carry, chunk index) -> (Carry, chunk summary of scalars) for one seed."""
+  train_step = make_train_step(config, agent, env)
+
+  def train_chunk(carry: Carry, chunk):
+    ts = chunk * config.chunk_steps + jnp.arange(config.chunk_steps)
+    carry, metrics = jax.lax.scan(train_step, carry, ts)
+    learn = metrics.pop("learn_steps")
+    learned = jnp.maximum(jnp.sum(learn), 1.0)
+    summary = {k: jnp.sum(v * learn) / learned for k, v in metrics.items()}
+    end = (chunk + 1) * config.chunk_steps * config.num_envs
+    summary.update(
+        episodes=jnp.sum(metrics["episodes"]), reward_mean=jnp.mean(metrics["reward_mean"]),
+        learn_steps=jnp.sum(learn),
+        episode_return=_finished_mean(carry.last_return, carry.episodes),
+        episode_laps=_finished_mean(carry.last_laps, carry.episodes),
+        episode_progress=_finished_mean(carry.last_progress, carry.episodes),
+        noise_scale=agents.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps))
+    return carry, summary
+
+  return train_chunk
+
+
+def make_evaluate(config, agent, eval_env) -> Callable:
+  """TrainState -> eval metrics of one deterministic episode (fixed start, no noise, all sensors)."""
+  full = jnp.ones((len(config.sensors),), bool)
+
+  def evaluate(train_state: TrainState):
+    def eval_step(carry, _):
+      state, alive, ret, first_lap = carry
+      nxt = eval_env.step(state, agent.act(train_state, state.obs, full))
+      ret = ret + jnp.where(alive, nxt.reward, 0.0)
+      first_lap = jnp.where(alive & (nxt.metrics["laps"] >= 1) & (first_lap == 0), nxt.metrics["lap_time"],
+                            first_lap)
+      state = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, state)
+      return (state, alive & (nxt.done == 0), ret, first_lap), alive.astype(jnp.float32)
+
+    zero = jnp.zeros((), jnp.float32)
+    init = (eval_env.reset(jax.random.PRNGKey(0)), jnp.ones((), bool), zero, zero)
+    (state, _, ret, first_lap), alive = jax.lax.scan(eval_step, init, None, length=config.eval_max_steps)
+    return dict(eval_return=ret, eval_laps=state.pipeline_state.laps.astype(jnp.float32),
+                eval_lap_time=first_lap, eval_progress=state.pipeline_state.progress,
+                eval_steps=jnp.sum(alive))
+
+  return evaluate
+
+
+def _over_seeds(fn: Callable, seeds: int, extra_args: int = 0) -> Callable:
+  """vmap over the leading seed axis of the first argument; with K = 1 the axis is squeezed
+  instead, so the lax.cond's inside stay real branches (vmap turns them into selects)."""
+  if seeds > 1:
+    return jax.vmap(fn, in_axes=(0,) + (None,) * extra_args)
+
+  def single(tree, *args):
+    out = fn(jax.tree_util.tree_map(lambda x: x[0], tree), *args)
+    return jax.tree_util.tree_map(lambda x: x[None], out)
+
+  return single
+
+
+def make_trainer(config: config_lib.TrainConfig, track_json: str) -> Trainer:
+  """Builds env, agent and the jitted init / chunk / evaluate.
+
+  Cached per device-side configuration and track: host-only fields (steps and the
+  log / eval / checkpoint intervals) do not rebuild or recompile anything.
+  """
+  host_only = dict(steps=0, log_every=0, eval_every=0, checkpoint_every=0)
+  return _make_trainer(dataclasses.replace(config, **host_only), track_json)
+
+
+@functools.lru_cache(maxsize=8)
+def _make_trainer(config: config_lib.TrainConfig, track_json: str) -> Trainer:
+  track = load_track(json.loads(track_json))
+  env = make_env(track, config.sensors, **config_lib.env_options(config))
+  eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
+  agent = agents.make_agent(config.agent, config.sensors)
+  init = _over_seeds(make_init(config, agent, env), config.seeds)
+  chunk = _over_seeds(make_train_chunk(config, agent, env), config.seeds, extra_args=1)
+  evaluate = _over_seeds(make_evaluate(config, agent, eval_env), config.seeds)
+  return Trainer(init=jax.jit(init), chunk=jax.jit(chunk, donate_argnums=0), evaluate=jax.jit(evaluate),
+                 agent=agent, env=env, eval_env=eval_env)
+
+
+# --- host side: the loop between chunks, checkpoints, CLI ------------------------------
+def _meta(config, track_json: dict) -> dict:
+  """Manifest entries a checkpoint must match to be resumed or loaded."""
+  return dict(config_hash=config_lib.config_hash(config, track_json), sensors=list(config.sensors),
+              algo=config.agent.algo, dropout=config.agent.dropout, seeds=config.seeds,
+              num_envs=config.num_envs)
+
+
+class _SigintFlag:
+  """Host only: the first Ctrl-C asks the loop to checkpoint and stop after the running chunk."""
+
+  def __init__(self):
+    self.raised = False
+
+  def __enter__(self):
+    self._old = signal.signal(signal.SIGINT, self._handle)
+    return self
+
+  def _handle(self, signum, frame):
+    if self.raised:  # a second Ctrl-C aborts at once
+      raise KeyboardInterrupt
+    self.raised = True
+
+  def __exit__(self, *exc):
+    signal.signal(signal.SIGINT, self._old)
+
+
+def _template(trainer: Trainer, config) -> Carry:
+  return jax.eval_shape(trainer.init, jax.ShapeDtypeStruct((config.seeds, 2), jnp.uint32))
+
+
+def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: bool = False,
+        on_chunk: Callable | None = None) -> int:
+  """Trains (or continues) a run in `run_dir`; host code.
+
+  Args:
+    config: validated TrainConfig.
+    track_json: the track's JSON dict (recorded in RUN/config.json).
+    run_dir: output folder (config.json, metrics.csv, checkpoint.npz, TensorBoard events).
+    resume: continue from run_dir/checkpoint.npz, appending to metrics.csv.
+    on_chunk: optional hook called with the finished chunk count after each chunk (tests).
+  Returns:
+    0 when all chunks ran, 130 when stopped by SIGINT (a checkpoint was written).
+  """
+  t0 = time.time()
+  trainer = make_trainer(config, json.dumps(track_json, sort_keys=True))
+  ckpt_path, meta = os.path.join(run_dir, checkpoint.FILENAME), _meta(config, track_json)
+  if resume:
+    tree, saved = checkpoint.load(ckpt_path, _template(trainer, config), expect=meta)
+    carry, start, log_state = jax.device_put(tree), int(saved["chunks_done"]), saved["logger"]
+  else:
+    carry, start, log_state = trainer.init(seed_keys(config)), 0, None
+  total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
+  logger = Logger(run_dir, config.seeds, total * per_chunk, state=log_state, start_time=t0)
+  status, rate_t, rate_steps = 0, time.time(), start * per_chunk
+  with _SigintFlag() as sigint:
+    for c in range(start, total):
+      carry, summary = trainer.chunk(carry, jnp.int32(c))
+      summary = jax.device_get(summary)
+      before, after, last = c * per_chunk, (c + 1) * per_chunk, c + 1 == total
+      logger.add_chunk(summary)
+      if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
+        logger.add_eval(jax.device_get(trainer.evaluate(carry.train_state)))
+      if config_lib.crossed(config.log_every, before, after) or last:
+        logger.write_rows(after)
+      now = time.time()
+      logger.progress(after, (after - rate_steps) * config.seeds / max(now - rate_t, 1e-9),
+                      summary["episode_return"], summary["episode_laps"])
+      rate_t, rate_steps = now, after
+      if on_chunk is not None:
+        on_chunk(c + 1)
+      stop = sigint.raised
+      if config_lib.crossed(config.checkpoint_every, before, after) or last or stop:
+        checkpoint.save(ckpt_path, carry, dict(meta, chunks_done=c + 1, env_steps=after, logger=logger.state()))
+      if stop:
+        status = INTERRUPTED
+        break
+  logger.close()
+  return status
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  """Options of `mjx-racer train` (None = keep the preset's value)."""
+  parser.add_argument("--config", default="cpu-default", help=f"preset: {', '.join(config_lib.PRESETS)}")
+  parser.add_argument("--algo", choices=("ddpg", "naf"))
+  parser.add_argument("--sensors", help="comma-separated subset of physical,laser,camera")
+  parser.add_argument("--dropout", choices=("none", "standard", "sensor"))
+  parser.add_argument("--aux-weight", type=float, help="lambda of the auxiliary loss (needs --dropout sensor)")
+  parser.add_argument("--track", help="shipped track name or track JSON path")
+  parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
+  parser.add_argument("--num-envs", type=int)
+  parser.add_argument("--batch-size", type=int)
+  parser.add_argument("--updates-per-step", type=int, help="gradient updates per vectorized env step")
+  parser.add_argument("--seeds", type=int, help="K seeds trained together (vmap)")
+  parser.add_argument("--seed", type=int, help="base seed S")
+  parser.add_argument("--out", help="run folder (default runs/<preset>)")
+  parser.add_argument("--resume", metavar="RUN", help="continue RUN from its last checkpoint (--steps may extend it)")
+
+
+_OVERRIDES = ("algo", "sensors", "dropout", "aux_weight", "track", "steps", "num_envs", "batch_size",
+              "updates_per_step", "seeds", "seed")
+
+
+def _resolve_args(args) -> tuple:
+  """(config, track JSON dict, run dir, resume) from parsed CLI args."""
+  if args.resume:
+    extra = [k for k in _OVERRIDES if k != "steps" and getattr(args, k, None) is not None]
+    if extra or args.out:
+      raise ValueError(f"--resume continues a run as configured; only --steps may change (got --{(extra or ['out'])[0].replace('_', '-')})")
+    path = os.path.join(args.resume, "config.json")
+    if not os.path.isfile(path):
+      raise ValueError(f"--resume {args.resume}: no config.json there (not a training run)")
+    with open(path) as f:
+      config, track_json = config_lib.from_record(json.load(f))
+    if args.steps is not None:
+      config = dataclasses.replace(config, steps=args.steps).validate()
+      record = config_lib.run_record(config, track_json, json.load(open(path)).get("preset", ""))
+      with open(path, "w") as f:
+        json.dump(record, f, indent=1)
+    return config, track_json, args.resume, True
+  config = config_lib.resolve(args.config, **{k: getattr(args, k, None) for k in _OVERRIDES})
+  track_json = load_track(config.track).to_json()
+  run_dir = args.out or os.path.join("runs", args.config)
+  if os.path.exists(os.path.join(run_dir, checkpoint.FILENAME)):
+    raise ValueError(f"--out {run_dir} already holds a run; use --resume {run_dir} or another --out")
+  os.makedirs(run_dir, exist_ok=True)
+  with open(os.path.join(run_dir, "config.json"), "w") as f:
+    json.dump(config_lib.run_record(config, track_json, args.config), f, indent=1)
+  return config, track_json, run_dir, False
+
+
+def main(args) -> int:
+  """`mjx-racer train`: 0 when done, 130 after Ctrl-C (checkpoint written); ValueError on bad input."""
+  config, track_json, run_dir, resume = _resolve_args(args)
+  print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
+        f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs, "
+        f"{config_lib.num_chunks(config) * config_lib.chunk_env_steps(config)} steps -> {run_dir}",
+        file=sys.stderr, flush=True)
+  return run(config, track_json, run_dir, resume)

@@ -1,0 +1,100 @@
+"""Tests for mjx_racer.checkpoint: exact round trip, atomic writes, damaged and foreign files."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_racer import checkpoint
+
+
+def _tree(scale=1.0):
+  return {"params": {"w": jnp.arange(6, dtype=jnp.float32).reshape(2, 3) * scale, "b": jnp.zeros(3)},
+          "frames": jnp.full((4, 8, 8, 3), 7, jnp.uint8), "done": jnp.array([True, False]),
+          "step": jnp.int32(5), "key": jax.random.PRNGKey(3)}
+
+
+def _spec(tree):
+  return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+
+
+def test_round_trip_keeps_values_and_dtypes(tmp_path):
+  path = str(tmp_path / "c.npz")
+  tree = _tree()
+  checkpoint.save(path, tree, {"sensors": ["physical"], "chunks_done": 3})
+  loaded, meta = checkpoint.load(path, _spec(tree), expect={"sensors": ["physical"]})
+  assert meta["chunks_done"] == 3
+  for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(loaded)):
+    assert np.asarray(a).dtype == b.dtype
+    np.testing.assert_array_equal(np.asarray(a), b)
+
+
+def test_prefix_reads_a_sub_tree(tmp_path):
+  path = str(tmp_path / "c.npz")
+  tree = _tree(2.0)
+  checkpoint.save(path, tree, {})
+  params, _ = checkpoint.load(path, _spec(tree["params"]), prefix="['params']")
+  np.testing.assert_array_equal(params["w"], np.asarray(tree["params"]["w"]))
+
+
+def test_leftover_temp_file_is_ignored_and_failed_save_keeps_old(tmp_path, monkeypatch):
+  path = str(tmp_path / "c.npz")
+  checkpoint.save(path, _tree(1.0), {"n": 1})
+  (tmp_path / ".checkpoint-crashed.tmp").write_bytes(b"PK\x03\x04 half written")
+
+  def boom(f, **arrays):
+    f.write(b"partial")
+    raise OSError("disk full")
+
+  monkeypatch.setattr(np, "savez", boom)
+  with pytest.raises(OSError):
+    checkpoint.save(path, _tree(9.0), {"n": 2})
+  monkeypatch.undo()
+  loaded, meta = checkpoint.load(path, _spec(_tree()))
+  assert meta["n"] == 1
+  np.testing.assert_array_equal(loaded["params"]["w"], np.asarray(_tree(1.0)["params"]["w"]))
+  assert sorted(os.listdir(tmp_path)) == [".checkpoint-crashed.tmp", "c.npz"]
+
+
+def test_truncated_file_raises_value_error(tmp_path):
+  path = str(tmp_path / "c.npz")
+  checkpoint.save(path, _tree(), {})
+  data = open(path, "rb").read()
+  open(path, "wb").write(data[: len(data) // 2])
+  with pytest.raises(ValueError, match="corrupted or truncated"):
+    checkpoint.load(path, _spec(_tree()))
+
+
+def test_flipped_byte_raises_value_error(tmp_path):
+  path = str(tmp_path / "c.npz")
+  tree = {"w": jnp.zeros((4096,), jnp.float32)}
+  checkpoint.save(path, tree, {})
+  data = bytearray(open(path, "rb").read())
+  data[1000] ^= 0xFF  # inside the leaf's (stored, uncompressed) bytes
+  open(path, "wb").write(bytes(data))
+  with pytest.raises(ValueError, match="corrupt"):
+    checkpoint.load(path, _spec(tree))
+
+
+def test_other_architecture_or_sensors_raise_value_error(tmp_path):
+  path = str(tmp_path / "c.npz")
+  checkpoint.save(path, _tree(), {"sensors": ["physical", "laser"]})
+  with pytest.raises(ValueError, match="sensors"):
+    checkpoint.load(path, _spec(_tree()), expect={"sensors": ["physical", "laser", "camera"]})
+  wider = dict(_tree(), params={"w": jnp.zeros((2, 4)), "b": jnp.zeros(3)})
+  with pytest.raises(ValueError, match="architecture"):
+    checkpoint.load(path, _spec(wider))
+  extra = dict(_tree(), more=jnp.zeros(2))
+  with pytest.raises(ValueError, match="architecture"):
+    checkpoint.load(path, _spec(extra))
+
+
+def test_missing_or_foreign_file(tmp_path):
+  with pytest.raises(ValueError, match="no checkpoint"):
+    checkpoint.read_manifest(str(tmp_path / "none.npz"))
+  path = str(tmp_path / "x.npz")
+  np.savez(path, a=np.zeros(3))
+  with pytest.raises(ValueError, match="corrupted|not an mjx_racer"):
+    checkpoint.read_manifest(path)

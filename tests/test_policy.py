@@ -1,0 +1,60 @@
+"""Tests for mjx_racer.policy: a trained run loads back as a jittable deterministic policy."""
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_racer import config as config_lib, train
+from mjx_racer.policy import load_policy
+from mjx_racer.track import load_track
+
+TRACK = load_track("tiny").to_json()
+# All three sensors (the one camera run of the suite), Sensor Dropout, a few tiny chunks.
+CAMERA = dataclasses.replace(
+    config_lib.SMOKE, sensors=("physical", "laser", "camera"), num_envs=2, chunk_steps=10, steps=40,
+    warmup_steps=20, buffer_capacity=40, updates_per_step=1, log_every=20, eval_every=0,
+    checkpoint_every=40, agent=dataclasses.replace(config_lib.SMOKE.agent, batch_size=4, head_init_scale=1.0))
+
+
+@pytest.fixture(scope="module")
+def camera_run(tmp_path_factory):
+  run_dir = str(tmp_path_factory.mktemp("camera_run"))
+  with open(os.path.join(run_dir, "config.json"), "w") as f:
+    import json
+    json.dump(config_lib.run_record(CAMERA, TRACK, "smoke"), f)
+  assert train.run(CAMERA, TRACK, run_dir) == 0
+  return run_dir
+
+
+def test_load_policy_acts_jitted_and_mask_matters(camera_run):
+  policy = load_policy(camera_run)
+  assert policy.sensors == ("physical", "laser", "camera")
+  env = policy.make_env()
+  assert env.sensors == policy.sensors and env.track.name == "tiny"
+  state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+  act = jax.jit(policy.act)
+  full = np.ones(3, bool)
+  a = np.asarray(act(state.obs, full))
+  assert a.shape == (2,) and np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1)
+  np.testing.assert_array_equal(a, np.asarray(act(state.obs, full)))  # deterministic
+  b = np.asarray(act(state.obs, np.array([False, False, True])))
+  assert not np.allclose(a, b), (a, b)
+
+
+def test_policy_matches_checkpointed_train_state(camera_run):
+  policy = load_policy(camera_run)
+  leaf = jax.tree_util.tree_leaves(policy.train_state.params)[0]
+  assert leaf.ndim >= 1 and np.all(np.isfinite(np.asarray(leaf)))
+  assert int(policy.train_state.step) > 0  # updates happened after warmup
+
+
+def test_other_track_and_bad_seed(camera_run):
+  policy = load_policy(camera_run)
+  assert policy.make_env("oval").track.name == "oval"
+  with pytest.raises(ValueError, match="seed"):
+    load_policy(camera_run, seed=3)
+  with pytest.raises(ValueError, match="config.json"):
+    load_policy(os.path.dirname(camera_run))

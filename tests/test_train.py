@@ -1,0 +1,152 @@
+"""Tests for mjx_racer.train / config / logger: learning, determinism, resume, seeds, CLI."""
+
+import csv
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_racer import config as config_lib, train
+from mjx_racer.track import load_track
+
+TIMING = ("wall_time_s", "steps_per_s")
+TRACK = load_track("tiny").to_json()
+# The smoke preset's device-side settings with a short run: every test below shares ONE compile.
+SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600,
+                            checkpoint_every=1_600)
+
+
+def _rows(run_dir):
+  with open(os.path.join(run_dir, "metrics.csv")) as f:
+    return list(csv.DictReader(f))
+
+
+def _strip(rows):
+  return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def _train(tmp_path, name, config=SHORT, **kw):
+  run_dir = str(tmp_path / name)
+  os.makedirs(run_dir, exist_ok=True)
+  return run_dir, train.run(config, TRACK, run_dir, **kw)
+
+
+def _random_eval_return(config, seed=0):
+  """Return of the evaluation episode driven by uniform random actions (fixed key)."""
+  trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  env = trainer.eval_env
+
+  def body(carry, key):
+    state, alive, ret = carry
+    nxt = env.step(state, jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0))
+    return (nxt, alive & (nxt.done == 0), ret + jnp.where(alive, nxt.reward, 0.0)), None
+
+  keys = jax.random.split(jax.random.PRNGKey(seed), config.eval_max_steps)
+  init = (env.reset(jax.random.PRNGKey(0)), jnp.ones((), bool), jnp.zeros(()))
+  return float(jax.jit(lambda: jax.lax.scan(body, init, keys)[0][2])())
+
+
+def test_smoke_preset_learns_better_than_random(tmp_path):
+  run_dir, status = _train(tmp_path, "smoke", config_lib.SMOKE)
+  assert status == 0
+  rows = _rows(run_dir)
+  assert int(rows[-1]["env_steps"]) == config_lib.SMOKE.steps
+  losses = [float(r[k]) for r in rows[1:] for k in ("critic_loss", "actor_loss", "q_mean")]
+  assert np.all(np.isfinite(losses))
+  trained = float(rows[-1]["eval_return"])
+  random = max(_random_eval_return(config_lib.SMOKE, s) for s in range(3))
+  assert trained > random + 100.0, (trained, random)
+
+
+def test_same_seed_same_metrics_other_seed_differs(tmp_path):
+  a, _ = _train(tmp_path, "a")
+  b, _ = _train(tmp_path, "b")
+  c, _ = _train(tmp_path, "c", dataclasses.replace(SHORT, seed=1))
+  assert len(_rows(a)) == 4
+  assert _strip(_rows(a)) == _strip(_rows(b))
+  assert _strip(_rows(a)) != _strip(_rows(c))
+  assert _rows(a)[-1]["eval_return"] != ""
+
+
+def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
+  full, _ = _train(tmp_path, "full")
+
+  def interrupt(chunks_done):
+    if chunks_done == 1:  # after the first chunk: between checkpoints, mid-way in the run
+      signal.raise_signal(signal.SIGINT)
+
+  part, status = _train(tmp_path, "part", on_chunk=interrupt)
+  assert status == train.INTERRUPTED
+  assert len(_rows(part)) == 1
+  open(os.path.join(part, ".checkpoint-leftover.tmp"), "wb").write(b"half a checkpoint")
+  _, status = _train(tmp_path, "part", resume=True)
+  assert status == 0
+  assert _strip(_rows(part)) == _strip(_rows(full))
+
+
+def test_resume_refuses_a_checkpoint_of_another_sensor_set(tmp_path):
+  run_dir, _ = _train(tmp_path, "run")
+  other = dataclasses.replace(SHORT, sensors=("physical",))
+  with pytest.raises(ValueError, match="sensor|architecture|configuration"):
+    train.run(other, TRACK, run_dir, resume=True)
+
+
+def test_seeds_get_different_keys_params_and_masks():
+  config = dataclasses.replace(SHORT, seeds=2)
+  keys = train.seed_keys(config)
+  assert not np.array_equal(keys[0], keys[1])
+  trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  carry = trainer.init(keys)
+  w = jax.tree_util.tree_leaves(carry.train_state.params)[0]
+  assert w.shape[0] == 2 and not np.allclose(w[0], w[1])
+  assert not np.array_equal(carry.key[0], carry.key[1])
+
+
+@pytest.mark.parametrize("overrides, field", [
+    (dict(steps=0), "steps"), (dict(num_envs=0), "num_envs"), (dict(batch_size=100_000), "batch_size"),
+    (dict(algo="ppo"), "algo"), (dict(dropout="block"), "dropout"), (dict(dropout_probs=(0.5, 0.5)), "dropout_probs"),
+    (dict(sensors="physical,sonar"), "sensor"), (dict(updates_per_step=0), "updates_per_step"),
+    (dict(aux_weight=0.5, dropout="none"), "aux_weight"), (dict(warmup_steps=10**9), "warmup_steps"),
+    (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds")])
+def test_config_validation_names_the_field(overrides, field):
+  with pytest.raises(ValueError, match=field):
+    config_lib.resolve("smoke", **overrides)
+
+
+def test_unknown_preset_and_field():
+  with pytest.raises(ValueError, match="config must be one of"):
+    config_lib.resolve("huge")
+  with pytest.raises(ValueError, match="unknown config field"):
+    config_lib.resolve("smoke", learning_rate=1.0)
+
+
+def test_presets_validate_and_record_round_trips():
+  for name, preset in config_lib.PRESETS.items():
+    preset.validate()
+  assert config_lib.PAPER.agent.batch_size == 16
+  assert (config_lib.PAPER.agent.actor_lr, config_lib.PAPER.agent.critic_lr) == (1e-4, 1e-3)
+  record = json.loads(json.dumps(config_lib.run_record(config_lib.CPU_DEFAULT, TRACK, "cpu-default")))
+  assert record["track"]["name"] == "tiny" and len(record["track"]["points"]) == len(TRACK["points"])
+  config, track_json = config_lib.from_record(record)
+  assert config == config_lib.CPU_DEFAULT and track_json == TRACK
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--config", "smoke", "--num-envs", "0"], "num_envs"),
+    (["--config", "smoke", "--sensors", "physical,sonar"], "sonar"),
+    (["--resume", "/nonexistent/run"], "config.json")])
+def test_cli_errors_exit_2_with_one_line(tmp_path, argv, needle):
+  cmd = [sys.executable, "-m", "mjx_racer.cli", "train", "--out", str(tmp_path / "r")] + argv
+  if "--resume" in argv:
+    cmd.remove("--out"), cmd.remove(str(tmp_path / "r"))
+  proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+  lines = [l for l in proc.stderr.splitlines() if l.strip() and "warp" not in l]
+  assert proc.returncode == 2, proc.stderr
+  assert len(lines) == 1 and needle in lines[0], proc.stderr
