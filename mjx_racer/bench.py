@@ -108,7 +108,7 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2):
     mujoco.mj_forward(m, d)
     mx = mjx.put_model(m, impl="jax")
     dx = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_envs,) + x.shape), mjx.put_data(m, d, impl="jax"))
-    ctrl = np.tile(np.array([0.1, 0.1, 0.8, 0.8, 0, 0, 0, 0]), (n_envs, 1))
+    ctrl = np.tile(np.array([0.0, 0.0, 0.8, 0.8, 0, 0, 0, 0]), (n_envs, 1))
     dx = dx.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
 
     def physics(dx):
@@ -121,7 +121,7 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2):
     state = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
     mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     init = np.tile(state, (n_envs, 1))
-    controls = np.repeat(ctrl[:, None, :], n_steps * 10, axis=1)
+    controls = np.repeat(ctrl[:, None, :], n_steps * 10, axis=1)  # straight ahead: a stable 20 s
     datas = [mujoco.MjData(m) for _ in range(threads)]
     with mj_rollout.Rollout(nthread=threads) as r:
         r.rollout([m] * n_envs, datas, init, controls)
@@ -176,6 +176,12 @@ def _compile_time(track):
     state = reset(key)
     jax.jit(env.step).lower(state, np.zeros(2, np.float32)).compile()
     return time.perf_counter() - t
+
+
+def markdown_table(rows, results) -> str:
+    head = (f"{results['num_envs']} envs, track `{results['track']}`, {results['n_devices']} device(s) "
+            f"({results['device']})\n\n| figure | measured | goal met | notes |\n|---|---|---|---|\n")
+    return head + "".join(f"| {k} | {v} | {ok or '-'} | {note} |\n" for k, v, ok, note in rows)
 
 
 def run_bench(args) -> int:
@@ -233,5 +239,7 @@ def run_bench(args) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"results": results, "rows": rows}, indent=2))
-        print(f"wrote {args.json}")
+        md = Path(args.json).with_suffix(".md")
+        md.write_text(markdown_table(rows, results))
+        print(f"wrote {args.json} and {md}")
     return 0

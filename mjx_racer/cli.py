@@ -90,6 +90,9 @@ def main(argv=None) -> int:
     except ValueError as e:  # TrackError, EnvConfigError, config errors: one line, status 2
         print(f"mjx-racer: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # an unwritable output path, a full disk
+        print(f"mjx-racer: error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -169,8 +169,8 @@ CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
     agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.005,
                       actor_lr=3e-4, critic_lr=1e-3),
-    num_envs=16, steps=320_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
-    chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=96_000,
+    num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
+    chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=32_000,
     noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.3)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU."""
 

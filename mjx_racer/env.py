@@ -53,7 +53,9 @@ class EnvConfig:
     stall_steps: int = 50
     """Control steps stalled in a row (after the first stall_steps) that end the episode."""
     backward_cos: float = 0.0
-    """The episode ends when cos(heading error) drops below this (driving backwards)."""
+    """The episode ends when cos(heading error) drops below this (driving backwards).
+    It also ends off track (|trackPos| > 1), stalled, flipped (up axis > 60 deg from
+    vertical), non-finite, or at max_steps (truncation)."""
     random_start: bool = False
     """Start at a uniformly random point of the centerline instead of points[0]."""
     start_speed: float = 0.0
@@ -170,10 +172,15 @@ class RacerEnv(Env):
 
     def step(self, state: State, action: jax.Array) -> State:
         rs: RacerState = state.pipeline_state
+        action = jnp.asarray(action, jnp.float32)  # a weak-typed action would retrace the next step
         finite = jnp.isfinite(action)
         action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
         data = self._physics(rs.data, action)
-        qpos, qvel = data.qpos, data.qvel
+        nonfinite = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        # an unstable step ends the episode; sense from the last finite pose so obs and metrics stay finite
+        finite_or_zero = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+        qpos = finite_or_zero(jnp.where(nonfinite, rs.data.qpos, data.qpos))
+        qvel = finite_or_zero(jnp.where(nonfinite, rs.data.qvel, data.qvel))
         s, lateral, tangent, index = self._project(qpos[:2], rs.track_index)
         laser, frame = self._sense(qpos, s)
         physical = self._physical(qpos, qvel, lateral, tangent)
@@ -183,12 +190,12 @@ class RacerEnv(Env):
         reward_terms = {"progress": v[0] * jnp.cos(theta), "side_drift": -jnp.abs(v[0] * jnp.sin(theta)),
                         "off_center": -v[0] * jnp.abs(track_pos)}
         reward = sum(reward_terms.values())
-        nonfinite = ~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel)))
         off_track = jnp.abs(track_pos) > 1.0
         backwards = jnp.cos(theta) < self.config.backward_cos
+        flipped = _quat_to_mat(qpos[3:7])[2, 2] < 0.5  # the car's up axis more than 60 deg from vertical
         stall = rs.stalled >= self.config.stall_steps
         truncated = rs.steps >= self.config.max_steps
-        terminated = off_track | backwards | stall | nonfinite
+        terminated = off_track | backwards | stall | nonfinite | flipped
         done = terminated | truncated
         reward = jnp.where(nonfinite, 0.0, reward)
         metrics = dict(state.metrics)  # wrappers may keep their own entries here
@@ -196,7 +203,8 @@ class RacerEnv(Env):
         metrics.update(progress=rs.progress, laps=rs.laps.astype(jnp.float32), lap_time=rs.last_lap_time,
                        speed=v[0], track_pos=track_pos, bad_actions=rs.bad_actions.astype(jnp.float32),
                        nonfinite=nonfinite.astype(jnp.float32), off_track=off_track.astype(jnp.float32),
-                       backwards=backwards.astype(jnp.float32), stalled=stall.astype(jnp.float32))
+                       backwards=backwards.astype(jnp.float32), stalled=stall.astype(jnp.float32),
+                       flipped=flipped.astype(jnp.float32))
         info = dict(state.info, truncation=(truncated & ~terminated).astype(jnp.float32),
                     termination=terminated.astype(jnp.float32))
         return state.replace(pipeline_state=rs, obs=self._observe(rs), reward=reward.astype(jnp.float32),
@@ -297,7 +305,7 @@ class RacerEnv(Env):
 
 
 _METRIC_NAMES = ("reward/progress", "reward/side_drift", "reward/off_center", "progress", "laps", "lap_time",
-                 "speed", "track_pos", "bad_actions", "nonfinite", "off_track", "backwards", "stalled")
+                 "speed", "track_pos", "bad_actions", "nonfinite", "off_track", "backwards", "stalled", "flipped")
 
 
 def _push(ring, new):

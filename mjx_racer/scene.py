@@ -156,8 +156,9 @@ def _car_xml() -> str:
     return f"""
     <body name="car" pos="0 0 {CHASSIS_Z0}">
       <freejoint name="car"/>
-      <geom name="chassis" type="box" size="2.2 0.9 0.25" pos="0 0 0.25" mass="1200" contype="0" conaffinity="0" group="2" rgba="0.1 0.35 0.8 1"/>
-      <geom name="cabin" type="box" size="1.0 0.75 0.3" pos="-0.4 0 0.75" mass="1" contype="0" conaffinity="0" group="2" rgba="0.7 0.8 0.9 1"/>
+      <inertial pos="0 0 -0.08" mass="1200" diaginertia="350 1960 2260"/>
+      <geom name="chassis" type="box" size="2.2 0.9 0.25" pos="0 0 0.25" contype="0" conaffinity="0" group="2" rgba="0.1 0.35 0.8 1"/>
+      <geom name="cabin" type="box" size="1.0 0.75 0.3" pos="-0.4 0 0.75" contype="0" conaffinity="0" group="2" rgba="0.7 0.8 0.9 1"/>
       <site name="lidar" pos="{LIDAR_POS[0]} {LIDAR_POS[1]} {LIDAR_POS[2]}" size="0.05" group="2"/>
       <camera name="front" pos="{CAMERA_POS[0]} {CAMERA_POS[1]} {CAMERA_POS[2]}" xyaxes="0 -1 0 {cp:.6f} 0 {cy:.6f}" fovy="{CAMERA_FOVY}"/>
       <camera name="chase" pos="-11 0 4.5" xyaxes="0 -1 0 0.3 0 0.954" fovy="60"/>

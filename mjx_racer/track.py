@@ -104,6 +104,8 @@ def load_track(track: Union[str, os.PathLike, dict, Track]) -> Track:
     if isinstance(track, dict):
         return from_dict(track, source="<dict>")
     text, source = _read(str(track))
+    if not text.strip():
+        raise TrackError(f"{source}: the file is empty; a track is a JSON object with fields name, width, points")
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
@@ -164,8 +166,9 @@ def _dedupe(points: np.ndarray) -> np.ndarray:
 
 def _build(name: str, width: float, points: np.ndarray, src: str) -> Track:
     points = _dedupe(points)
-    if len(points) < 4:
-        raise TrackError(f"{src}: field 'points' needs at least 4 distinct points, got {len(points)}")
+    distinct = len(np.unique(np.round(points, 6), axis=0))
+    if distinct < 4:
+        raise TrackError(f"{src}: field 'points' needs at least 4 distinct points, got {distinct}")
     closed = np.vstack([points, points[:1]])
     chord = np.linalg.norm(np.diff(closed, axis=0), axis=1)
     knots = np.concatenate([[0.0], np.cumsum(chord)])
@@ -180,6 +183,9 @@ def _build(name: str, width: float, points: np.ndarray, src: str) -> Track:
     t = np.interp(s, fine_s, np.append(fine_t, knots[-1]))
     d1, d2 = spline(t, 1), spline(t, 2)
     speed = np.linalg.norm(d1, axis=1)
+    if speed.min() < 1e-6 * max(knots[-1], 1.0):
+        raise TrackError(f"{src}: field 'points' makes the centerline stop and turn back on itself "
+                         f"(near s={s[int(np.argmin(speed))]:.0f} m)")
     heading = np.arctan2(d1[:, 1], d1[:, 0])
     curvature = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / speed**3
     track = Track(name, width, points, spline(t), s, heading, curvature, length, src)

@@ -450,3 +450,34 @@ def main(args) -> int:
         f"{config_lib.num_chunks(config) * config_lib.chunk_env_steps(config)} steps -> {run_dir}",
         file=sys.stderr, flush=True)
   return run(config, track_json, run_dir, resume)
+
+
+# --- measurements used by `mjx-racer bench` (host code) ------------------------------
+def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
+  """Replay bytes per stored transition for a sensor set (shapes only, nothing allocated)."""
+  shapes = {"physical": ((10,), jnp.float32), "laser": ((4, 19), jnp.float32),
+            "camera": ((4, image_size, image_size, 3), jnp.uint8)}
+  example = {k: jnp.zeros(*shapes[k]) for k in sensors}
+  buffer = jax.eval_shape(lambda: replay.init(8, 1, example))
+  return replay.bytes_per_transition(buffer)
+
+
+def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
+               algo: str = "ddpg") -> float:
+  """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step."""
+  config = config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
+                              batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
+                              steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
+                              buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
+                              dropout="sensor", aux_weight=0.0)
+  track_json = load_track(track).to_json()
+  trainer = make_trainer(config, json.dumps(track_json, sort_keys=True))
+  carry = trainer.init(seed_keys(config))
+  carry, _ = trainer.chunk(carry, jnp.int32(0))  # compile, and fill the buffer past the warmup
+  jax.block_until_ready(carry)
+  chunks = max(1, config_lib.num_chunks(config) - 1)
+  t = time.perf_counter()
+  for c in range(1, chunks + 1):
+    carry, _ = trainer.chunk(carry, jnp.int32(c))
+  jax.block_until_ready(carry)
+  return chunks * config_lib.chunk_env_steps(config) / (time.perf_counter() - t)
