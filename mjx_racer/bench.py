@@ -96,7 +96,7 @@ def _sensor_rates(env, n_envs, n_frames, repeats):
     return out
 
 
-def _physics_rates(env, n_envs, n_steps, repeats, threads=2):
+def _physics_rates(env, n_envs, n_steps, repeats, threads=2, mesh=None):
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -117,6 +117,12 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2):
 
         return jax.lax.scan(substep, dx, None, length=n_steps)[0]
 
+    if mesh is not None:
+        from jax.sharding import PartitionSpec as P
+
+        spec = P(mesh.axis_names[0])
+        physics = jax.shard_map(physics, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+        dx = jax.device_put(dx, jax.sharding.NamedSharding(mesh, spec))
     mjx_rate = n_envs * n_steps / _timed(jax.jit(physics), dx, repeats=repeats)
     state = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
     mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -207,9 +213,7 @@ def run_bench(args) -> int:
     n, steps, rep = args.num_envs, args.steps, args.repeats
     rate1, env = _env_rate(args.track, all_sensors, n, steps, rep)
     report("env_steps_per_s_1dev", rate1, None, "{:,.0f}", "all sensors, one device")
-    rate_pc, _ = _env_rate(args.track, ("physical", "camera"), n, steps, rep)
-    report("lidar_share_of_step", max(0.0, 1.0 - rate1 / rate_pc), lambda v: v < 0.2, "{:.1%}", "goal < 20%")
-    best = rate1
+    best, mesh = rate1, None
     if jax.local_device_count() > 1 and n % jax.local_device_count() == 0:
         mesh = jax.make_mesh((jax.local_device_count(),), ("env",), axis_types=(jax.sharding.AxisType.Auto,))
         rate_n, _ = _env_rate(args.track, all_sensors, n, steps, rep, mesh=mesh)
@@ -219,13 +223,16 @@ def run_bench(args) -> int:
     sensor = _sensor_rates(env, n, steps, rep)
     report("camera_frames_per_s", sensor["camera"], lambda v: v >= 20_000, "{:,.0f}", "one device; goal >= 20,000")
     report("lidar_scans_per_s", sensor["laser"], None, "{:,.0f}", "one device")
+    report("lidar_share_of_step", rate1 / sensor["laser"], lambda v: v < 0.2, "{:.1%}",
+           "scan time / step time, one device; goal < 20%")
     if "native" not in skip:
         native = _native_loop_rate(env, args.native_steps)
         report("native_python_loop_steps_per_s", native, None, "{:,.1f}", "mj_step + 19 mj_ray + Renderer")
         report("speedup_vs_native_loop", best / native, lambda v: v >= 100, "{:,.0f}x", "goal >= 100x")
     if "rollout" not in skip:
-        mjx_rate, native_rate = _physics_rates(env, n, 4 * steps, rep)
-        report("physics_mjx_steps_per_s", mjx_rate, None, "{:,.0f}", "one device, no sensors")
+        mjx_rate, native_rate = _physics_rates(env, n, 4 * steps, rep, mesh=mesh)
+        where = f"sharded over {mesh.size} devices" if mesh is not None else "one device"
+        report("physics_mjx_steps_per_s", mjx_rate, None, "{:,.0f}", f"{where}, no sensors")
         report("physics_rollout_steps_per_s", native_rate, None, "{:,.0f}", "mujoco.rollout, 2 threads")
         report("physics_ratio_vs_rollout", mjx_rate / native_rate, lambda v: v >= 0.5, "{:.2f}x", "goal >= 0.5x")
     if "learn" not in skip:

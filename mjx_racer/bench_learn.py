@@ -76,9 +76,10 @@ def learn_rows(args):
     rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}", "all sensors; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
     ours = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
-                                updates_per_step=updates, steps=steps)
-    rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}", f"DDPG, {num_envs} envs, batch {batch}, U={updates}"))
+                                updates_per_step=updates, steps=steps, hidden=256)
+    rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}",
+                 f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}"))
     sac_rate = brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000)
-    rows.append(("brax_sac_env_steps_per_s", sac_rate, None, "{:,.0f}", "same env, envs, batch, updates"))
+    rows.append(("brax_sac_env_steps_per_s", sac_rate, None, "{:,.0f}", "brax defaults (2x256), same env, envs, batch, U"))
     rows.append(("train_speedup_vs_brax_sac", ours / sac_rate, lambda v: v >= 1.5, "{:.2f}x", "goal >= 1.5x"))
     return rows

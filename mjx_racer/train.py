@@ -463,13 +463,13 @@ def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
 
 
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-               algo: str = "ddpg") -> float:
+               algo: str = "ddpg", hidden: int = 200) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step."""
   config = config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
                               batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
                               steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
                               buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
-                              dropout="sensor", aux_weight=0.0)
+                              dropout="sensor", aux_weight=0.0, hidden=hidden)
   track_json = load_track(track).to_json()
   trainer = make_trainer(config, json.dumps(track_json, sort_keys=True))
   carry = trainer.init(seed_keys(config))

@@ -1,0 +1,24 @@
+"""Bench helpers that are not timings: the flat-observation adapter for brax's trainers, the table."""
+
+import jax
+import numpy as np
+
+from mjx_racer import make_env
+from mjx_racer.bench import markdown_table
+from mjx_racer.bench_learn import FlatObsWrapper
+
+
+def test_flat_obs_wrapper_concatenates_physical_then_laser():
+    env = make_env("tiny", ("physical", "laser"))
+    flat = FlatObsWrapper(env)
+    assert flat.observation_size == 10 + 4 * 19
+    key = jax.random.PRNGKey(0)
+    state, ref = jax.jit(flat.reset)(key), jax.jit(env.reset)(key)
+    np.testing.assert_array_equal(state.obs[:10], ref.obs["physical"])
+    np.testing.assert_array_equal(state.obs[10:].reshape(4, 19), ref.obs["laser"])
+
+
+def test_markdown_table_marks_goals():
+    rows = [("a", "1", "yes", "goal"), ("b", "2", "NO", "goal"), ("c", "3", "", "info")]
+    md = markdown_table(rows, {"num_envs": 64, "track": "tiny", "n_devices": 2, "device": "cpu"})
+    assert "| b | 2 | NO | goal |" in md and "| c | 3 | - | info |" in md
