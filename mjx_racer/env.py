@@ -94,7 +94,12 @@ def check_sensors(sensors: Sequence[str]) -> Tuple[str, ...]:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RacerState:
-    """Everything that changes during an episode (brax's pipeline_state)."""
+    """Everything that changes during an episode (brax's pipeline_state).
+
+    Code that moves the car by hand (editing data.qpos) must also set `track_index`
+    (e.g. from `make_projector(track)(xy)[3]`): the next step searches the centerline
+    only near it, and the sensors' wall culling depends on the resulting arc length.
+    """
 
     data: mjx.Data
     laser_ring: jax.Array  # (4, 19) float32, row 0 newest; (0,) if laser is off
