@@ -189,7 +189,7 @@ class RacerEnv(Env):
         s, lateral, tangent, index = self._project(qpos[:2], rs.track_index)
         laser, frame = self._sense(qpos, s)
         physical = self._physical(qpos, qvel, lateral, tangent)
-        rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0)
+        rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0, speed=physical[0])
         rs = dataclasses.replace(rs, physical=physical, track_index=index)
         v, track_pos, theta = physical[:3], physical[3], physical[4]
         reward_terms = {"progress": v[0] * jnp.cos(theta), "side_drift": -jnp.abs(v[0] * jnp.sin(theta)),
@@ -257,14 +257,13 @@ class RacerEnv(Env):
             frame = self._camera(origin, cam_rot, s, jnp.arctan2(-cam_rot[1, 2], -cam_rot[0, 2]))
         return laser, frame
 
-    def _advance(self, rs: RacerState, data, s, laser, frame, bad) -> RacerState:
+    def _advance(self, rs: RacerState, data, s, laser, frame, bad, speed) -> RacerState:
         length = self.track.length
         ds = jnp.mod(s - rs.s + 0.5 * length, length) - 0.5 * length
         progress = rs.progress + ds
         time = (rs.steps + 1) * self.dt
         laps = jnp.maximum(rs.laps, jnp.floor(progress / length).astype(jnp.int32))
         new_lap = laps > rs.laps
-        speed = _body_velocity(data.qpos[3:7], data.qvel[:3])[0]
         grace = rs.steps >= self.config.stall_steps
         stalled = jnp.where(grace & (speed < self.config.stall_speed), rs.stalled + 1, 0)
         return dataclasses.replace(
