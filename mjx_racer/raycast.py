@@ -201,11 +201,12 @@ def make_camera(scene: scene_lib.Scene, width: int = 64, height: int = 64, fovy:
         # pixel rays in world coordinates (H, W) per component
         d = [rot[k, 0] * xs_j[None, :] + rot[k, 1] * ys_j[:, None] - rot[k, 2] for k in range(3)]
         f = d[0] * fwd[0] + d[1] * fwd[1]
-        u = (d[0] * lat[0] + d[1] * lat[1]) / jnp.where(f > 1e-6, f, 1.0)
+        inv_f = 1.0 / jnp.where(f > 1e-6, f, 1.0)
+        u = (d[0] * lat[0] + d[1] * lat[1]) * inv_f
         x = jnp.clip((u - bins[0]) / (bins[1] - bins[0]), 0.0, n_bins - 1.001)
         i0 = x.astype(jnp.int32)
         q = inv[i0] + (x - i0) * (inv[i0 + 1] - inv[i0])
-        zw = origin[2] + d[2] * (1.0 / jnp.where(q > 0, q, 1.0)) / jnp.where(f > 1e-6, f, 1.0)
+        zw = origin[2] + d[2] * inv_f / jnp.where(q > 0, q, 1.0)
         hit_wall = (f > 1e-6) & (q > 0) & (zw >= 0.0) & (zw <= wall_h)
         tg = -origin[2] / jnp.where(d[2] < 0, d[2], -1.0)
         gx = (origin[0] + tg * d[0] - g.lo[0]) / g.texel
