@@ -6,7 +6,9 @@ Every figure is measured in this process, now, on this machine:
 - camera frames/s and lidar scans/s on their own; the lidar's share of a step;
 - a plain Python loop over native MuJoCo on the same scene (mj_step substeps +
   19 mj_ray + mujoco.Renderer 64x64 per control step), as a user would write it;
-- physics alone: MJX vs mujoco.rollout on 2 threads with the same car;
+- physics alone: MJX (with the tire forces of mjx_racer.tires) vs mujoco.rollout
+  on 2 threads stepping the same MjModel (native C cannot call our tire model, so
+  rollout runs without it: a lower bound on the native cost);
 - compile time of jitted reset plus step (compilation cache off).
 """
 
@@ -19,6 +21,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from mjx_racer import tires
 
 
 def add_arguments(p) -> None:
@@ -111,9 +115,11 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2, mesh=None):
     ctrl = np.tile(np.array([0.0, 0.0, 0.8, 0.8, 0, 0, 0, 0]), (n_envs, 1))
     dx = dx.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
 
+    tire_forces = tires.make_tire_forces(m)
+
     def physics(dx):
         def substep(d, _):
-            return jax.vmap(lambda x: mjx.step(mx, x))(d), None
+            return jax.vmap(lambda x: mjx.step(mx, x.replace(qfrc_applied=tire_forces(x.qpos, x.qvel))))(d), None
 
         return jax.lax.scan(substep, dx, None, length=n_steps)[0]
 
@@ -146,8 +152,9 @@ def _native_loop_rate(env, n_steps):
     m = env.scene.full
     d = mujoco.MjData(m)
     p, h = env.track.start_pose
-    d.qpos[:2], d.qpos[3:7] = p, [math.cos(h / 2), 0, 0, math.sin(h / 2)]
+    d.qpos[:3] = p[0], p[1], h
     mujoco.mj_forward(m, d)
+    tire_forces = tires.make_tire_forces(env.scene.physics, xp=np)
     renderer = mujoco.Renderer(m, 64, 64)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
     angles = np.radians(np.linspace(-90, 90, 19))
@@ -159,6 +166,7 @@ def _native_loop_rate(env, n_steps):
         a = rng.uniform(-1, 1, 2)
         d.ctrl[:] = [a[0] * 0.45, a[0] * 0.45, max(a[1], 0), max(a[1], 0)] + [max(-a[1], 0)] * 4
         for _ in range(env.config.substeps):
+            d.qfrc_applied[:] = tire_forces(d.qpos, d.qvel)
             mujoco.mj_step(m, d)
         rot = d.site_xmat[site].reshape(3, 3)
         for ang in angles:
@@ -232,8 +240,8 @@ def run_bench(args) -> int:
     if "rollout" not in skip:
         mjx_rate, native_rate = _physics_rates(env, n, 4 * steps, rep, mesh=mesh)
         where = f"sharded over {mesh.size} devices" if mesh is not None else "one device"
-        report("physics_mjx_steps_per_s", mjx_rate, None, "{:,.0f}", f"{where}, no sensors")
-        report("physics_rollout_steps_per_s", native_rate, None, "{:,.0f}", "mujoco.rollout, 2 threads")
+        report("physics_mjx_steps_per_s", mjx_rate, None, "{:,.0f}", f"{where}, tire forces, no sensors")
+        report("physics_rollout_steps_per_s", native_rate, None, "{:,.0f}", "mujoco.rollout, 2 threads, no tire forces")
         report("physics_ratio_vs_rollout", mjx_rate / native_rate, lambda v: v >= 0.5, "{:.2f}x", "goal >= 0.5x")
     if "learn" not in skip:
         try:

@@ -3,8 +3,8 @@
     state = env.reset(key)           # brax State; obs is a dict keyed by sensor
     state = env.step(state, action)  # action [steer, accel] in [-1, 1]^2
 
-Each control step runs `substeps` MJX physics steps (env.dt = substeps * timestep),
-then the selected sensors from the new pose, the reward of the paper's
+Each control step runs `substeps` MJX physics steps (env.dt = substeps * timestep)
+of a planar car pushed by the tire forces of mjx_racer.tires, then the selected sensors from the new pose, the reward of the paper's
 supplementary (Lau's TORCS reward with the side-drift penalty) and the
 termination tests. Everything the episode needs lives in `pipeline_state` (a
 RacerState), so brax's AutoResetWrapper resets it whole.
@@ -23,7 +23,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from mjx_racer import raycast, scene as scene_lib
+from mjx_racer import raycast, scene as scene_lib, tires
 from mjx_racer.track import Track, load_track, make_projector, wrap_angle
 
 SENSORS = ("physical", "laser", "camera")
@@ -54,8 +54,8 @@ class EnvConfig:
     """Control steps stalled in a row (after the first stall_steps) that end the episode."""
     backward_cos: float = 0.0
     """The episode ends when cos(heading error) drops below this (driving backwards).
-    It also ends off track (|trackPos| > 1), stalled, flipped (up axis > 60 deg from
-    vertical), non-finite, or at max_steps (truncation)."""
+    It also ends off track (|trackPos| > 1), stalled, non-finite, or at max_steps
+    (truncation)."""
     random_start: bool = False
     """Start at a uniformly random point of the centerline instead of points[0]."""
     start_speed: float = 0.0
@@ -129,6 +129,7 @@ class RacerEnv(Env):
         self._model = mjx.put_model(self.scene.physics, impl="jax")
         self._project = make_projector(self.track)
         self._ids = _model_ids(self.scene.physics)
+        self._tire_forces = tires.make_tire_forces(self.scene.physics)
         self._lidar = raycast.make_lidar(self.scene, 19, config.lidar_range) if "laser" in self.sensors else None
         self._camera = (raycast.make_camera(self.scene, config.image_size, config.image_size)
                         if "camera" in self.sensors else None)
@@ -197,10 +198,9 @@ class RacerEnv(Env):
         reward = sum(reward_terms.values())
         off_track = jnp.abs(track_pos) > 1.0
         backwards = jnp.cos(theta) < self.config.backward_cos
-        flipped = _quat_to_mat(qpos[3:7])[2, 2] < 0.5  # the car's up axis more than 60 deg from vertical
         stall = rs.stalled >= self.config.stall_steps
         truncated = rs.steps >= self.config.max_steps
-        terminated = off_track | backwards | stall | nonfinite | flipped
+        terminated = off_track | backwards | stall | nonfinite
         done = terminated | truncated
         reward = jnp.where(nonfinite, 0.0, reward)
         metrics = dict(state.metrics)  # wrappers may keep their own entries here
@@ -208,8 +208,7 @@ class RacerEnv(Env):
         metrics.update(progress=rs.progress, laps=rs.laps.astype(jnp.float32), lap_time=rs.last_lap_time,
                        speed=v[0], track_pos=track_pos, bad_actions=rs.bad_actions.astype(jnp.float32),
                        nonfinite=nonfinite.astype(jnp.float32), off_track=off_track.astype(jnp.float32),
-                       backwards=backwards.astype(jnp.float32), stalled=stall.astype(jnp.float32),
-                       flipped=flipped.astype(jnp.float32))
+                       backwards=backwards.astype(jnp.float32), stalled=stall.astype(jnp.float32))
         info = dict(state.info, truncation=(truncated & ~terminated).astype(jnp.float32),
                     termination=terminated.astype(jnp.float32))
         return state.replace(pipeline_state=rs, obs=self._observe(rs), reward=reward.astype(jnp.float32),
@@ -224,8 +223,7 @@ class RacerEnv(Env):
         else:
             p, h = tr.start_pose
             xy, yaw = jnp.asarray(p, jnp.float32), jnp.float32(h)
-        qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32)
-        qpos = qpos.at[:2].set(xy).at[3:7].set(jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
+        qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32).at[:3].set(jnp.stack([xy[0], xy[1], yaw]))
         qvel = jnp.zeros(self.scene.physics.nv, jnp.float32)
         v = self.config.start_speed
         qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
@@ -239,21 +237,23 @@ class RacerEnv(Env):
         data = data.replace(ctrl=ctrl)
 
         def physics_substep(d, _):
+            d = d.replace(qfrc_applied=self._tire_forces(d.qpos, d.qvel))
             return mjx.step(self._model, d), None
 
         data, _ = jax.lax.scan(physics_substep, data, None, length=self.config.substeps)
         return data
 
     def _sense(self, qpos, s):
-        rot = _quat_to_mat(qpos[3:7])
+        rot = _yaw_to_mat(qpos[2])
+        position = jnp.stack([qpos[0], qpos[1], jnp.float32(scene_lib.CHASSIS_Z0)])
         laser = frame = None
         if self._lidar is not None:
             site_rot = rot @ self._ids["lidar_rot"]
-            origin = qpos[:3] + rot @ self._ids["lidar_pos"]
+            origin = position + rot @ self._ids["lidar_pos"]
             laser = self._lidar(origin, site_rot, s, jnp.arctan2(site_rot[1, 0], site_rot[0, 0]))
         if self._camera is not None:
             cam_rot = rot @ self._ids["cam_rot"]
-            origin = qpos[:3] + rot @ self._ids["cam_pos"]
+            origin = position + rot @ self._ids["cam_pos"]
             frame = self._camera(origin, cam_rot, s, jnp.arctan2(-cam_rot[1, 2], -cam_rot[0, 2]))
         return laser, frame
 
@@ -285,8 +285,8 @@ class RacerEnv(Env):
 
     def _physical(self, qpos, qvel, lateral, tangent) -> jax.Array:
         """[car-frame velocity (3), trackPos, heading error, 4 wheel spins, motor speed] (10,)."""
-        v = _body_velocity(qpos[3:7], qvel[:3])
-        theta = wrap_angle(_yaw(qpos[3:7]) - tangent)
+        v = _yaw_to_mat(qpos[2]).T @ jnp.stack([qvel[0], qvel[1], jnp.zeros_like(qvel[0])])
+        theta = wrap_angle(qpos[2] - tangent)
         spins = qvel[jnp.asarray(self._ids["spin_dofs"])]
         motor = jnp.mean(spins[2:])
         vec = jnp.concatenate([v, jnp.stack([lateral / (0.5 * self.track.width), theta]), spins, motor[None]])
@@ -309,7 +309,7 @@ class RacerEnv(Env):
 
 
 _METRIC_NAMES = ("reward/progress", "reward/side_drift", "reward/off_center", "progress", "laps", "lap_time",
-                 "speed", "track_pos", "bad_actions", "nonfinite", "off_track", "backwards", "stalled", "flipped")
+                 "speed", "track_pos", "bad_actions", "nonfinite", "off_track", "backwards", "stalled")
 
 
 def _push(ring, new):
@@ -337,21 +337,11 @@ def _model_ids(m: mujoco.MjModel) -> dict:
             "cam_pos": f32(cam_pos), "cam_rot": f32(cam_rot)}
 
 
-def _quat_to_mat(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def _yaw(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def _body_velocity(q, v_world):
-    return _quat_to_mat(q).T @ v_world
+def _yaw_to_mat(yaw):
+    """The chassis rotation (3, 3) for a yaw angle (the chassis is planar)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.array([[c, -s, zero], [s, c, zero], [zero, zero, one]])
 
 
 def make_env(track, sensors: Sequence[str] = SENSORS, **options) -> RacerEnv:

@@ -1,8 +1,11 @@
 """MuJoCo scenes for a track: a lean physics model (for MJX) and the full visual scene.
 
 Two models share the car body tree, so a state of one is a state of the other:
-- the physics model: ground plane and car only (MJX on the CPU slows down with
-  every geom, and walls need no collision: leaving the track ends the episode);
+- the physics model: the car alone, on a planar chassis (slide x, slide y, hinge
+  yaw) with steered and spinning wheels. Nothing collides: the tire forces of
+  mjx_racer.tires act on the ground plane z = 0, and walls need no collision
+  because leaving the track ends the episode (MJX on the CPU slows down with
+  every geom and contact);
 - the full scene: the ground with a baked track texture (geom group 0), wall
   boxes along both boundaries (group 1), the car (group 2), the `front` camera
   and the `lidar` site; lit by a pure ambient headlight so that what MuJoCo
@@ -37,8 +40,12 @@ EDGE_LINE_WIDTH = 0.4  # m
 MAX_TEXTURE = 4096
 
 WHEEL_RADIUS = 0.33
+WHEEL_HALF_WIDTH = 0.12
+WHEEL_MASS = 20.0  # kg each
+WHEEL_ARMATURE = 4.0  # kg m^2: drivetrain and brake inertia added to each wheel's spin
 WHEEL_X, WHEEL_Y, WHEEL_Z = 1.3, 0.8, -0.12
-CHASSIS_Z0 = WHEEL_RADIUS - WHEEL_Z  # chassis height when resting on the wheels
+CHASSIS_MASS = 1200.0  # kg
+CHASSIS_Z0 = WHEEL_RADIUS - WHEEL_Z  # chassis height: the wheels touch the ground (z = 0)
 MAX_STEER = 0.45  # rad
 CAMERA_POS = (2.35, 0.0, 0.45)  # in the chassis frame
 CAMERA_PITCH = math.radians(8.0)  # looking down
@@ -68,7 +75,7 @@ class Scene:
     """Everything static about a track's world.
 
     Attributes:
-      physics: lean MjModel for MJX (ground + car).
+      physics: lean MjModel for MJX (the car alone).
       full: MjModel of the whole scene (ground texture, walls, car, camera, lidar site).
       walls: wall inner faces as 2-D segments (N, 2, 2), from, to.
       ground: the baked ground texture.
@@ -146,17 +153,20 @@ def _car_xml() -> str:
     wheels = []
     for name, x, y, steer in (("fl", WHEEL_X, WHEEL_Y, True), ("fr", WHEEL_X, -WHEEL_Y, True),
                               ("rl", -WHEEL_X, WHEEL_Y, False), ("rr", -WHEEL_X, -WHEEL_Y, False)):
-        geom = (f'<geom name="wheel_{name}" type="sphere" size="{WHEEL_RADIUS}" mass="20" contype="1" '
-                f'conaffinity="0" condim="3" group="2" rgba="0.1 0.1 0.1 1" solref="0.04 1"/>')
-        spin = f'<joint name="spin_{name}" type="hinge" axis="0 1 0" damping="0.5" armature="0.5"/>'
+        geom = (f'<geom name="wheel_{name}" type="cylinder" size="{WHEEL_RADIUS} {WHEEL_HALF_WIDTH}" '
+                f'euler="{math.pi / 2} 0 0" mass="{WHEEL_MASS}" contype="0" conaffinity="0" group="2" '
+                f'rgba="0.1 0.1 0.1 1"/>')
+        spin = f'<joint name="spin_{name}" type="hinge" axis="0 1 0" damping="0.5" armature="{WHEEL_ARMATURE}"/>'
         steer_joint = (f'<joint name="steer_{name}" type="hinge" axis="0 0 1" damping="50" armature="1"/>'
                        if steer else "")
         wheels.append(f'<body name="wheel_{name}" pos="{x} {y} {WHEEL_Z}">{steer_joint}{spin}{geom}</body>')
     cp, cy = math.sin(CAMERA_PITCH), math.cos(CAMERA_PITCH)
     return f"""
     <body name="car" pos="0 0 {CHASSIS_Z0}">
-      <freejoint name="car"/>
-      <inertial pos="0 0 -0.08" mass="1200" diaginertia="350 1960 2260"/>
+      <joint name="car_x" type="slide" axis="1 0 0"/>
+      <joint name="car_y" type="slide" axis="0 1 0"/>
+      <joint name="car_yaw" type="hinge" axis="0 0 1"/>
+      <inertial pos="0 0 0" mass="{CHASSIS_MASS}" diaginertia="350 1960 2260"/>
       <geom name="chassis" type="box" size="2.2 0.9 0.25" pos="0 0 0.25" contype="0" conaffinity="0" group="2" rgba="0.1 0.35 0.8 1"/>
       <geom name="cabin" type="box" size="1.0 0.75 0.3" pos="-0.4 0 0.75" contype="0" conaffinity="0" group="2" rgba="0.7 0.8 0.9 1"/>
       <site name="lidar" pos="{LIDAR_POS[0]} {LIDAR_POS[1]} {LIDAR_POS[2]}" size="0.05" group="2"/>
@@ -170,8 +180,8 @@ ACTUATORS = """
   <actuator>
     <position name="steer_fl" joint="steer_fl" kp="2000" ctrlrange="-{s} {s}"/>
     <position name="steer_fr" joint="steer_fr" kp="2000" ctrlrange="-{s} {s}"/>
-    <general name="motor_rl" joint="spin_rl" gaintype="affine" gainprm="1000 0 -6" ctrlrange="0 1"/>
-    <general name="motor_rr" joint="spin_rr" gaintype="affine" gainprm="1000 0 -6" ctrlrange="0 1"/>
+    <general name="motor_rl" joint="spin_rl" gaintype="affine" gainprm="800 0 -4" ctrlrange="0 1"/>
+    <general name="motor_rr" joint="spin_rr" gaintype="affine" gainprm="800 0 -4" ctrlrange="0 1"/>
     <general name="brake_fl" joint="spin_fl" gaintype="affine" gainprm="0 0 -400" ctrlrange="0 1"/>
     <general name="brake_fr" joint="spin_fr" gaintype="affine" gainprm="0 0 -400" ctrlrange="0 1"/>
     <general name="brake_rl" joint="spin_rl" gaintype="affine" gainprm="0 0 -400" ctrlrange="0 1"/>
@@ -180,19 +190,17 @@ ACTUATORS = """
 
 
 def _option_xml(timestep: float) -> str:
-    return (f'<option timestep="{timestep}" iterations="2" ls_iterations="3" solver="Newton" integrator="implicitfast">'
-            '<flag eulerdamp="disable"/></option>')
+    # No contacts and no constraints: the chassis is planar and the tire forces are ours (mjx_racer.tires).
+    return (f'<option timestep="{timestep}" integrator="implicitfast">'
+            '<flag contact="disable" constraint="disable" eulerdamp="disable"/></option>')
 
 
 def physics_xml(track: Track, timestep: float) -> str:
-    """MJCF of the lean physics model: a ground plane and the car."""
-    lo, hi = track.bounds(GROUND_MARGIN)
-    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    """MJCF of the lean physics model: the car alone (the ground acts through the tire forces)."""
     return f"""<mujoco model="{track.name}-physics">
   <compiler angle="radian"/>
   {_option_xml(timestep)}
   <worldbody>
-    <geom name="ground" type="plane" pos="{c[0]} {c[1]} 0" size="{half[0]} {half[1]} 1" contype="0" conaffinity="1" friction="1.3 0.005 0.0001" group="0"/>
     {_car_xml()}
   </worldbody>{ACTUATORS}
 </mujoco>"""
@@ -236,7 +244,7 @@ def scene_xml(track: Track, timestep: float, ground: Ground, left: np.ndarray, r
     <material name="wall" rgba="{wall} 1" specular="0" shininess="0" reflectance="0"/>
   </asset>
   <worldbody>
-    <geom name="ground" type="plane" pos="{c[0]:.4f} {c[1]:.4f} 0" size="{0.5 * size[0]:.4f} {0.5 * size[1]:.4f} 1" material="ground" contype="0" conaffinity="1" friction="1.3 0.005 0.0001" group="0"/>
+    <geom name="ground" type="plane" pos="{c[0]:.4f} {c[1]:.4f} 0" size="{0.5 * size[0]:.4f} {0.5 * size[1]:.4f} 1" material="ground" contype="0" conaffinity="0" group="0"/>
     {_wall_boxes(left, right)}
     {_car_xml()}
   </worldbody>{ACTUATORS}

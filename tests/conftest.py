@@ -83,15 +83,6 @@ def unbatch(tree, i: int):
     return jax.tree.map(lambda x: np.asarray(x)[i], tree)
 
 
-def quat(yaw, pitch=0.0, roll=0.0) -> np.ndarray:
-    """MuJoCo (w, x, y, z) quaternion of intrinsic z-y-x (yaw, pitch, roll) rotations."""
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
-
-
 @dataclasses.dataclass
 class Poses:
     """Car poses relative to the centerline, one per batch entry."""
@@ -99,23 +90,22 @@ class Poses:
     index: np.ndarray  # centerline sample index (N,)
     lateral: np.ndarray  # m, + left (N,)
     yaw_error: np.ndarray  # rad, car yaw minus tangent heading (N,)
-    pitch: np.ndarray
-    roll: np.ndarray
     speed: np.ndarray  # forward speed along the car's heading, m/s (N,)
 
 
-def random_poses(track, n: int, seed: int, lateral_frac=0.9, yaw_deg=60.0, tilt_deg=3.0, speed=0.0) -> Poses:
+def random_poses(track, n: int, seed: int, lateral_frac=0.9, yaw_deg=60.0, speed=0.0) -> Poses:
     """On-track poses: |lateral| <= lateral_frac * half width, |yaw error| <= yaw_deg."""
     rng = np.random.default_rng(seed)
     u = lambda lim: rng.uniform(-lim, lim, n)
     return Poses(rng.integers(0, len(track.s), n), u(lateral_frac * 0.5 * track.width), np.radians(u(yaw_deg)),
-                 np.radians(u(tilt_deg)), np.radians(u(tilt_deg)), np.full(n, float(speed)))
+                 np.full(n, float(speed)))
 
 
-def place(state, env, poses: Poses, z_offset: float = 0.0):
+def place(state, env, poses: Poses):
     """Returns a copy of a batched brax State with the car of entry b at poses[b].
 
-    Batch entries beyond len(poses) keep their pose. Wheels spin to match the speed.
+    The chassis is planar: qpos[:3] is (x, y, yaw). Batch entries beyond len(poses)
+    keep their pose. Wheels spin to match the speed.
     The centerline bookkeeping (s, and the projector's index hint if the state has
     one) is set to the new position's sample.
     """
@@ -130,9 +120,7 @@ def place(state, env, poses: Poses, z_offset: float = 0.0):
         i = poses.index[b]
         xy = tr.xy[i] + poses.lateral[b] * tr.normal[i]
         yaw = tr.heading[i] + poses.yaw_error[b]
-        qpos[b, :2] = xy
-        qpos[b, 2] = scene_lib.CHASSIS_Z0 + z_offset
-        qpos[b, 3:7] = quat(yaw, poses.pitch[b], poses.roll[b])
+        qpos[b, :3] = xy[0], xy[1], yaw
         qvel[b] = 0.0
         qvel[b, :2] = poses.speed[b] * np.array([np.cos(yaw), np.sin(yaw)])
         qvel[b, spin] = poses.speed[b] / scene_lib.WHEEL_RADIUS

@@ -25,8 +25,8 @@ def frames(tiny, tiny_reset_state, renderer):
     """(ours, mujoco's) images (N, H, W, 3) uint8 at N_POSES random on-track poses."""
     ours, ref = [], []
     for chunk in range(0, N_POSES, BATCH):
-        poses = random_poses(tiny.env.track, BATCH, seed=100 + chunk, yaw_deg=45.0, tilt_deg=2.0)
-        state = tiny.step(place(tiny_reset_state, tiny.env, poses, z_offset=0.02), zeros_action())
+        poses = random_poses(tiny.env.track, BATCH, seed=100 + chunk, yaw_deg=45.0)
+        state = tiny.step(place(tiny_reset_state, tiny.env, poses), zeros_action())
         images = np.asarray(state.obs["camera"][:, 0])
         for b in range(min(BATCH, N_POSES - chunk)):
             m, d = tiny.env.to_mujoco(unbatch(state, b))

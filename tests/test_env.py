@@ -31,8 +31,7 @@ def _check_obs(obs, expected, batch=()):
 
 def _poses(n, **fields):
     """n poses at centerline sample 20 of tiny (a straight), overridden per field with arrays."""
-    base = dict(index=np.full(n, 20), lateral=np.zeros(n), yaw_error=np.zeros(n), pitch=np.zeros(n),
-                roll=np.zeros(n), speed=np.zeros(n))
+    base = dict(index=np.full(n, 20), lateral=np.zeros(n), yaw_error=np.zeros(n), speed=np.zeros(n))
     base.update({k: np.asarray(v, np.float64) if k != "index" else np.asarray(v) for k, v in fields.items()})
     return Poses(**base)
 
@@ -305,7 +304,9 @@ def test_physical_sensor_matches_mujoco(tiny, tiny_reset_state):
         m, d = env.to_mujoco(unbatch(state, b))
         car = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "car")
         rot = d.xmat[car].reshape(3, 3)
-        v = rot.T @ d.qvel[:3]
+        velocity = np.zeros(6)  # [angular, linear] at the car frame's origin, in the car frame
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, car, velocity, 1)
+        v = velocity[3:]
         _, lateral, tangent = (float(x) for x in project(jnp.asarray(d.qpos[:2], jnp.float32))[:3])
         yaw = np.arctan2(rot[1, 0], rot[0, 0])
         theta = (yaw - tangent + np.pi) % (2 * np.pi) - np.pi

@@ -31,7 +31,7 @@ def _compare(compiled, reset_state, n_poses: int, seed: int, laser_of):
     ours, ref = [], []
     for chunk in range(0, n_poses, BATCH):
         poses = random_poses(env.track, BATCH, seed + chunk)
-        state = compiled.step(place(reset_state, env, poses, z_offset=0.02), zeros_action())
+        state = compiled.step(place(reset_state, env, poses), zeros_action())
         lasers = np.asarray(laser_of(state))
         for b in range(min(BATCH, n_poses - chunk)):
             m, d = env.to_mujoco(unbatch(state, b))

@@ -38,7 +38,7 @@ def test_geom_groups(scene):
 def test_physics_model_is_lean_with_the_same_layout(scene):
     p, f = scene.physics, scene.full
     assert not np.any(p.geom_group == 1), "the physics model must not carry walls"
-    assert p.ngeom == 1 + _car_geoms(p).sum()
+    assert p.ngeom == _car_geoms(p).sum(), "the physics model is the car alone"
     assert (p.nq, p.nv, p.nu, p.nbody, p.njnt) == (f.nq, f.nv, f.nu, f.nbody, f.njnt)
     np.testing.assert_array_equal(p.qpos0, f.qpos0)
     names = lambda m, obj, n: [mujoco.mj_id2name(m, obj, i) for i in range(n)]
@@ -57,10 +57,8 @@ def test_same_qpos_gives_the_same_kinematics_in_both_models(scene):
     dp, df = mujoco.MjData(p), mujoco.MjData(f)
     rng = np.random.default_rng(0)
     qpos = p.qpos0.copy()
-    qpos[:3] = [12.0, 3.0, 0.7]
-    q = rng.normal(size=4)
-    qpos[3:7] = q / np.linalg.norm(q)
-    qpos[7:] = rng.uniform(-0.4, 0.4, p.nq - 7)
+    qpos[:3] = [12.0, 3.0, 0.7]  # x, y, yaw of the planar chassis
+    qpos[3:] = rng.uniform(-0.4, 0.4, p.nq - 3)
     dp.qpos[:], df.qpos[:] = qpos, qpos
     mujoco.mj_kinematics(p, dp)
     mujoco.mj_kinematics(f, df)
