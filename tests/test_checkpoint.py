@@ -98,3 +98,29 @@ def test_missing_or_foreign_file(tmp_path):
   np.savez(path, a=np.zeros(3))
   with pytest.raises(ValueError, match="corrupted|not an mjx_racer"):
     checkpoint.read_manifest(path)
+
+
+def test_any_truncation_or_flipped_byte_is_a_value_error_or_the_exact_tree(tmp_path):
+  """Damage anywhere in the file: ValueError, or (zip bytes nothing reads) the saved values."""
+  path = str(tmp_path / "c.npz")
+  tree = {"w": jnp.arange(64, dtype=jnp.float32), "frames": jnp.ones((2, 3), jnp.uint8)}
+  checkpoint.save(path, tree, {"n": 1})
+  good = open(path, "rb").read()
+  damaged = [good[:n] for n in range(0, len(good), 5)]
+  damaged += [good[:i] + bytes([good[i] ^ 0xFF]) + good[i + 1:] for i in range(len(good))]
+  for data in damaged:
+    open(path, "wb").write(data)
+    try:
+      loaded, _ = checkpoint.load(path, _spec(tree))
+    except ValueError:
+      continue
+    np.testing.assert_array_equal(loaded["w"], np.asarray(tree["w"]))
+    np.testing.assert_array_equal(loaded["frames"], np.asarray(tree["frames"]))
+
+
+def test_successful_save_removes_temp_files_of_a_killed_save(tmp_path):
+  path = str(tmp_path / "checkpoint.npz")
+  (tmp_path / ".checkpoint-killed.tmp").write_bytes(b"PK\x03\x04 half written")
+  (tmp_path / ".config-other.tmp").write_bytes(b"not ours")
+  checkpoint.save(path, _tree(), {})
+  assert sorted(os.listdir(tmp_path)) == [".config-other.tmp", "checkpoint.npz"]
