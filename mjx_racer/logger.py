@@ -11,6 +11,7 @@ wall_time_s and steps_per_s differ).
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import sys
@@ -18,14 +19,18 @@ import time
 
 import numpy as np
 
+from mjx_racer.checkpoint import write_atomic
+
 COLUMNS = ("seed", "env_steps", "wall_time_s", "steps_per_s", "episodes", "episode_return", "episode_laps",
            "episode_progress", "reward_mean", "noise_scale", "critic_loss", "actor_loss", "aux_loss", "q_mean",
-           "target_q_mean", "eval_return", "eval_laps", "eval_lap_time", "eval_progress", "eval_steps")
+           "target_q_mean", "eval_return", "eval_laps", "eval_lap_time", "eval_progress", "eval_steps",
+           "nonfinite_steps")
 """metrics.csv columns. episode_* are means over envs of each env's last completed episode;
 losses are means over the interval's updates; eval_* are filled on rows whose interval ran an
-evaluation; steps_per_s counts env steps of all seeds together."""
+evaluation; steps_per_s counts env steps of all seeds together; nonfinite_steps counts env steps
+whose physics turned non-finite (that env was reset and the transition not kept for learning)."""
 
-SUMMED = ("episodes",)
+SUMMED = ("episodes", "nonfinite_steps")
 AVERAGED = ("reward_mean", "critic_loss", "actor_loss", "aux_loss", "q_mean", "target_q_mean")
 LATEST = ("episode_return", "episode_laps", "episode_progress", "noise_scale")
 
@@ -50,15 +55,16 @@ class Logger:
     return {"chunks": 0, "learn": [0.0] * self.seeds, "sums": {}, "latest": {}, "eval": None}
 
   def _prepare_csv(self):
-    """Keeps the header plus the first `rows` rows (a resumed run appends after them)."""
-    lines = []
-    if os.path.exists(self.path):
-      with open(self.path) as f:
-        lines = f.readlines()[: 1 + self.rows] if self.rows else []
-    if not lines:
-      lines = [",".join(COLUMNS) + "\n"]
-    with open(self.path, "w") as f:
-      f.writelines(lines)
+    """Keeps the header plus the first `rows` rows (a resumed run appends after them); atomic."""
+    rows = []
+    if os.path.exists(self.path) and self.rows:
+      with open(self.path, newline="") as f:
+        rows = list(csv.DictReader(f))[: self.rows]  # a run from before a new column gets it empty
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=COLUMNS, restval="", extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(self.path, lambda f: f.write(text.getvalue().encode()))
 
   def wall_time(self) -> float:
     """Seconds since the run started (compile included; resumed runs add the earlier time)."""

@@ -8,7 +8,9 @@ vectorized env step, so one insert pointer is shared. A stored step t holds
   action_t  the action taken at obs_t;
   reward_t  the reward for that action;
   done_t    True when the action terminated the episode (no bootstrap);
-  truncation_t  True when the episode was cut by the time limit after that action;
+  truncation_t  True when the episode was cut by the time limit after that action,
+                or when the training loop discarded the transition (its physics
+                turned non-finite): either way it is never learned from;
   is_first_t    True when obs_t is the first observation of an episode.
 
 Transition t is (obs_t, a_t, r_t, obs_{t+1}) with obs_{t+1} the next stored step of
@@ -19,8 +21,9 @@ reset with copies of the first frame, so this reproduces its observations exactl
 
 Sampling is uniform over steps that have a successor (age >= 1) and whose stack
 predecessors are still stored (ages <= capacity - 4 once the ring has wrapped).
-Weights: truncated transitions get weight 0 (their true final frame is not stored);
-terminated ones get discount 0.
+Weights: truncated and discarded transitions get weight 0 (their true final frame
+is not stored, or does not exist); terminated ones get discount 0. A discarded
+step still stores obs_t, the finite successor of the step before it.
 """
 
 import dataclasses
@@ -50,6 +53,8 @@ class StepData:
     done: (E,) bool, the step terminated the episode.
     truncation: (E,) bool, the step ended the episode by time limit.
     is_first: (E,) bool, `obs` is the first observation of its episode.
+    discard: (E,) bool or None, the transition must never be learned from (a
+      non-finite step); stored like a truncation, with `reward` written as 0.
   """
 
   obs: Obs
@@ -58,6 +63,7 @@ class StepData:
   done: jax.Array
   truncation: jax.Array
   is_first: jax.Array
+  discard: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -173,13 +179,14 @@ def insert(buffer: ReplayBuffer, step: StepData) -> ReplayBuffer:
       raise ValueError(f"obs[{name!r}] has dtype {value.dtype}, the buffer stores {store.dtype}")
     frames[name] = write(store, value[:, 0] if name in depths else value)
   capacity = buffer.reward.shape[0]
+  discard = jnp.zeros(jnp.shape(step.reward), bool) if step.discard is None else jnp.asarray(step.discard, bool)
   return dataclasses.replace(
       buffer,
       frames=frames,
-      action=write(buffer.action, step.action),
-      reward=write(buffer.reward, step.reward),
-      done=write(buffer.done, step.done),
-      truncation=write(buffer.truncation, step.truncation),
+      action=write(buffer.action, jnp.where(discard[:, None], 0.0, step.action)),
+      reward=write(buffer.reward, jnp.where(discard, 0.0, step.reward)),
+      done=write(buffer.done, jnp.asarray(step.done, bool) & ~discard),
+      truncation=write(buffer.truncation, jnp.asarray(step.truncation, bool) | discard),
       is_first=write(buffer.is_first, step.is_first),
       insert_pos=(pos + 1) % capacity,
       count=buffer.count + 1,

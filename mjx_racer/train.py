@@ -22,7 +22,14 @@ step and the used halves are never stored back, so a run resumed from a checkpoi
 
 Status: `main` returns 0 when training completes and 130 after Ctrl-C (SIGINT),
 which finishes the running chunk, writes a checkpoint and exits; `--resume RUN`
-continues from it.
+continues from it. It returns 3 when a chunk leaves non-finite parameters or
+losses (TrainingDiverged): nothing of that chunk is logged or checkpointed.
+
+Faults: an env step whose physics (or reward, or float observation) is non-finite
+ends that env's episode only (it is reset) and is stored as discarded, so it is
+never learned from; `nonfinite_steps` counts them in metrics.csv. A process killed
+at any moment loses at most the chunks since the last checkpoint: the checkpoint,
+config.json and the rewritten metrics.csv are replaced atomically.
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ from mjx_racer.track import load_track
 from mjx_racer.types import PRNGKey
 
 INTERRUPTED = 130
+DIVERGED = 3
 
 
 @jax.tree_util.register_dataclass
@@ -188,6 +196,21 @@ def _explore(config, agent, carry: Carry, t, key):
   return ou, action
 
 
+def _nonfinite_step(state: State) -> jax.Array:
+  """(N,) bool: the env's physics turned non-finite this step, or its reward or float obs did."""
+  bad = (state.metrics["nonfinite"] > 0) | ~jnp.isfinite(state.reward)
+  for x in jax.tree_util.tree_leaves(state.obs):
+    if jnp.issubdtype(x.dtype, jnp.floating):
+      bad = bad | ~jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+  return bad
+
+
+def _all_finite(tree) -> jax.Array:
+  """() bool: every float leaf of `tree` is finite."""
+  leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+  return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
+
+
 def make_train_step(config, agent, env) -> Callable:
   """The env-step scan body: (Carry, t) -> (Carry, per-step metrics); t = global vectorized step."""
   n = config.num_envs
@@ -196,11 +219,13 @@ def make_train_step(config, agent, env) -> Callable:
     key, key_act, key_reset, key_mask, key_update = jax.random.split(carry.key, 5)
     ou, action = _explore(config, agent, carry, t, key_act)
     state = jax.vmap(env.step)(carry.env_state, action)
-    done = state.done > 0
+    bad = _nonfinite_step(state)
+    done = (state.done > 0) | bad
+    reward = jnp.where(bad, 0.0, state.reward)
     buffer = replay.insert(carry.buffer, replay.StepData(
-        obs=carry.env_state.obs, action=action, reward=state.reward, done=state.info["termination"] > 0,
-        truncation=state.info["truncation"] > 0, is_first=carry.is_first))
-    ret = carry.episode_return + state.reward
+        obs=carry.env_state.obs, action=action, reward=reward, done=state.info["termination"] > 0,
+        truncation=state.info["truncation"] > 0, is_first=carry.is_first, discard=bad))
+    ret = carry.episode_return + reward
 
     def reset_done(s):
       return _where_done(done, jax.vmap(env.reset)(jax.random.split(key_reset, n)), s)
@@ -215,8 +240,8 @@ def make_train_step(config, agent, env) -> Callable:
         last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
         last_progress=jnp.where(done, state.metrics["progress"], carry.last_progress),
         episodes=carry.episodes + done.astype(jnp.int32), key=key)
-    metrics.update(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(state.reward),
-                   learn_steps=learning.astype(jnp.float32))
+    metrics.update(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(reward),
+                   nonfinite_steps=jnp.sum(bad).astype(jnp.float32), learn_steps=learning.astype(jnp.float32))
     return carry, metrics
 
   return train_step
@@ -241,7 +266,8 @@ def make_train_chunk(config, agent, env) -> Callable:
     end = (chunk + 1) * config.chunk_steps * config.num_envs
     summary.update(
         episodes=jnp.sum(metrics["episodes"]), reward_mean=jnp.mean(metrics["reward_mean"]),
-        learn_steps=jnp.sum(learn),
+        nonfinite_steps=jnp.sum(metrics["nonfinite_steps"]), learn_steps=jnp.sum(learn),
+        train_state_finite=_all_finite(carry.train_state).astype(jnp.float32),
         episode_return=_finished_mean(carry.last_return, carry.episodes),
         episode_laps=_finished_mean(carry.last_laps, carry.episodes),
         episode_progress=_finished_mean(carry.last_progress, carry.episodes),
@@ -312,11 +338,42 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str) -> Trainer:
 
 
 # --- host side: the loop between chunks, checkpoints, CLI ------------------------------
+class TrainingDiverged(RuntimeError):
+  """A chunk produced non-finite parameters or losses; training stopped, the last checkpoint is kept."""
+
+
 def _meta(config, track_json: dict) -> dict:
-  """Manifest entries a checkpoint must match to be resumed or loaded."""
-  return dict(config_hash=config_lib.config_hash(config, track_json), sensors=list(config.sensors),
-              algo=config.agent.algo, dropout=config.agent.dropout, seeds=config.seeds,
-              num_envs=config.num_envs)
+  """Manifest entries a checkpoint must match to be resumed or loaded (most telling first)."""
+  return dict(sensors=list(config.sensors), algo=config.agent.algo, dropout=config.agent.dropout,
+              seeds=config.seeds, num_envs=config.num_envs, config=dict(config_lib.to_dict(config), steps=None),
+              config_hash=config_lib.config_hash(config, track_json))
+
+
+def _first_difference(saved, ours, prefix: str = "") -> tuple | None:
+  """(field path, saved value, our value) of the first differing config field, or None."""
+  for key in ours:
+    a, b = saved.get(key), ours[key]
+    if isinstance(a, dict) and isinstance(b, dict):
+      found = _first_difference(a, b, f"{prefix}{key}.")
+      if found:
+        return found
+    elif a != b:
+      return f"{prefix}{key}", a, b
+  return None
+
+
+def _check_compatible(path: str, saved: dict, meta: dict) -> None:
+  """ValueError naming the first setting in which the checkpoint's run differs from this run."""
+  found = next(((k, saved[k], meta[k]) for k in ("sensors", "algo", "dropout", "seeds", "num_envs")
+                if k in saved and saved[k] != meta[k]), None)
+  if found is None and isinstance(saved.get("config"), dict):
+    found = _first_difference(saved["config"], meta["config"])
+  if found is None and saved.get("config_hash") != meta["config_hash"]:
+    found = ("track or configuration hash", saved.get("config_hash"), meta["config_hash"])
+  if found is not None:
+    key, theirs, ours = found
+    raise ValueError(f"{path}: checkpoint was made with {key}={theirs!r} but this run has {key}={ours!r}; "
+                     "a checkpoint only continues the run that wrote it (same sensors, architecture and settings)")
 
 
 class _SigintFlag:
@@ -342,35 +399,98 @@ def _template(trainer: Trainer, config) -> Carry:
   return jax.eval_shape(trainer.init, jax.ShapeDtypeStruct((config.seeds, 2), jnp.uint32))
 
 
+def _restore(trainer: Trainer, config, ckpt_path: str, meta: dict) -> tuple:
+  """(carry, chunks done, logger state) from the run's checkpoint; ValueError if it cannot continue."""
+  saved = checkpoint.read_manifest(ckpt_path)["meta"]
+  _check_compatible(ckpt_path, saved, meta)
+  done, total = saved.get("chunks_done"), config_lib.num_chunks(config)
+  if not isinstance(done, int) or isinstance(done, bool) or done < 0:
+    raise ValueError(f"{ckpt_path}: corrupted checkpoint manifest (chunks_done={done!r})")
+  if done > total:
+    raise ValueError(f"steps must be >= the {saved.get('env_steps')} env steps this run has done, "
+                     f"got {config.steps}")
+  tree, saved = checkpoint.load(ckpt_path, _template(trainer, config))
+  return jax.device_put(tree), done, saved.get("logger")
+
+
+def _check_finite(summary: dict, before: int, after: int, saved: str) -> None:
+  """TrainingDiverged when the chunk (env steps before..after) left non-finite parameters or losses."""
+  bad = [k for k, v in summary.items() if not k.startswith("episode_") and not np.all(np.isfinite(v))]
+  if np.any(np.asarray(summary["train_state_finite"]) < 1):
+    bad.insert(0, "parameters")
+  if bad:
+    raise TrainingDiverged(f"training diverged: non-finite {', '.join(bad)} in env steps {before}-{after}; "
+                           f"stopped without checkpointing, {saved}")
+
+
+def _save(ckpt_path: str, carry: Carry, meta: dict) -> None:
+  try:
+    checkpoint.save(ckpt_path, carry, meta)
+  except OSError as e:  # disk full, folder gone or read-only: say what was kept
+    raise OSError(e.errno, f"{e.strerror or e}; the checkpoint was not written and the previous one is kept",
+                  ckpt_path) from e
+
+
+def _write_record(run_dir: str, record: dict) -> None:
+  text = json.dumps(record, indent=1).encode()
+  checkpoint.write_atomic(os.path.join(run_dir, "config.json"), lambda f: f.write(text))
+
+
 def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: bool = False,
-        on_chunk: Callable | None = None) -> int:
+        on_chunk: Callable | None = None, record: dict | None = None) -> int:
   """Trains (or continues) a run in `run_dir`; host code.
+
+  Every input is checked (config, track, checkpoint) before anything is written.
 
   Args:
     config: validated TrainConfig.
     track_json: the track's JSON dict (recorded in RUN/config.json).
     run_dir: output folder (config.json, metrics.csv, checkpoint.npz, TensorBoard events).
-    resume: continue from run_dir/checkpoint.npz, appending to metrics.csv.
+    resume: continue from run_dir/checkpoint.npz, appending to metrics.csv (from the start
+      when the run was stopped before its first checkpoint).
     on_chunk: optional hook called with the finished chunk count after each chunk (tests).
+    record: written atomically to RUN/config.json once the inputs are checked (the CLI's
+      config_lib.run_record); None writes no config.json.
   Returns:
     0 when all chunks ran, 130 when stopped by SIGINT (a checkpoint was written).
+    Raises ValueError for a checkpoint that cannot continue this run, TrainingDiverged
+    for non-finite parameters or losses, OSError when the run folder cannot be written.
   """
   t0 = time.time()
   trainer = make_trainer(config, json.dumps(track_json, sort_keys=True))
   ckpt_path, meta = os.path.join(run_dir, checkpoint.FILENAME), _meta(config, track_json)
-  if resume:
-    tree, saved = checkpoint.load(ckpt_path, _template(trainer, config), expect=meta)
-    carry, start, log_state = jax.device_put(tree), int(saved["chunks_done"]), saved["logger"]
+  if resume and os.path.exists(ckpt_path):
+    carry, start, log_state = _restore(trainer, config, ckpt_path, meta)
   else:
+    if resume:
+      print(f"{ckpt_path}: no checkpoint yet; starting the run from the beginning", file=sys.stderr)
     carry, start, log_state = trainer.init(seed_keys(config)), 0, None
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
+  os.makedirs(run_dir, exist_ok=True)
+  if record is not None:
+    _write_record(run_dir, record)
   logger = Logger(run_dir, config.seeds, total * per_chunk, state=log_state, start_time=t0)
-  status, rate_t, rate_steps = 0, time.time(), start * per_chunk
+  print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
+        f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs, "
+        f"{total * per_chunk} steps -> {run_dir}", file=sys.stderr, flush=True)
+  saved = f"the last good checkpoint ({ckpt_path}, {start * per_chunk} env steps) is kept" if start else \
+      "no checkpoint had been written yet"
+  try:
+    return _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chunk)
+  finally:
+    logger.close()
+
+
+def _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chunk) -> int:
+  """The chunks of `run` from `start`: train, check, log, evaluate, checkpoint."""
+  total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
+  rate_t, rate_steps = time.time(), start * per_chunk
   with _SigintFlag() as sigint:
     for c in range(start, total):
       carry, summary = trainer.chunk(carry, jnp.int32(c))
       summary = jax.device_get(summary)
       before, after, last = c * per_chunk, (c + 1) * per_chunk, c + 1 == total
+      _check_finite(summary, before, after, saved)
       logger.add_chunk(summary)
       if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
         logger.add_eval(jax.device_get(trainer.evaluate(carry.train_state)))
@@ -384,20 +504,21 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
         on_chunk(c + 1)
       stop = sigint.raised
       if config_lib.crossed(config.checkpoint_every, before, after) or last or stop:
-        checkpoint.save(ckpt_path, carry, dict(meta, chunks_done=c + 1, env_steps=after, logger=logger.state()))
+        _save(ckpt_path, carry, dict(meta, chunks_done=c + 1, env_steps=after, logger=logger.state()))
+        saved = f"the last good checkpoint ({ckpt_path}, {after} env steps) is kept"
       if stop:
-        status = INTERRUPTED
-        break
-  logger.close()
-  return status
+        return INTERRUPTED
+  return 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  """Options of `mjx-racer train` (None = keep the preset's value)."""
+  """Options of `mjx-racer train` (None = keep the preset's value); checked by TrainConfig.validate."""
   parser.add_argument("--config", default="cpu-default", help=f"preset: {', '.join(config_lib.PRESETS)}")
-  parser.add_argument("--algo", choices=("ddpg", "naf"))
+  parser.add_argument("--algo", help="ddpg or naf")
   parser.add_argument("--sensors", help="comma-separated subset of physical,laser,camera")
-  parser.add_argument("--dropout", choices=("none", "standard", "sensor"))
+  parser.add_argument("--dropout", help="none, standard or sensor")
+  parser.add_argument("--dropout-probs", metavar="P,P,...",
+                      help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)")
   parser.add_argument("--aux-weight", type=float, help="lambda of the auxiliary loss (needs --dropout sensor)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
@@ -410,46 +531,70 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--resume", metavar="RUN", help="continue RUN from its last checkpoint (--steps may extend it)")
 
 
-_OVERRIDES = ("algo", "sensors", "dropout", "aux_weight", "track", "steps", "num_envs", "batch_size",
-              "updates_per_step", "seeds", "seed")
+_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "aux_weight", "track", "steps", "num_envs",
+              "batch_size", "updates_per_step", "seeds", "seed")
+
+
+def _probs(text: str | None) -> tuple | None:
+  if text is None:
+    return None
+  try:
+    return tuple(float(p) for p in text.split(","))
+  except ValueError:
+    raise ValueError(f"--dropout-probs must be comma-separated numbers, got {text!r}") from None
+
+
+def read_run(run_dir: str) -> tuple:
+  """(TrainConfig, track JSON dict, preset name) of a run folder; ValueError if it is not a run."""
+  path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(path):
+    raise ValueError(f"{run_dir}: not a training run (no config.json); give a folder written by "
+                     "`mjx-racer train --out`")
+  try:
+    with open(path, "rb") as f:
+      record = json.loads(f.read().decode())
+    config, track_json = config_lib.from_record(record)
+    return config, track_json, str(record.get("preset", ""))
+  except KeyError as e:
+    raise ValueError(f"{path}: not a valid run configuration (missing key {e})") from None
+  except (ValueError, TypeError, AttributeError) as e:
+    raise ValueError(f"{path}: not a valid run configuration ({e})") from None
 
 
 def _resolve_args(args) -> tuple:
-  """(config, track JSON dict, run dir, resume) from parsed CLI args."""
+  """(config, track JSON dict, run dir, resume, config.json record or None) from parsed CLI args.
+
+  Nothing is written here; `run` writes the record once the checkpoint is checked too.
+  """
   if args.resume:
     extra = [k for k in _OVERRIDES if k != "steps" and getattr(args, k, None) is not None]
     if extra or args.out:
       raise ValueError(f"--resume continues a run as configured; only --steps may change (got --{(extra or ['out'])[0].replace('_', '-')})")
-    path = os.path.join(args.resume, "config.json")
-    if not os.path.isfile(path):
-      raise ValueError(f"--resume {args.resume}: no config.json there (not a training run)")
-    with open(path) as f:
-      config, track_json = config_lib.from_record(json.load(f))
+    config, track_json, preset = read_run(args.resume)
+    record = None
     if args.steps is not None:
       config = dataclasses.replace(config, steps=args.steps).validate()
-      record = config_lib.run_record(config, track_json, json.load(open(path)).get("preset", ""))
-      with open(path, "w") as f:
-        json.dump(record, f, indent=1)
-    return config, track_json, args.resume, True
-  config = config_lib.resolve(args.config, **{k: getattr(args, k, None) for k in _OVERRIDES})
+      record = config_lib.run_record(config, track_json, preset)
+    return config, track_json, args.resume, True, record
+  overrides = {k: getattr(args, k, None) for k in _OVERRIDES}
+  overrides["dropout_probs"] = _probs(overrides["dropout_probs"])
+  config = config_lib.resolve(args.config, **overrides)
   track_json = load_track(config.track).to_json()
   run_dir = args.out or os.path.join("runs", args.config)
   if os.path.exists(os.path.join(run_dir, checkpoint.FILENAME)):
     raise ValueError(f"--out {run_dir} already holds a run; use --resume {run_dir} or another --out")
-  os.makedirs(run_dir, exist_ok=True)
-  with open(os.path.join(run_dir, "config.json"), "w") as f:
-    json.dump(config_lib.run_record(config, track_json, args.config), f, indent=1)
-  return config, track_json, run_dir, False
+  return config, track_json, run_dir, False, config_lib.run_record(config, track_json, args.config)
 
 
 def main(args) -> int:
-  """`mjx-racer train`: 0 when done, 130 after Ctrl-C (checkpoint written); ValueError on bad input."""
-  config, track_json, run_dir, resume = _resolve_args(args)
-  print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
-        f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs, "
-        f"{config_lib.num_chunks(config) * config_lib.chunk_env_steps(config)} steps -> {run_dir}",
-        file=sys.stderr, flush=True)
-  return run(config, track_json, run_dir, resume)
+  """`mjx-racer train`: 0 when done, 130 after Ctrl-C (checkpoint written), 3 when training diverged
+  (one line on stderr, the last checkpoint kept); ValueError on bad input, OSError on an unwritable run."""
+  config, track_json, run_dir, resume, record = _resolve_args(args)
+  try:
+    return run(config, track_json, run_dir, resume, record=record)
+  except TrainingDiverged as e:
+    print(f"mjx-racer: error: {e}", file=sys.stderr)
+    return DIVERGED
 
 
 # --- measurements used by `mjx-racer bench` (host code) ------------------------------
