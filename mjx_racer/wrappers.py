@@ -51,16 +51,9 @@ class SensorNoise(Wrapper):
         return self._corrupt(self.env.step(state, action))
 
     def _corrupt(self, state: State) -> State:
-        key, *keys = jax.random.split(state.info["noise_key"], 1 + len(self.sigma))
-        obs = dict(state.obs)
-        for k, (name, sigma) in zip(keys, self.sigma.items()):
-            x = obs[name]
-            noisy = x.astype(jnp.float32) + sigma * jax.random.normal(k, x.shape)
-            if x.dtype == jnp.uint8:
-                noisy = jnp.clip(jnp.round(noisy), 0, 255)
-            obs[name] = noisy.astype(x.dtype)
+        key, key_noise = jax.random.split(state.info["noise_key"])
         info = dict(state.info, noise_key=key)
-        return state.replace(obs=obs, info=info)
+        return state.replace(obs=add_noise(key_noise, state.obs, self.sigma), info=info)
 
 
 class SensorFailure(Wrapper):
@@ -105,6 +98,37 @@ class SensorFailure(Wrapper):
         return key, sensor_dropout.sample_masks(key_draw, self.probs, 1)[0]
 
     def _apply(self, state: State) -> State:
-        ok = state.info["sensor_ok"]
-        obs = {k: jnp.where(ok[i], state.obs[k], jnp.zeros_like(state.obs[k])) for i, k in enumerate(self.sensors)}
-        return state.replace(obs=obs)
+        return state.replace(obs=fail_sensors(state.obs, self.sensors, state.info["sensor_ok"]))
+
+
+def add_noise(key: jax.Array, obs: Mapping[str, jax.Array], sigma: Mapping[str, jax.Array]) -> dict:
+    """Adds N(0, sigma^2) to obs[name] for each name in sigma (SensorNoise's corruption, as a pure function).
+
+    Args:
+      key: PRNG key.
+      obs: obs dict keyed by sensor.
+      sigma: {sensor: scalar sigma} in the sensor's units; values may be traced (0 leaves floats exact).
+    Returns:
+      The obs dict with the same dtypes; uint8 (camera) noise is rounded and clipped to 0..255.
+    """
+    obs = dict(obs)
+    for k, (name, s) in zip(jax.random.split(key, max(len(sigma), 1)), sigma.items()):
+        x = obs[name]
+        noisy = x.astype(jnp.float32) + s * jax.random.normal(k, x.shape)
+        if x.dtype == jnp.uint8:
+            noisy = jnp.clip(jnp.round(noisy), 0, 255)
+        obs[name] = noisy.astype(x.dtype)
+    return obs
+
+
+def fail_sensors(obs: Mapping[str, jax.Array], sensors: Sequence[str], ok: jax.Array) -> dict:
+    """Failed sensors read zeros (SensorFailure's corruption, as a pure function).
+
+    Args:
+      obs: obs dict keyed by sensor.
+      sensors: the M sensor names in mask order.
+      ok: (M,) bool, True = the sensor works; may be traced.
+    Returns:
+      The obs dict with obs[sensors[i]] zeroed where ok[i] is False.
+    """
+    return {k: jnp.where(ok[i], obs[k], jnp.zeros_like(obs[k])) for i, k in enumerate(sensors)}
