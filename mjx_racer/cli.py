@@ -3,6 +3,8 @@
     mjx-racer track show NAME_OR_PATH [--out preview.png]
     mjx-racer bench [--num-envs 64] [--json OUT]
     mjx-racer train ...        (see `mjx-racer train --help`)
+    mjx-racer eval RUN [--track T ...] [--episodes N] [--noise SIGMA ...] [--failures MODE] [--json OUT]
+    mjx-racer render RUN [--track T] [--sensors S] [--steps N] --out rollout.gif
 
 Bad input (a broken track file, an unknown option) prints one line on stderr and
 exits with status 2, with no traceback.
@@ -48,6 +50,18 @@ def _train(args) -> int:
     return train_main(args)
 
 
+def _eval(args) -> int:
+    from mjx_racer.evaluate import main as eval_main
+
+    return eval_main(args)
+
+
+def _render(args) -> int:
+    from mjx_racer.render import main as render_main
+
+    return render_main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mjx-racer", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -70,6 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
         train = sub.add_parser("train", help="train a DDPG or NAF policy")
         train_args(train)
         train.set_defaults(func=_train)
+    from mjx_racer import evaluate, render
+
+    evaluate_parser = sub.add_parser("eval", help="evaluate a trained policy over sensor subsets, noise and tracks")
+    evaluate.add_arguments(evaluate_parser)
+    evaluate_parser.set_defaults(func=_eval)
+    render_parser = sub.add_parser("render", help="video of a deterministic episode beside the policy's inputs")
+    render.add_arguments(render_parser)
+    render_parser.set_defaults(func=_render)
     return parser
 
 
