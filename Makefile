@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test bench track-previews clean
+.PHONY: setup train test bench bench-gpu track-previews clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -24,6 +24,18 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/mjx-racer bench --json results/bench.json
+
+# The GPU check: one short script. Installs the CUDA build of JAX (from local wheels in .whl/ when
+# present, e.g. on a machine without network), then the env throughput at 1k-8k envs and the
+# cpu-default training run's wall time. About 5-8 minutes on one H100.
+GPU_VENV := .venv-gpu
+bench-gpu:
+	$(PY) -m venv $(GPU_VENV)
+	$(GPU_VENV)/bin/pip install --quiet $(if $(wildcard .whl/*.whl),--no-index --find-links .whl) -e ".[cuda]"
+	$(GPU_VENV)/bin/mjx-racer bench --sweep 1024,4096,8192 --skip native,learn --json results/bench_gpu.json
+	rm -rf runs/bench-gpu-train
+	$(GPU_VENV)/bin/mjx-racer train --config cpu-default --out runs/bench-gpu-train
+	@tail -n 1 runs/bench-gpu-train/metrics.csv | cut -d, -f2,3 | sed 's/^/cpu-default on the GPU: env_steps,wall_time_s = /'
 
 clean:
 	rm -rf $(VENV) runs results

@@ -32,6 +32,8 @@ def add_arguments(p) -> None:
     p.add_argument("--repeats", type=int, default=5, help="timed chunks per figure, best is kept (default 5)")
     p.add_argument("--native-steps", type=int, default=60, help="control steps of the native Python loop")
     p.add_argument("--skip", default="", help="comma list of parts to skip: native,rollout,learn")
+    p.add_argument("--sweep", default="", help="comma list of extra batch sizes for env steps/s (e.g. 1024,4096,8192 "
+                                               "on a GPU); all sensors, one device")
     p.add_argument("--json", help="write the results here as JSON")
 
 
@@ -198,12 +200,26 @@ def markdown_table(rows, results) -> str:
     return head + "".join(f"| {k} | {v} | {ok or '-'} | {note} |\n" for k, v, ok, note in rows)
 
 
+def _sweep_sizes(text: str) -> list:
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--sweep takes comma-separated batch sizes, got {text!r}") from None
+    if any(n < 1 for n in sizes):
+        raise ValueError(f"--sweep batch sizes must be >= 1, got {text!r}")
+    return sizes
+
+
 def run_bench(args) -> int:
     import jax
 
     if args.num_envs < 1 or args.steps < 1 or args.repeats < 1:
         raise ValueError("--num-envs, --steps and --repeats must be >= 1")
     skip = set(x for x in args.skip.split(",") if x)
+    unknown = skip - {"native", "rollout", "learn"}
+    if unknown:
+        raise ValueError(f"--skip {sorted(unknown)[0]!r} is not a part; allowed: native, rollout, learn")
+    _sweep_sizes(args.sweep)
     all_sensors = ("physical", "laser", "camera")
     results, rows = {"device": str(jax.devices()[0].device_kind), "n_devices": jax.local_device_count(),
                      "num_envs": args.num_envs, "track": args.track}, []
@@ -228,6 +244,11 @@ def run_bench(args) -> int:
         report("env_steps_per_s_all_dev", rate_n, None, "{:,.0f}", f"sharded over {mesh.size} devices")
         best = max(best, rate_n)
     report("env_steps_per_s", best, lambda v: v >= 10_000, "{:,.0f}", "best of the above; goal >= 10,000")
+    for size in _sweep_sizes(args.sweep):
+        on_gpu = jax.devices()[0].platform == "gpu"
+        rate, _ = _env_rate(args.track, all_sensors, size, steps, rep)
+        report(f"env_steps_per_s_{size}_envs", rate, (lambda v: v >= 1_000_000) if on_gpu else None, "{:,.0f}",
+               "all sensors, one device" + ("; GPU goal >= 1,000,000" if on_gpu else ""))
     sensor = _sensor_rates(env, n, steps, rep)
     report("camera_frames_per_s", sensor["camera"], lambda v: v >= 20_000, "{:,.0f}", "one device; goal >= 20,000")
     report("lidar_scans_per_s", sensor["laser"], None, "{:,.0f}", "one device")

@@ -22,3 +22,12 @@ def test_markdown_table_marks_goals():
     rows = [("a", "1", "yes", "goal"), ("b", "2", "NO", "goal"), ("c", "3", "", "info")]
     md = markdown_table(rows, {"num_envs": 64, "track": "tiny", "n_devices": 2, "device": "cpu"})
     assert "| b | 2 | NO | goal |" in md and "| c | 3 | - | info |" in md
+
+
+def test_bad_bench_options_fail_before_measuring(capsys):
+    from mjx_racer.cli import main
+
+    for argv in (["--skip", "camera"], ["--sweep", "64,x"], ["--sweep", "0"], ["--num-envs", "0"]):
+        assert main(["bench", *argv]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("mjx-racer: error:"), err
