@@ -6,18 +6,19 @@ by fixed constants inside the network:
 
   physical (B, 10)            / PHYSICAL_SCALE -> identity             K = 10
   laser    (B, 4, 19) meters  / 100 -> (B, 19, 4) beams x scans
-           conv1d 4 filters size 4 -> BN -> relu   (B, 16, 4)
-           conv1d 4 filters size 4 -> BN -> relu   (B, 13, 4)  flatten  K = 52
+           conv1d 4 filters size 4 -> relu -> BN   (B, 16, 4)
+           conv1d 4 filters size 4 -> relu -> BN   (B, 13, 4)  flatten  K = 52
   camera   (B, 4, 64, 64, 3) uint8 / 255 -> (B, 64, 64, 12) frames x RGB
-           conv2d 16 4x4 stride 4 -> BN -> relu    (B, 16, 16, 16)
-           conv2d 32 2x2 stride 2 -> BN -> relu    (B, 8, 8, 32)
-           conv2d 32 2x2 stride 2 -> BN -> relu    (B, 4, 4, 32)  flatten  K = 512
+           conv2d 16 4x4 stride 4 -> relu -> BN    (B, 16, 16, 16)
+           conv2d 32 2x2 stride 2 -> relu -> BN    (B, 8, 8, 32)
+           conv2d 32 2x2 stride 2 -> relu -> BN    (B, 4, 4, 32)  flatten  K = 512
 
 The flattened blocks are concatenated in canonical sensor order into the fused
 state; Sensor Dropout multiplies block i by alpha_c * delta_c^(i) (section 4), the
 "standard dropout" baseline applies inverted Dropout to the fused state instead.
-Then [fused, extra] (extra = the action for a critic) -> fc 200 relu -> fc 200 relu
--> linear head. Convolutions have no bias (batch norm's shift replaces it).
+Then fused -> fc 200 relu -> [., extra] -> fc 200 relu -> linear head, where extra
+is the action of a critic: it joins at the second layer, as in DDPG (Lillicrap et
+al. 2016), so that 512 camera features do not drown its two inputs. Convolutions have no bias (batch norm's shift replaces it).
 Batch norm keeps running mean/var in a separate `bn_state` pytree: train mode
 normalises with batch statistics and returns updated running statistics, eval mode
 uses the running statistics and returns `bn_state` unchanged.
@@ -101,7 +102,7 @@ def feature_width(sensor: str) -> int:
   return _conv_out(64, CAMERA_CONVS) ** 2 * CAMERA_CONVS[-1][2]
 
 
-def _param_specs(sensors, convs, n_fused: int, hidden: int, head_size: int,
+def _param_specs(sensors, convs, n_fused: int, n_extra: int, hidden: int, head_size: int,
                  head_init_scale: float) -> list:
   """Static list of (path, shape, uniform bound) for every random weight.
 
@@ -118,7 +119,7 @@ def _param_specs(sensors, convs, n_fused: int, hidden: int, head_size: int,
       specs.append(((s, f"conv{i}", "w"), (kernel,) * ndim + (in_channels, filters),
                     np.sqrt(6.0 / fan_in)))
       in_channels = filters
-  for name, n_in, n_out in (("fc0", n_fused, hidden), ("fc1", hidden, hidden)):
+  for name, n_in, n_out in (("fc0", n_fused, hidden), ("fc1", hidden + n_extra, hidden)):
     specs += [((name, "w"), (n_in, n_out), 1 / np.sqrt(n_in)), ((name, "b"), (n_out,), 1 / np.sqrt(n_in))]
   specs += [(("head", "w"), (hidden, head_size), head_init_scale),
             (("head", "b"), (head_size,), head_init_scale)]
@@ -178,7 +179,14 @@ def batch_norm(params: Params, state: Params, x: jax.Array, train: bool,
 
 
 def _extractor_apply(params, state, x, convs, train, momentum):
-  """Runs conv -> BN -> relu layers on channels-last x; returns (flat (B, K), state)."""
+  """Runs conv -> relu -> BN layers on channels-last x; returns (flat (B, K), state).
+
+  Batch norm after the relu keeps the flattened features zero-mean. With conv -> BN -> relu
+  the 512 camera features are all >= 0 and much alike across frames, so Adam moves all of
+  a hidden unit's 512 weights the same way each step; the actor's pre-tanh outputs then
+  drift by about lr * 512 * 0.4 per update and saturate within a hundred updates, for
+  every observation alike (measured: steering and throttle stuck at +-1).
+  """
   ndim = x.ndim - 2
   spatial = "HW"[:ndim] if ndim == 2 else "W"
   dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
@@ -186,8 +194,8 @@ def _extractor_apply(params, state, x, convs, train, momentum):
   for i, (_, stride, _) in enumerate(convs):
     x = jax.lax.conv_general_dilated(x, params[f"conv{i}"]["w"], (stride,) * ndim, "VALID",
                                      dimension_numbers=dims)
-    x, new_state[f"bn{i}"] = batch_norm(params[f"bn{i}"], state[f"bn{i}"], x, train, momentum)
     x = jax.nn.relu(x)
+    x, new_state[f"bn{i}"] = batch_norm(params[f"bn{i}"], state[f"bn{i}"], x, train, momentum)
   return x.reshape(x.shape[0], -1), new_state
 
 
@@ -218,8 +226,8 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
   Args:
     sensors: non-empty subset of SENSORS in canonical order.
     head_size: width of the linear output.
-    extra_size: width of an extra input concatenated after the fused state (the
-      action, for a critic); 0 for none.
+    extra_size: width of an extra input that joins at the second hidden layer (the
+      action, for a critic, as in DDPG: Lillicrap et al. 2016); 0 for none.
     hidden: units of each of the two fully connected relu layers.
     bn_momentum: batch-norm running-statistics momentum in [0, 1).
     dropout_rate: standard inverted-Dropout rate on the fused state, used only
@@ -238,7 +246,7 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
   widths = tuple(feature_width(s) for s in sensors)
   convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
 
-  specs = _param_specs(sensors, convs, sum(widths) + extra_size, hidden, head_size, head_init_scale)
+  specs = _param_specs(sensors, convs, sum(widths), extra_size, hidden, head_size, head_init_scale)
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
     params, bn_state = _bn_init(sensors, convs)
@@ -268,8 +276,9 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
     return fused
 
   def trunk(params: Params, fused: jax.Array, extra: jax.Array | None = None):
-    x = fused if extra is None else jnp.concatenate([fused, extra], axis=-1)  # (B, sum K + E)
-    x = jax.nn.relu(x @ params["fc0"]["w"] + params["fc0"]["b"])
+    x = jax.nn.relu(fused @ params["fc0"]["w"] + params["fc0"]["b"])
+    if extra is not None:  # the action joins after the first layer, beside 200 units, not 574 features
+      x = jnp.concatenate([x, extra], axis=-1)  # (B, hidden + E)
     last = jax.nn.relu(x @ params["fc1"]["w"] + params["fc1"]["b"])
     return last @ params["head"]["w"] + params["head"]["b"], last
 

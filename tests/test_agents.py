@@ -271,3 +271,29 @@ def test_meta_controller_shapes_gradients_and_objective():
   actions = rng.uniform(-1, 1, (10, 3, 2)).astype(np.float32)
   np.testing.assert_array_equal(jax.jit(networks.meta_select)(logits, actions),
                                 actions[np.arange(10), np.argmax(logits, -1)])
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_preact_penalty_pulls_a_saturated_policy_back(algo):
+  """With the policy head biased to tanh saturation, the Q term's gradient on the head bias
+  vanishes; preact_reg > 0 gives a gradient that shrinks the pre-tanh output."""
+  name = "actor" if algo == "ddpg" else "mu"
+  loss_name = "actor" if algo == "ddpg" else "loss"
+  grads = {}
+  for reg in (0.0, 1e-3):
+    config = agents.AgentConfig(algo=algo, hidden=16, preact_reg=reg)
+    agent = agents.make_agent(config, ("physical", "laser"))
+    state = agent.init(jax.random.PRNGKey(0))
+    params = jax.tree_util.tree_map(lambda x: x, state.params)
+    params[name]["head"]["b"] = jnp.full_like(params[name]["head"]["b"], 8.0)  # tanh(8) = 1 - 2e-7
+    state = dataclasses.replace(state, params=params)
+    batch = _batch(0)
+    mask = jnp.ones((8, 2), bool)
+    key = jax.random.PRNGKey(1)
+    if algo == "ddpg":
+      fn = lambda p: agent.loss_fns[loss_name](p, state, batch, mask, key)[0]
+    else:
+      fn = lambda p: agent.loss_fns[loss_name](p, state, batch, mask, key, key)[0]
+    grads[reg] = np.asarray(jax.grad(fn)(state.params)[name]["head"]["b"])
+  assert np.abs(grads[0.0]).max() < 1e-4, grads[0.0]
+  assert np.all(grads[1e-3] > 1e-3), grads[1e-3]  # gradient descent lowers the bias toward 0

@@ -90,9 +90,9 @@ def test_extractor_matches_numpy_in_eval_mode(sensor):
     convs = networks.CAMERA_CONVS
   for i, (_, stride, _) in enumerate(convs):
     x = _np_conv(x, np.asarray(params[sensor][f"conv{i}"]["w"]), stride)
+    x = np.maximum(x, 0)
     st, p = bn[sensor][f"bn{i}"], params[sensor][f"bn{i}"]
     x = (x - st["mean"]) / np.sqrt(st["var"] + networks.BN_EPS) * p["scale"] + p["bias"]
-    x = np.maximum(x, 0)
   np.testing.assert_allclose(features[sensor], x.reshape(2, -1), rtol=2e-4, atol=2e-5)
 
 

@@ -49,6 +49,10 @@ class AgentConfig:
   """Added to the sigmoid diagonal of NAF's L so that P = L L^T is positive definite."""
   head_init_scale: float = 3e-3
   """Output layers start in U(-scale, scale)."""
+  preact_reg: float = 1e-3
+  """Weight of mean ||z||^2 on the policy's pre-tanh output z in the actor (NAF: mu) loss.
+  Adam moves a saturated tanh policy nowhere (its gradient vanishes); the penalty pulls it
+  back, so that steering and throttle do not stick at +-1 early in training. 0 disables it."""
 
   def validate(self, num_sensors: int = 3) -> "AgentConfig":
     """Raises ValueError naming the bad field; returns self."""
@@ -70,6 +74,8 @@ class AgentConfig:
       raise ValueError(f"bn_momentum must be in [0, 1), got {self.bn_momentum}")
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
+    if not self.preact_reg >= 0:
+      raise ValueError(f"preact_reg must be >= 0, got {self.preact_reg}")
     if self.aux_weight > 0 and self.dropout != "sensor":
       raise ValueError("aux_weight > 0 needs dropout='sensor': the auxiliary loss aligns "
                        f"Sensor Dropout sub-policies, got dropout={self.dropout!r}")
@@ -186,6 +192,11 @@ def dropout_keys(key: PRNGKey, config: AgentConfig, count: int) -> list:
   if config.dropout != "standard":
     return [None] * count
   return list(jax.random.split(key, count))
+
+
+def preact_penalty(pre: jax.Array, weight: jax.Array, coef: float) -> jax.Array:
+  """coef * weighted mean over the batch of ||pre||^2 (pre: (B, A) pre-tanh policy outputs)."""
+  return coef * weighted_mean(jnp.sum(jnp.square(pre), axis=-1), weight)
 
 
 def weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:

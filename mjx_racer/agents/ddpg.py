@@ -2,12 +2,12 @@
 auxiliary loss of section 4.
 
 Networks: actor mu(s) = tanh(net(s)) and critic Q(s, a) = net(s, a), each with its
-own feature extractors; the action enters the critic after the fused state.
+own feature extractors; the action enters the critic at its second hidden layer.
 One update (all with the SAME per-sample dropping configuration c_i):
   1. critic: minimise mean_i w_i (Q(s_i, a_i) - y_i)^2,
      y_i = reward_scale r_i + discount_i Q~(s'_i, mu~(s'_i))  (targets, eval mode);
-  2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux, with the updated
-     critic and stop-gradient on its parameters;
+  2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux + preact_reg * mean ||z_i||^2
+     (z the pre-tanh output), with the updated critic and stop-gradient on its parameters;
   3. targets: Polyak with tau.
 """
 
@@ -62,13 +62,15 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def actor_loss(params, state, batch: Transition, mask, key):
     """Loss of the actor; the critic's parameters are behind stop_gradient."""
-    actions, new_bn = policy(params["actor"], state.bn_state["actor"], batch.obs, mask, True, key)
+    pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
+    actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(params["critic"])
     q, _ = q_fn(critic_params, state.bn_state["critic"], batch.obs, actions, mask, True)
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (aux_term(actions, state, batch) if config.aux_weight > 0
                  else (jnp.zeros(()), jnp.full((), -1, jnp.int32)))
-    return pg_loss + aux, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
+    penalty = common.preact_penalty(pre, batch.weight, config.preact_reg)
+    return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
   def update(state: common.TrainState, batch: Transition, key: PRNGKey):
     key_mask, key_drop = jax.random.split(key)

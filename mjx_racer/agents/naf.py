@@ -7,7 +7,8 @@ auxiliary loss of section 4.
 
 Two extractor stacks, as in the paper: "mu" (tanh head, lr actor_lr) and "value"
 (head [V, L entries], lr critic_lr). The single loss is
-  mean_i w_i (Q(s_i, a_i) - y_i)^2 + L_aux,   y_i = reward_scale r_i + discount_i V~(s'_i)
+  mean_i w_i (Q(s_i, a_i) - y_i)^2 + L_aux + preact_reg * mean_i ||z_i||^2,
+  y_i = reward_scale r_i + discount_i V~(s'_i), z = mu's pre-tanh output
 (max_a Q~(s', a) = V~(s')). For L_aux, Q~(s, mu~_{c_j}(s)) uses the target V~, the
 target P~ and the full-sensor target mu~ (all sensors on); as A~ <= 0 with maximum
 at the full-sensor mu~, c* is the configuration closest to it in the P~ metric
@@ -85,7 +86,8 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     tp, tb, bn = state.target_params, state.target_bn_state, state.bn_state
     next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, mask, False)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_v)
-    mu, mu_bn = policy(params["mu"], bn["mu"], batch.obs, mask, True, key_mu)
+    mu_pre, mu_bn = mu_net.apply(params["mu"], bn["mu"], batch.obs, mask, True, dropout_key=key_mu)
+    mu = jnp.tanh(mu_pre)
     v, l, v_bn = value(params["value"], bn["value"], batch.obs, mask, True, key_value)
     q = v + advantage(batch.action, mu, l)
     td = common.weighted_mean(jnp.square(q - y), batch.weight)
@@ -95,7 +97,8 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
                    q_mean=common.weighted_mean(q, batch.weight),
                    v_mean=common.weighted_mean(v, batch.weight),
                    target_q_mean=common.weighted_mean(y, batch.weight))
-    return td + aux, ({"mu": mu_bn, "value": v_bn}, metrics)
+    penalty = common.preact_penalty(mu_pre, batch.weight, config.preact_reg)
+    return td + aux + penalty, ({"mu": mu_bn, "value": v_bn}, metrics)
 
   def update(state: common.TrainState, batch: Transition, key: PRNGKey):
     key_mask, key_drop = jax.random.split(key)
