@@ -1,0 +1,157 @@
+"""Runs the paper's 8 experiments in order and writes results/REPORT.md (host code).
+
+    python -m experiments.run_all --profile quick [--results DIR] [--only 1 3] [--jobs 2]
+    python -m experiments.run_all --profile full          # hours on a 2-core CPU
+    python -m experiments.run_all --report-only           # REPORT.md from the JSON already there
+
+All runs are trained first (results/runs/, reused when their config is unchanged), then
+each experiment reads them. An experiment that fails is reported in REPORT.md and makes
+the exit status 1; the others still run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+
+if __package__ in (None, ""):
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from experiments import common, plots  # noqa: E402
+
+EXPERIMENTS = (
+    (1, "01_training_curves", ("01_training_curves.png",)),
+    (2, "02_noise_robustness", ("02_noise_robustness.png",)),
+    (3, "03_sensor_failure", ("03_sensor_failure.png",)),
+    (4, "04_sensitivity", ("04_sensitivity.png",)),
+    (5, "05_latent_pca", ("05_latent_pca.png",)),
+    (6, "06_action_variance", ("06_action_variance.png",)),
+    (7, "07_sub_policies", ("07_sub_policies.png",)),
+    (8, "08_saliency", ("08_saliency_laser.png", "08_saliency_camera.png")),
+)
+"""(number, module / output stem, figures) of every experiment."""
+
+DIFFERENCES = """\
+- Simulator: a MuJoCo MJX car with a combined-slip tire model on our `training` / `testing` circuits,
+  not TORCS; the reward is the paper's (Lau's TORCS reward with the side-drift penalty), so scores
+  are comparable in kind but not in scale (the paper's are x1e4 over long episodes).
+- Budgets: the paper trains for millions of steps per policy; the `full` profile uses the
+  cpu-default preset (160k env steps per seed), which does not yet produce lap-completing policies
+  (see README). Claims about trained behaviour are therefore tested on weakly trained policies.
+- Sensors: our multimodal policy stacks 4 frames of every sensor (the paper's multimodal state uses
+  the current frame only).
+- Definitions we had to choose (each experiment's page says how): the meta-controller's objective
+  and data, the noise sigmas, the normalization of Fig. 4 and Fig. 7, the norm in the sensitivity
+  metric, the reference states (a scripted centerline driver, the same for every policy)."""
+
+
+def run_experiment(module: str, profile: common.Profile, results: str) -> dict:
+    """Imports experiments.<module> and runs its main; returns {'ok', 'wall_s', 'error'}."""
+    t0 = time.time()
+    try:
+        importlib.import_module(f"experiments.{module}").main(profile, results)
+        return {"ok": True, "wall_s": time.time() - t0, "error": None}
+    except Exception:  # noqa: BLE001 - report it and go on with the next experiment
+        traceback.print_exc()
+        return {"ok": False, "wall_s": time.time() - t0, "error": traceback.format_exc(limit=4)}
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=os.path.dirname(os.path.abspath(__file__)))
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _load(results: str, stem: str):
+    path = os.path.join(results, f"{stem}.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _demote(markdown: str) -> str:
+    """An experiment page without its title and with headings one level down."""
+    lines = markdown.splitlines()[1:]
+    return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
+
+
+def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
+    """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
+    lines = ["# Sensor Dropout experiments: our numbers beside the paper's", "",
+             f"Profile `{profile.name}`, commit `{_commit()}`, written {time.strftime('%Y-%m-%d %H:%M')}, "
+             f"{wall_s / 60:.1f} min for this pass; figures drawn with {plots.backend()}.", ""]
+    if profile.name == "quick":
+        lines += ["> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
+                  "circuits). These numbers only show that the pipeline works end to end; they mean nothing "
+                  "about the paper's claims. Run `make experiments` for the full profile.**", ""]
+    lines += [common.profile_note(profile, warn=False), "", "## Where we differ from the paper", "", DIFFERENCES, "",
+              "## Claims", ""]
+    rows, sections = [], []
+    for number, stem, figures in EXPERIMENTS:
+        data, st = _load(results, stem), status.get(number)
+        if st is not None and not st["ok"]:
+            rows.append([f"{number}", "experiment failed", "", "", "see below"])
+            sections.append(f"## Experiment {number}: FAILED\n\n```\n{st['error']}\n```")
+            continue
+        if data is None:
+            rows.append([f"{number}", "not run", "", "", ""])
+            sections.append(f"## Experiment {number}: not run")
+            continue
+        for c in data["claims"]:
+            rows.append([f"{number}", c["claim"], c["paper"], c["ours"], common.verdict(c["holds"])])
+        if not data["claims"]:
+            rows.append([f"{number}", "no claim measurable with this profile's runs", "", "", "not measured"])
+        with open(os.path.join(results, f"{stem}.md")) as f:
+            page = _demote(f.read())
+        took = f" ({st['wall_s']:.0f} s)" if st else ""
+        sections.append(f"## {data['title']}{took}\n\nFiles: `{stem}.json`, `{stem}.md`, "
+                        f"{', '.join(f'`{x}`' for x in figures)}.\n\n{page}")
+    lines.append(common.md_table(["exp", "claim", "paper", "ours", "verdict"], rows))
+    held = sum(r[4] == "holds" for r in rows)
+    failed = sum(r[4] == "does NOT hold" for r in rows)
+    lines += ["", f"{held} claim(s) hold, {failed} do not, {len(rows) - held - failed} not measured "
+              "in this pass.", ""] + sections
+    path = os.path.join(results, "REPORT.md")
+    with open(path, "w") as f:
+        f.write("\n".join(lines).rstrip() + "\n")
+    common.log(f"wrote {path}")
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Run the paper's experiments and write results/REPORT.md")
+    parser.add_argument("--profile", choices=sorted(common.PROFILES), default="quick")
+    parser.add_argument("--results", help=f"results folder (default ${common.RESULTS_ENV} or results)")
+    parser.add_argument("--only", type=int, nargs="+", help="experiment numbers to run (default: all)")
+    parser.add_argument("--jobs", type=int, help="training processes side by side (default: the profile's)")
+    parser.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the JSON files")
+    args = parser.parse_args(argv)
+    if args.jobs is not None and args.jobs < 1:
+        raise SystemExit("--jobs must be >= 1")
+    profile, results = common.PROFILES[args.profile], common.results_dir(args.results)
+    t0, status = time.time(), {}
+    if not args.report_only:
+        common.ensure_runs(profile, results, jobs=args.jobs)
+        for number, stem, _ in EXPERIMENTS:
+            if args.only and number not in args.only:
+                continue
+            common.log(f"experiment {number}: {stem}")
+            status[number] = run_experiment(stem, profile, results)
+            common.log(f"experiment {number} {'done' if status[number]['ok'] else 'FAILED'} in "
+                       f"{status[number]['wall_s']:.0f} s")
+    report(profile, results, status, time.time() - t0)
+    common.log(f"all done in {time.time() - t0:.0f} s")
+    return 0 if all(s["ok"] for s in status.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
