@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test bench bench-gpu track-previews clean
+.PHONY: setup train test bench experiments experiments-quick bench-gpu track-previews clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,14 @@ bench-gpu:
 	rm -rf runs/bench-gpu-train
 	$(GPU_VENV)/bin/mjx-racer train --config cpu-default --out runs/bench-gpu-train
 	@tail -n 1 runs/bench-gpu-train/metrics.csv | cut -d, -f2,3 | sed 's/^/cpu-default on the GPU: env_steps,wall_time_s = /'
+
+# The paper's 8 experiments and results/REPORT.md: hours on the CPU (full profile) or minutes (quick).
+experiments: $(STAMP)
+	$(BIN)/pip install --quiet -e ".[dev,plots]"
+	$(BIN)/python -m experiments.run_all --profile full
+
+experiments-quick: $(STAMP)
+	$(BIN)/python -m experiments.run_all --profile quick
 
 clean:
 	rm -rf $(VENV) runs results

@@ -1,0 +1,162 @@
+"""Tests for experiments/: the quick pipeline (`make experiments-quick`) end to end, once per module.
+
+The module fixture runs `python -m experiments.run_all --profile quick` into a temporary
+results folder (a few minutes on 2 CPU cores with a warm JAX compilation cache); every
+test then checks what it wrote. Small pure helpers are tested directly.
+"""
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from experiments import common, plots, run_all  # noqa: E402
+
+
+def _run(args, results):
+    """Runs run_all in a subprocess, echoing its output; returns (status, output)."""
+    cmd = [sys.executable, "-m", "experiments.run_all", "--profile", "quick", "--results", results] + args
+    t0 = time.time()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")))
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("[experiments"):
+            print(f"  [{time.time() - t0:5.0f} s] {line.rstrip()}", flush=True)
+    return proc.wait(), "".join(lines)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("results"))
+    t0 = time.time()
+    status, output = _run([], path)
+    print(f"quick pipeline: {time.time() - t0:.0f} s")
+    assert status == 0, output[-6000:]
+    return path
+
+
+def _json(results, stem):
+    with open(os.path.join(results, f"{stem}.json")) as f:
+        return json.load(f)
+
+
+def test_every_experiment_writes_json_markdown_and_figures(results):
+    for number, stem, figures in run_all.EXPERIMENTS:
+        data = _json(results, stem)
+        assert data["experiment"] == number and data["profile"] == "quick"
+        assert data["claims"], f"experiment {number} states no claim"
+        for c in data["claims"]:
+            assert set(c) == {"claim", "paper", "ours", "holds"} and c["holds"] in (True, False, None)
+        assert data["figures"] == list(figures)
+        with open(os.path.join(results, f"{stem}.md")) as f:
+            page = f.read()
+        assert page.startswith("# Experiment") and "## Claims" in page and "| claim |" in page
+        for png in figures:
+            with Image.open(os.path.join(results, png)) as img:
+                assert img.width >= 200 and img.height >= 100
+                assert len(set(img.convert("L").getdata())) > 2, f"{png} is blank"
+
+
+def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
+    with open(os.path.join(results, "REPORT.md")) as f:
+        report = f.read()
+    assert "Quick profile" in report and "mean nothing" in report
+    assert "FAILED" not in report and "not run" not in report
+    for number, stem, _ in run_all.EXPERIMENTS:
+        assert f"Experiment {number} (" in report
+        for c in _json(results, stem)["claims"]:
+            assert c["claim"] in report
+    for paper_number in ("51.7", "9.8", "1.651", "94.9", "0.1177"):
+        assert paper_number in report
+
+
+def test_numbers_are_sane(results):
+    curves = _json(results, "01_training_curves")["curves"]
+    assert set(curves) == set(common.run_specs(common.QUICK))
+    for c in curves.values():
+        assert len(c["steps"]) == 4 and c["steps"] == sorted(c["steps"])
+    t1 = _json(results, "02_noise_robustness")["results"]["ddpg"]["rows"]
+    for row in t1.values():
+        assert np.isfinite(row["clean"]["score"]["mean"]) and np.isfinite(row["noisy"]["score"]["mean"])
+    t2 = _json(results, "04_sensitivity")["results"]
+    for algo in ("ddpg", "naf"):
+        for v in ("none", "sd"):
+            assert t2[algo][v]["training"]["metric"]["mean"] > 0
+    pca = _json(results, "05_latent_pca")["results"]
+    for by_variant in pca.values():
+        for shares in by_variant.values():
+            values = [shares[f"pc{i}"]["mean"] for i in (1, 2, 3)]
+            assert 0 <= values[2] <= values[1] <= values[0] <= 100 and sum(values) <= 100 + 1e-6
+    variance = _json(results, "06_action_variance")["results"]
+    assert all(v[a]["mean"] >= 0 for by in variance.values() for v in by.values() for a in ("steering", "acceleration"))
+    remaining = _json(results, "07_sub_policies")["remaining"]["ddpg"]["training"]
+    assert all(list(r) == common.CONFIGS for r in remaining.values())
+    saliency = _json(results, "08_saliency")["results"]
+    for by in saliency.values():
+        for v in by.values():
+            for s in v.values():
+                assert 0 <= s["side_share"]["mean"] <= 1 and 0 <= s["edge_overlap"]["mean"] <= 1
+
+
+def test_cached_runs_are_reused_not_retrained(results):
+    ckpt = os.path.join(common.run_dir(results, "ddpg-multi-sd"), "checkpoint.npz")
+    before = os.path.getmtime(ckpt)
+    status, output = _run(["--only", "1"], results)
+    assert status == 0, output[-3000:]
+    assert "run(s):" not in output and "training ddpg" not in output and os.path.getmtime(ckpt) == before
+
+
+def test_pooling_needs_one_architecture(results):
+    runs = {n: common.load_run(results, n) for n in ("ddpg-physical", "ddpg-multi-sd")}
+    with pytest.raises(ValueError, match="architecture"):
+        common.pool_policies(runs)
+    same = ("ddpg-multi-none", "ddpg-multi-sd")
+    pooled, owners = common.pool_policies({n: common.load_run(results, n) for n in same})
+    assert [p.seed for p in pooled] == [0, 1, 2, 3] and owners[2] == ("ddpg-multi-sd", 0)
+
+
+def test_pillow_figures_without_matplotlib(tmp_path, monkeypatch):
+    monkeypatch.setenv("MJX_RACER_PLOTS", "pillow")
+    assert plots.backend() == "pillow"
+    x = np.arange(5)
+    paths = [
+        plots.line_panels(str(tmp_path / "l.png"), [{"title": "a", "series": [{"label": "s", "x": x, "y": x ** 2}]}],
+                          "x", "y"),
+        plots.bar_panels(str(tmp_path / "b.png"), [{"title": "b", "groups": ["g1", "g2"],
+                                                    "series": [{"label": "s", "values": [1.0, -2.0]}]}], "y"),
+        plots.scatter_panels(str(tmp_path / "s.png"), [{"title": "c", "points": [{"label": "p", "x": x, "y": -x}]}],
+                             "x", "y"),
+    ]
+    for path in paths:
+        with Image.open(path) as img:
+            assert img.width >= 400 and len(set(img.convert("L").getdata())) > 2
+
+
+def test_metric_helpers():
+    sensitivity = importlib.import_module("experiments.04_sensitivity").sensitivity
+    t, per_dim = sensitivity(np.array([[3.0, 4.0, 5.0], [6.0, 8.0, 5.0]]), (10, 52, 512))
+    assert t == pytest.approx(1.5) and per_dim == pytest.approx(1.5 * np.sqrt(512 / 62))
+    pca = importlib.import_module("experiments.05_latent_pca").pca
+    points = np.random.default_rng(0).normal(size=(50, 8)) * np.arange(1, 9)
+    shares, proj = pca(points)
+    assert shares[0] > shares[1] > shares[2] and shares.sum() < 100 and proj.shape == (50, 2)
+    line = np.outer(np.arange(20.0), np.ones(4))
+    assert pca(line)[0][0] == pytest.approx(100.0)
+    drop = importlib.import_module("experiments.02_noise_robustness").drop_percent
+    assert drop(2.0, 1.0) == 50.0 and np.isnan(drop(-1.0, 0.5))
+    failure = importlib.import_module("experiments.03_sensor_failure").random_failure
+    cells = {"clean": {s: {"seed_means": [i, 2 * i]} for i, s in enumerate(common.CONFIGS)}}
+    assert failure(cells)["seed_values"] == pytest.approx([3.0, 6.0])
+    assert common.ratio(1.0, 0.0) != common.ratio(1.0, 0.0)  # NaN: no positive reference
