@@ -21,6 +21,9 @@ reset with copies of the first frame, so this reproduces its observations exactl
 
 Sampling is uniform over steps that have a successor (age >= 1) and whose stack
 predecessors are still stored (ages <= capacity - 4 once the ring has wrapped).
+`stratified_sample` (the training loop's) draws from the same range with a fixed
+number of samples per group of envs, so that devices holding slices of the envs
+each draw their own share of one minibatch.
 Weights: truncated and discarded transitions get weight 0 (their true final frame
 is not stored, or does not exist); terminated ones get discount 0. A discarded
 step still stores obs_t, the finite successor of the step before it.
@@ -254,11 +257,56 @@ def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0
   num_envs = buffer.reward.shape[1]
   total = num_sampleable(buffer)
   index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(total, 1))
-  age = 1 + index // num_envs
-  env = index % num_envs
+  return _transitions(buffer, 1 + index // num_envs, index % num_envs, total > 0, gamma)
+
+
+def num_strata(batch_size: int, num_envs: int) -> int:
+  """S = gcd(B, E): the strata of `stratified_sample` (E/S consecutive envs, B/S samples each)."""
+  return math.gcd(int(batch_size), int(num_envs))
+
+
+def stratified_sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99,
+                      shard: int | jax.Array = 0, num_shards: int = 1) -> Transition:
+  """Samples a minibatch stratified over envs; a device holding a slice of the envs draws its share.
+
+  The E envs form S = num_strata(B, E) strata of E/S consecutive envs; stratum s
+  gives samples s*B/S ... (s+1)*B/S - 1, each uniform (with replacement) over the
+  stratum's sampleable (age, env) pairs. The strata are equal, so every pair is
+  as likely to be drawn as with `sample`; only the count per stratum is fixed.
+  With num_shards > 1 the buffer holds shard `shard` of the envs (E/num_shards
+  consecutive envs) and the result is that shard's B/num_shards slice of the
+  minibatch the whole buffer gives for the same key: the same transitions in
+  the same order, whatever num_shards (which must divide S).
+
+  Args:
+    buffer: the ring buffer, or one shard of it (E/num_shards envs).
+    key: PRNG key, the same on every shard.
+    batch_size: B of the whole minibatch (Python int).
+    gamma: discount factor put in `discount` for non-terminal transitions.
+    shard: index of this shard (traced inside shard_map: lax.axis_index).
+    num_shards: number of shards the envs are split into (Python int).
+
+  Returns:
+    Transition with leading dim B/num_shards; every weight is 0 while nothing can be sampled.
+  """
+  num_envs = buffer.reward.shape[1] * num_shards
+  strata = num_strata(batch_size, num_envs)
+  if strata % num_shards:
+    raise ValueError(f"num_shards {num_shards} must divide both batch_size {batch_size} and num_envs {num_envs}")
+  envs_per, samples_per, share = num_envs // strata, batch_size // strata, batch_size // num_shards
+  pairs = _max_age(buffer) * envs_per  # sampleable pairs of one stratum
+  index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(pairs, 1))
+  index = jax.lax.dynamic_slice_in_dim(index, shard * share, share)
+  env = (jnp.arange(share) // samples_per) * envs_per + index % envs_per  # local env of each sample
+  return _transitions(buffer, 1 + index // envs_per, env, pairs > 0, gamma)
+
+
+def _transitions(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, any_valid: jax.Array,
+                 gamma: float) -> Transition:
+  """The transitions at ages (B,) >= 1 of envs (B,); weight 0 for truncated ones or when nothing is valid."""
   slot = _slot(buffer, age)
   done = buffer.done[slot, env]
-  weight = (total > 0) & ~buffer.truncation[slot, env]
+  weight = any_valid & ~buffer.truncation[slot, env]
   return Transition(
       obs=_gather_obs(buffer, age, env),
       action=buffer.action[slot, env],

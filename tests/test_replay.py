@@ -79,17 +79,14 @@ def test_wrap_around_matches_python_list():
   assert int(buf.count) == 27 and int(buf.insert_pos) == 27 % CAPACITY
 
 
-@pytest.mark.parametrize("num_steps", [7, 40])
-def test_rebuilt_stacks_equal_env_stacks(num_steps):
-  records, steps = _simulate(num_steps, seed=num_steps)
-  buf = _fill(steps)
-  batch = jax.jit(replay.sample, static_argnums=2)(buf, jax.random.key(1), 1500)
+def _check_against_records(batch, records) -> list:
+  """Asserts every sampled transition is the simulated one; returns the (t, env) of each sample."""
   batch = jax.tree_util.tree_map(np.asarray, batch)
-  seen = set()
-  for i in range(1500):
+  seen = []
+  for i in range(batch.reward.shape[0]):
     uid = int(batch.obs["physical"][i, 0])
     rec = records[uid]
-    seen.add((rec["t"], rec["e"]))
+    seen.append((rec["t"], rec["e"]))
     for k in ("physical", "laser", "camera"):
       np.testing.assert_array_equal(batch.obs[k][i], rec["obs"][k])
     np.testing.assert_array_equal(batch.action[i], rec["action"])
@@ -99,11 +96,62 @@ def test_rebuilt_stacks_equal_env_stacks(num_steps):
       nxt = records[("next", rec["t"], rec["e"])]
       for k in ("physical", "laser", "camera"):
         np.testing.assert_array_equal(batch.next_obs[k][i], nxt[k])
-  # Exactly the valid range is sampled: no newest step, no step missing predecessors.
+  return seen
+
+
+def _valid_range(num_steps) -> set:
+  """(t, env) of every sampleable step: no newest step, no step missing stack predecessors."""
   newest = num_steps - 1
   oldest = 0 if num_steps <= CAPACITY else num_steps - CAPACITY + STACK - 1
-  expected = {(t, e) for t in range(oldest, newest) for e in range(NUM_ENVS)}
-  assert seen == expected
+  return {(t, e) for t in range(oldest, newest) for e in range(NUM_ENVS)}
+
+
+@pytest.mark.parametrize("num_steps", [7, 40])
+def test_rebuilt_stacks_equal_env_stacks(num_steps):
+  records, steps = _simulate(num_steps, seed=num_steps)
+  batch = jax.jit(replay.sample, static_argnums=2)(_fill(steps), jax.random.key(1), 1500)
+  assert set(_check_against_records(batch, records)) == _valid_range(num_steps)
+
+
+@pytest.mark.parametrize("num_steps", [7, 40])
+def test_stratified_sample_draws_valid_transitions_a_fixed_number_per_env(num_steps):
+  records, steps = _simulate(num_steps, seed=num_steps)
+  batch = jax.jit(replay.stratified_sample, static_argnums=2)(_fill(steps), jax.random.key(1), 1500)
+  seen = _check_against_records(batch, records)
+  assert set(seen) == _valid_range(num_steps)
+  assert [e for _, e in seen] == [e for e in range(NUM_ENVS) for _ in range(1500 // NUM_ENVS)]  # strata in order
+
+
+def _random_buffer(num_envs, steps=30, capacity=16):
+  rng = np.random.default_rng(num_envs)
+  example = dict(physical=np.zeros(3, np.float32), laser=np.zeros((STACK, 5), np.float32))
+  buf, insert = replay.init(capacity, num_envs, example), jax.jit(replay.insert)
+  for _ in range(steps):
+    buf = insert(buf, replay.StepData(
+        obs=dict(physical=rng.normal(size=(num_envs, 3)).astype(np.float32),
+                 laser=rng.normal(size=(num_envs, STACK, 5)).astype(np.float32)),
+        action=rng.uniform(-1, 1, (num_envs, 2)), reward=rng.normal(size=num_envs),
+        done=rng.random(num_envs) < 0.1, truncation=rng.random(num_envs) < 0.1, is_first=rng.random(num_envs) < 0.2))
+  return buf
+
+
+@pytest.mark.parametrize("num_envs, batch_size, shard_counts", [(8, 4, (2, 4)), (6, 12, (2, 3, 6)), (4, 16, (2, 4))])
+def test_stratified_sample_of_env_shards_is_a_slice_of_the_whole_minibatch(num_envs, batch_size, shard_counts):
+  """A device holding envs [d E/D, (d+1) E/D) draws minibatch samples [d B/D, (d+1) B/D) exactly."""
+  buf, key = _random_buffer(num_envs), jax.random.key(7)
+  sample = jax.jit(replay.stratified_sample, static_argnames=("batch_size", "num_shards"))
+  whole = sample(buf, key, batch_size=batch_size)
+  assert float(whole.weight.sum()) > 0
+  for shards in shard_counts:
+    per = num_envs // shards
+    parts = [sample(
+        dataclasses.replace(buf, **{f: jax.tree_util.tree_map(lambda x: x[:, d * per:(d + 1) * per], getattr(buf, f))
+                                    for f in ("frames", "action", "reward", "done", "truncation", "is_first")}),
+        key, batch_size=batch_size, shard=d, num_shards=shards) for d in range(shards)]
+    joined = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, joined, whole)
+  with pytest.raises(ValueError, match="must divide both batch_size"):
+    replay.stratified_sample(buf, key, batch_size + 1, num_shards=2)
 
 
 def test_cannot_sample_empty_gives_zero_weight():
