@@ -1,15 +1,18 @@
 """Off-policy training loop (DDPG or NAF, with or without Sensor Dropout), fully jitted per chunk.
 
-Outline (K seeds are vmapped; one seed shown):
+Outline (K seeds are vmapped; one seed shown; D devices on a 1-D mesh, axis "dev"):
 
   carry = init_carry(key)                         # agent, replay, N env states, OU, masks, keys
   for chunk in range(num_chunks):                 # Python: logging, evaluation, checkpoints only
     carry, summary = train_chunk(carry, chunk)    # jit: lax.scan of chunk_steps train_step's
       train_step:                                 # one vectorized step of all N envs
-        a = act_batch(params, obs, mask) + noise_scale(t) * OU   (uniform random during warmup)
-        env.step (vmapped) -> replay.insert -> episode stats
-        auto-reset of finished envs (fresh random-start state, new mask, OU zeroed)
-        U x update_step: replay.sample -> agent.update          (after warmup)
+        make_draws: OU increment, warm-up actions, reset keys, masks of all N envs
+        env_step (shard_map: each device its N/D envs and its slice of the replay ring):
+          a = act_batch(params, obs, mask) + noise_scale(t) * OU   (uniform random during warmup)
+          env.step (vmapped) -> replay.insert -> episode stats
+          auto-reset of finished envs (fresh random-start state, new mask, OU zeroed)
+          its B/D share of each of the U minibatches (replay.stratified_sample)
+        U x update_step: agent.update on the whole minibatch       (after warmup)
     evaluate(train_state)                         # jit: one deterministic episode, all sensors on
 
 Exploration: OU noise per env (theta, sigma, long-run accelerator mean
@@ -19,6 +22,29 @@ drawn from P at every reset (the updates draw their own per-sample masks).
 Keys: seed k starts from fold_in(PRNGKey(S), k); the carry's key is split at each
 step and the used halves are never stored back, so a run resumed from a checkpoint
 (taken at a chunk boundary) continues bit for bit.
+
+Devices (`--devices D`, default all; under jax.distributed the devices of every
+process): every env-indexed leaf of the carry (env states, OU, masks, episode
+stats, the replay ring's env axis) is split into D blocks of N/D consecutive envs;
+parameters, optimizer state, the key and the ring pointer are replicated. The run
+does not depend on D but through floating-point reduction order:
+- the step's randomness is drawn for all N envs at once as global arrays and split
+  with the envs (threefry is partitionable: env i gets the same numbers however the
+  array is split); nothing inside the shard_map draws;
+- the minibatch is stratified over envs (replay.stratified_sample: S = gcd(B, N)
+  strata of N/S envs with B/S samples each) from one key on every device, so device
+  d draws exactly samples d*B/D .. (d+1)*B/D - 1 of the minibatch one device would
+  draw; D must therefore divide both N and B (make_mesh says so otherwise);
+- the update runs on the whole minibatch, split over the devices with the parameters
+  replicated, under jit's SPMD partitioner rather than inside shard_map. It turns
+  the gradient of a minibatch mean into per-device partial sums plus an all-reduce
+  (what lax.pmean of per-device gradients does) and does the same for every other
+  minibatch reduction the agents make: batch-norm statistics, weighted means (a
+  truncated sample weighs 0) and the best configuration of the auxiliary loss. A
+  per-device loss with pmean'd gradients would compute those from B/D samples, and
+  the run would depend on D.
+Checkpoints hold whole (gathered) arrays, so a run resumes on any D; under
+jax.distributed every process runs the same loop and only process 0 writes RUN.
 
 Status: `main` returns 0 when training completes and 130 after Ctrl-C (SIGINT),
 which finishes the running chunk, writes a checkpoint and exits; `--resume RUN`
@@ -35,6 +61,7 @@ config.json and the rewritten metrics.csv are replaced atomically.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
@@ -49,6 +76,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from mujoco import mjx
 
 from mjx_racer import agents, checkpoint, config as config_lib, replay, sensor_dropout
 from mjx_racer.agents import TrainState
@@ -59,6 +89,8 @@ from mjx_racer.types import PRNGKey
 
 INTERRUPTED = 130
 DIVERGED = 3
+AXIS = "dev"
+"""Name of the device-mesh axis the envs, the replay ring and the minibatch are split over."""
 
 
 @jax.tree_util.register_dataclass
@@ -100,10 +132,11 @@ class Trainer:
   """Jitted pieces of a run, all over a leading seed axis K.
 
   Attributes:
-    init: keys (K, 2) -> Carry with leading K.
-    chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)}).
+    init: keys (K, 2) -> Carry with leading K, laid out on the mesh.
+    chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
     evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps}: (K,).
     agent, env, eval_env: the built objects.
+    layout: the device mesh and where each Carry leaf lies on it.
   """
 
   init: Callable
@@ -112,6 +145,7 @@ class Trainer:
   agent: agents.Agent
   env: object
   eval_env: object
+  layout: "Layout"
 
 
 def seed_keys(config: config_lib.TrainConfig) -> jax.Array:
@@ -156,44 +190,91 @@ def make_init(config, agent, env) -> Callable:
   return init_carry
 
 
-def make_update_step(config, agent) -> Callable:
-  """The gradient-update scan body: ((TrainState, buffer), key) -> (.., metrics)."""
-  def update_step(ts_buf, key):
-    train_state, buffer = ts_buf
-    key_sample, key_update = jax.random.split(key)
-    batch = replay.sample(buffer, key_sample, config.agent.batch_size, config.agent.gamma)
-    train_state, metrics = agent.update(train_state, batch, key_update)
-    metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items() if k != "best_config"}
-    return (train_state, buffer), metrics
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StepDraws:
+  """The randomness of one vectorized step, drawn for all N envs at once (global arrays split over
+  devices with the envs, so env i gets the same numbers on any device count).
 
-  return update_step
+  Attributes:
+    ou: (N, 2) Ornstein-Uhlenbeck state after this step's increment.
+    noise: (N, 2) exploration noise (OU state times the decayed scale).
+    uniform: (N, 2) warm-up actions, uniform in [-1, 1].
+    reset_keys: (N, 2) key of each env's reset should this step end its episode.
+    masks: (N, M) bool acting dropping configuration of the episode such a reset starts.
+  """
 
-
-def _updates(config, agent, train_state, buffer, key, learning):
-  """U updates when learning (lax.cond), else the state unchanged and zero metrics."""
-  update_step = make_update_step(config, agent)
-  keys = jax.random.split(key, config.updates_per_step)
-
-  def run(ts):
-    (ts, _), metrics = jax.lax.scan(update_step, (ts, buffer), keys)
-    return ts, jax.tree_util.tree_map(jnp.mean, metrics)
-
-  shapes = jax.eval_shape(run, train_state)[1]
-  skip = lambda ts: (ts, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
-  return jax.lax.cond(learning, run, skip, train_state)
+  ou: jax.Array
+  noise: jax.Array
+  uniform: jax.Array
+  reset_keys: jax.Array
+  masks: jax.Array
 
 
-def _explore(config, agent, carry: Carry, t, key):
-  """(new OU state (N, 2), action (N, 2)): policy + decayed OU noise, or uniform during warmup."""
-  key_noise, key_random = jax.random.split(key)
-  env_steps = t * config.num_envs
-  scale = agents.noise_scale(env_steps, config.noise_start, config.noise_end, config.noise_decay_steps)
+@dataclasses.dataclass(frozen=True)
+class Layout:
+  """How one seed's Carry lies on the device mesh.
+
+  Attributes:
+    mesh: 1-D jax.sharding.Mesh, axis AXIS, D devices.
+    specs: Carry of PartitionSpecs (one seed, no seed axis): env-indexed leaves split over AXIS.
+  """
+
+  mesh: Mesh
+  specs: Carry
+
+  def shardings(self, seed_axis: bool = True) -> Carry:
+    """Carry of NamedShardings, with the leading seed axis of the jitted functions' carry or without."""
+    lead = (None,) if seed_axis else ()
+    return jax.tree_util.tree_map(lambda s: NamedSharding(self.mesh, P(*lead, *s)), self.specs,
+                                  is_leaf=lambda x: isinstance(x, P))
+
+
+def _leaf_spec(path, _) -> P:
+  """Replicated: agent state, key, ring pointer; split over AXIS: the env axis of everything else."""
+  name = jax.tree_util.keystr(path)
+  if name.startswith((".train_state", ".key", ".buffer.insert_pos", ".buffer.count")):
+    return P()
+  return P(None, AXIS) if name.startswith(".buffer") else P(AXIS)
+
+
+def make_mesh(config: config_lib.TrainConfig, devices: int | None = None) -> Mesh:
+  """The 1-D device mesh of a run; ValueError when the envs or the minibatch cannot be split.
+
+  Args:
+    config: validated TrainConfig.
+    devices: D, None = every device (jax.device_count(): the local ones, or those of all
+      processes under jax.distributed, D / process_count from each).
+  Returns:
+    Mesh over D devices, axis AXIS.
+  """
+  available, processes = jax.device_count(), jax.process_count()
+  d = available if devices is None else devices
+  if not (isinstance(d, int) and 1 <= d <= available):
+    raise ValueError(f"--devices must be between 1 and the {available} available device(s), got {d!r}")
+  per_process = d // processes
+  if per_process * processes != d or per_process > jax.local_device_count():
+    raise ValueError(f"--devices {d} must be a multiple of the {processes} processes, at most "
+                     f"{jax.local_device_count()} per process")
+  for name, value, what in (("num_envs", config.num_envs, "steps num_envs / devices envs"),
+                            ("batch_size", config.agent.batch_size, "samples batch_size / devices of each minibatch")):
+    if value % d:
+      raise ValueError(f"{name} ({value}) must be divisible by the device count {d}: each device {what}; "
+                       f"choose another --devices or --{name.replace('_', '-')}")
+  chosen = [dev for p in range(processes)
+            for dev in sorted((x for x in jax.devices() if x.process_index == p), key=lambda x: x.id)[:per_process]]
+  return Mesh(np.array(chosen), (AXIS,))
+
+
+def make_draws(config, ou: jax.Array, t, key: PRNGKey) -> StepDraws:
+  """This step's StepDraws for all N envs (t = global vectorized step)."""
+  n = config.num_envs
+  key_noise, key_random, key_reset, key_mask = jax.random.split(key, 4)
+  scale = agents.noise_scale(t * n, config.noise_start, config.noise_end, config.noise_decay_steps)
   mean = jnp.array([0.0, config.ou_mean_accel], jnp.float32)
-  ou, noise = agents.ou_step(carry.ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
-  policy = agent.act_batch(carry.train_state, carry.env_state.obs, carry.mask)
-  uniform = jax.random.uniform(key_random, policy.shape, minval=-1.0, maxval=1.0)
-  action = jnp.where(env_steps >= config.warmup_steps, jnp.clip(policy + noise, -1.0, 1.0), uniform)
-  return ou, action
+  ou, noise = agents.ou_step(ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
+  return StepDraws(ou=ou, noise=noise, uniform=jax.random.uniform(key_random, (n, 2), minval=-1.0, maxval=1.0),
+                   reset_keys=jax.random.split(key_reset, n), masks=_acting_masks(config, key_mask, n))
 
 
 def _nonfinite_step(state: State) -> jax.Array:
@@ -211,13 +292,16 @@ def _all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
 
 
-def make_train_step(config, agent, env) -> Callable:
-  """The env-step scan body: (Carry, t) -> (Carry, per-step metrics); t = global vectorized step."""
-  n = config.num_envs
+def make_env_step(config, agent, env, num_shards: int) -> Callable:
+  """The per-device part of a train step, run inside shard_map on a device's N/D envs and replay slice.
 
-  def train_step(carry: Carry, t):
-    key, key_act, key_reset, key_mask, key_update = jax.random.split(carry.key, 5)
-    ou, action = _explore(config, agent, carry, t, key_act)
+  (Carry, StepDraws, t, sample keys (U, 2)) -> (Carry, minibatch shares (U, B/D, ...), per-env
+  (reward, done, non-finite) (N/D,)); the Carry's train_state is read, not changed.
+  """
+  def env_step(carry: Carry, draws: StepDraws, t, sample_keys):
+    policy = agent.act_batch(carry.train_state, carry.env_state.obs, carry.mask)
+    warm = t * config.num_envs >= config.warmup_steps
+    action = jnp.where(warm, jnp.clip(policy + draws.noise, -1.0, 1.0), draws.uniform)
     state = jax.vmap(env.step)(carry.env_state, action)
     bad = _nonfinite_step(state)
     done = (state.done > 0) | bad
@@ -228,18 +312,66 @@ def make_train_step(config, agent, env) -> Callable:
     ret = carry.episode_return + reward
 
     def reset_done(s):
-      return _where_done(done, jax.vmap(env.reset)(jax.random.split(key_reset, n)), s)
+      return _where_done(done, jax.vmap(env.reset)(draws.reset_keys), s)
 
     env_state = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, state)
-    learning = t * n >= config.warmup_steps
-    train_state, metrics = _updates(config, agent, carry.train_state, buffer, key_update, learning)
     carry = dataclasses.replace(
-        carry, train_state=train_state, buffer=buffer, env_state=env_state, ou=agents.ou_reset(ou, done),
-        mask=jnp.where(done[:, None], _acting_masks(config, key_mask, n), carry.mask), is_first=done,
+        carry, buffer=buffer, env_state=env_state, ou=agents.ou_reset(draws.ou, done),
+        mask=jnp.where(done[:, None], draws.masks, carry.mask), is_first=done,
         episode_return=jnp.where(done, 0.0, ret), last_return=jnp.where(done, ret, carry.last_return),
         last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
         last_progress=jnp.where(done, state.metrics["progress"], carry.last_progress),
-        episodes=carry.episodes + done.astype(jnp.int32), key=key)
+        episodes=carry.episodes + done.astype(jnp.int32))
+    shard = jax.lax.axis_index(AXIS)
+    batches = jax.vmap(lambda k: replay.stratified_sample(buffer, k, config.agent.batch_size, config.agent.gamma,
+                                                          shard, num_shards))(sample_keys)
+    return carry, batches, (reward, done, bad)
+
+  return env_step
+
+
+def make_update_step(config, agent) -> Callable:
+  """The gradient-update scan body: (TrainState, (minibatch (B, ...), key)) -> (TrainState, metrics)."""
+  def update_step(train_state, batch_key):
+    batch, key = batch_key
+    train_state, metrics = agent.update(train_state, batch, key)
+    metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items() if k != "best_config"}
+    return train_state, metrics
+
+  return update_step
+
+
+def _updates(config, agent, train_state, batches, keys, learning):
+  """U updates on batches (U, B, ...) when learning (lax.cond), else the state unchanged and zero metrics."""
+  update_step = make_update_step(config, agent)
+
+  def run(ts):
+    ts, metrics = jax.lax.scan(update_step, ts, (batches, keys))
+    return ts, jax.tree_util.tree_map(jnp.mean, metrics)
+
+  shapes = jax.eval_shape(run, train_state)[1]
+  skip = lambda ts: (ts, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
+  return jax.lax.cond(learning, run, skip, train_state)
+
+
+def make_train_step(config, agent, env, layout: Layout) -> Callable:
+  """The env-step scan body: (Carry, t) -> (Carry, per-step metrics); t = global vectorized step."""
+  mesh, env_spec = layout.mesh, P(AXIS)
+  env_step = jax.shard_map(make_env_step(config, agent, env, mesh.size), mesh=mesh,
+                           in_specs=(layout.specs, env_spec, P(), P()),
+                           out_specs=(layout.specs, P(None, AXIS), env_spec), check_vma=False)
+  split_envs, carry_shardings = NamedSharding(mesh, env_spec), layout.shardings(seed_axis=False)
+
+  def train_step(carry: Carry, t):
+    key, key_draws, key_update = jax.random.split(carry.key, 3)
+    draws = jax.lax.with_sharding_constraint(make_draws(config, carry.ou, t, key_draws), split_envs)
+    keys = jax.vmap(jax.random.split)(jax.random.split(key_update, config.updates_per_step))  # (U, 2, 2)
+    sample_keys, update_keys = keys[:, 0], keys[:, 1]
+    carry, batches, (reward, done, bad) = env_step(carry, draws, t, sample_keys)
+    learning = t * config.num_envs >= config.warmup_steps
+    train_state, metrics = _updates(config, agent, carry.train_state, batches, update_keys, learning)
+    carry = jax.lax.with_sharding_constraint(dataclasses.replace(carry, train_state=train_state, key=key),
+                                             carry_shardings)
     metrics.update(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(reward),
                    nonfinite_steps=jnp.sum(bad).astype(jnp.float32), learn_steps=learning.astype(jnp.float32))
     return carry, metrics
@@ -253,9 +385,9 @@ def _finished_mean(x: jax.Array, episodes: jax.Array) -> jax.Array:
   return jnp.where(jnp.any(ok), jnp.sum(jnp.where(ok, x, 0.0)) / jnp.maximum(jnp.sum(ok), 1), jnp.nan)
 
 
-def make_train_chunk(config, agent, env) -> Callable:
+def make_train_chunk(config, agent, env, layout: Layout) -> Callable:
   """(Carry, chunk index) -> (Carry, chunk summary of scalars) for one seed."""
-  train_step = make_train_step(config, agent, env)
+  train_step = make_train_step(config, agent, env, layout)
 
   def train_chunk(carry: Carry, chunk):
     ts = chunk * config.chunk_steps + jnp.arange(config.chunk_steps)
@@ -314,27 +446,56 @@ def _over_seeds(fn: Callable, seeds: int, extra_args: int = 0) -> Callable:
   return single
 
 
-def make_trainer(config: config_lib.TrainConfig, track_json: str) -> Trainer:
-  """Builds env, agent and the jitted init / chunk / evaluate.
+def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int | None = None) -> Trainer:
+  """Builds env, agent, the device mesh and the jitted init / chunk / evaluate.
 
-  Cached per device-side configuration and track: host-only fields (steps and the
-  log / eval / checkpoint intervals) do not rebuild or recompile anything.
+  Cached per device-side configuration, track and mesh: host-only fields (steps and
+  the log / eval / checkpoint intervals) do not rebuild or recompile anything.
+
+  Args:
+    config: validated TrainConfig.
+    track_json: the track's JSON dict as a string (json.dumps(..., sort_keys=True)).
+    devices: D devices of the mesh (make_mesh; None = all); ValueError when N or B cannot be split.
   """
   host_only = dict(steps=0, log_every=0, eval_every=0, checkpoint_every=0)
-  return _make_trainer(dataclasses.replace(config, **host_only), track_json)
+  config = dataclasses.replace(config, **host_only)
+  return _make_trainer(config, track_json, make_mesh(config, devices))
+
+
+@contextlib.contextmanager
+def _mjx_model_on_a_local_device():
+  """Host only: mjx.put_model puts the model on jax.devices()[0], which under jax.distributed belongs
+  to process 0 alone (the others cannot embed it in their programs); while the envs are built, put it
+  on this process's first device instead. A workaround until env.py passes `device` itself."""
+  if jax.process_count() == 1:
+    yield
+    return
+  put_model = mjx.put_model
+  mjx.put_model = lambda m, device=None, **kw: put_model(m, device=device or jax.local_devices()[0], **kw)
+  try:
+    yield
+  finally:
+    mjx.put_model = put_model
 
 
 @functools.lru_cache(maxsize=8)
-def _make_trainer(config: config_lib.TrainConfig, track_json: str) -> Trainer:
+def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -> Trainer:
   track = load_track(json.loads(track_json))
-  env = make_env(track, config.sensors, **config_lib.env_options(config))
-  eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
+  with _mjx_model_on_a_local_device():
+    env = make_env(track, config.sensors, **config_lib.env_options(config))
+    eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
   agent = agents.make_agent(config.agent, config.sensors)
-  init = _over_seeds(make_init(config, agent, env), config.seeds)
-  chunk = _over_seeds(make_train_chunk(config, agent, env), config.seeds, extra_args=1)
+  init_one = make_init(config, agent, env)
+  template = jax.eval_shape(init_one, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  layout = Layout(mesh=mesh, specs=jax.tree_util.tree_map_with_path(_leaf_spec, template))
+  init = _over_seeds(init_one, config.seeds)
+  chunk = _over_seeds(make_train_chunk(config, agent, env, layout), config.seeds, extra_args=1)
   evaluate = _over_seeds(make_evaluate(config, agent, eval_env), config.seeds)
-  return Trainer(init=jax.jit(init), chunk=jax.jit(chunk, donate_argnums=0), evaluate=jax.jit(evaluate),
-                 agent=agent, env=env, eval_env=eval_env)
+  carry, replicated = layout.shardings(), NamedSharding(mesh, P())
+  return Trainer(init=jax.jit(init, out_shardings=carry),
+                 chunk=jax.jit(chunk, donate_argnums=0, out_shardings=(carry, replicated)),
+                 evaluate=jax.jit(evaluate, out_shardings=replicated), agent=agent, env=env, eval_env=eval_env,
+                 layout=layout)
 
 
 # --- host side: the loop between chunks, checkpoints, CLI ------------------------------
@@ -410,7 +571,7 @@ def _restore(trainer: Trainer, config, ckpt_path: str, meta: dict) -> tuple:
     raise ValueError(f"steps must be >= the {saved.get('env_steps')} env steps this run has done, "
                      f"got {config.steps}")
   tree, saved = checkpoint.load(ckpt_path, _template(trainer, config))
-  return jax.device_put(tree), done, saved.get("logger")
+  return jax.device_put(tree, trainer.layout.shardings()), done, saved.get("logger")
 
 
 def _check_finite(summary: dict, before: int, after: int, saved: str) -> None:
@@ -424,11 +585,56 @@ def _check_finite(summary: dict, before: int, after: int, saved: str) -> None:
 
 
 def _save(ckpt_path: str, carry: Carry, meta: dict) -> None:
+  """Every process gathers the whole carry (a collective under jax.distributed); process 0 writes it."""
+  if jax.process_count() > 1:
+    carry = multihost_utils.process_allgather(carry, tiled=True)
+  if jax.process_index() != 0:
+    return
   try:
     checkpoint.save(ckpt_path, carry, meta)
   except OSError as e:  # disk full, folder gone or read-only: say what was kept
     raise OSError(e.errno, f"{e.strerror or e}; the checkpoint was not written and the previous one is kept",
                   ckpt_path) from e
+
+
+class _NoLogger:
+  """Host only: the logger of processes other than 0 under jax.distributed (process 0 writes the run folder)."""
+
+  def add_chunk(self, summary: dict) -> None:
+    pass
+
+  def add_eval(self, result: dict) -> None:
+    pass
+
+  def write_rows(self, env_steps: int) -> None:
+    pass
+
+  def progress(self, *args) -> None:
+    pass
+
+  def state(self) -> dict:
+    return {}
+
+  def close(self) -> None:
+    pass
+
+
+def _connect_processes(mesh: Mesh) -> None:
+  """Host only: under jax.distributed, one tiny collective over the mesh while the processes are still in
+  step. It sets up the CPU collectives (gloo), whose first rendezvous gives up after 30 s, less than the
+  processes' compile times of the first chunk may differ by; once set up, they wait as long as needed."""
+  if jax.process_count() == 1:
+    return
+  ones = jax.make_array_from_callback((mesh.size,), NamedSharding(mesh, P(AXIS)),
+                                      lambda index: np.ones(mesh.size, np.int32)[index])
+  jax.block_until_ready(jax.jit(jnp.sum, out_shardings=NamedSharding(mesh, P()))(ones))
+
+
+def _any_process(flag: bool) -> bool:
+  """Host only: True when `flag` is set on any process (every process must call it)."""
+  if jax.process_count() == 1:
+    return flag
+  return bool(np.any(multihost_utils.process_allgather(np.array([flag]))))
 
 
 def _write_record(run_dir: str, record: dict) -> None:
@@ -437,7 +643,7 @@ def _write_record(run_dir: str, record: dict) -> None:
 
 
 def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: bool = False,
-        on_chunk: Callable | None = None, record: dict | None = None) -> int:
+        on_chunk: Callable | None = None, record: dict | None = None, devices: int | None = None) -> int:
   """Trains (or continues) a run in `run_dir`; host code.
 
   Every input is checked (config, track, checkpoint) before anything is written.
@@ -451,28 +657,37 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
     on_chunk: optional hook called with the finished chunk count after each chunk (tests).
     record: written atomically to RUN/config.json once the inputs are checked (the CLI's
       config_lib.run_record); None writes no config.json.
+    devices: D devices to split the envs, replay and minibatch over (None = all; see make_mesh).
+      Under jax.distributed every process calls `run` alike and only process 0 writes run_dir.
   Returns:
     0 when all chunks ran, 130 when stopped by SIGINT (a checkpoint was written).
-    Raises ValueError for a checkpoint that cannot continue this run, TrainingDiverged
-    for non-finite parameters or losses, OSError when the run folder cannot be written.
+    Raises ValueError for a checkpoint that cannot continue this run or a device count that
+    does not divide num_envs and batch_size, TrainingDiverged for non-finite parameters or
+    losses, OSError when the run folder cannot be written.
   """
   t0 = time.time()
-  trainer = make_trainer(config, json.dumps(track_json, sort_keys=True))
+  track_key = json.dumps(track_json, sort_keys=True)
+  trainer = make_trainer(config, track_key) if devices is None else make_trainer(config, track_key, devices)
+  _connect_processes(trainer.layout.mesh)
   ckpt_path, meta = os.path.join(run_dir, checkpoint.FILENAME), _meta(config, track_json)
   if resume and os.path.exists(ckpt_path):
     carry, start, log_state = _restore(trainer, config, ckpt_path, meta)
   else:
     if resume:
       print(f"{ckpt_path}: no checkpoint yet; starting the run from the beginning", file=sys.stderr)
-    carry, start, log_state = trainer.init(seed_keys(config)), 0, None
+    carry, start, log_state = trainer.init(np.asarray(seed_keys(config))), 0, None
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
-  os.makedirs(run_dir, exist_ok=True)
-  if record is not None:
-    _write_record(run_dir, record)
-  logger = Logger(run_dir, config.seeds, total * per_chunk, state=log_state, start_time=t0)
-  print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
-        f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs, "
-        f"{total * per_chunk} steps -> {run_dir}", file=sys.stderr, flush=True)
+  logger = _NoLogger()
+  if jax.process_index() == 0:
+    os.makedirs(run_dir, exist_ok=True)
+    if record is not None:
+      _write_record(run_dir, record)
+    logger = Logger(run_dir, config.seeds, total * per_chunk, state=log_state, start_time=t0)
+    mesh = trainer.layout.mesh
+    where = f"{mesh.size} device(s)" + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
+    print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
+          f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs on {where}, "
+          f"{total * per_chunk} steps -> {run_dir}", file=sys.stderr, flush=True)
   saved = f"the last good checkpoint ({ckpt_path}, {start * per_chunk} env steps) is kept" if start else \
       "no checkpoint had been written yet"
   try:
@@ -487,7 +702,7 @@ def _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chun
   rate_t, rate_steps = time.time(), start * per_chunk
   with _SigintFlag() as sigint:
     for c in range(start, total):
-      carry, summary = trainer.chunk(carry, jnp.int32(c))
+      carry, summary = trainer.chunk(carry, np.int32(c))
       summary = jax.device_get(summary)
       before, after, last = c * per_chunk, (c + 1) * per_chunk, c + 1 == total
       _check_finite(summary, before, after, saved)
@@ -502,7 +717,7 @@ def _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chun
       rate_t, rate_steps = now, after
       if on_chunk is not None:
         on_chunk(c + 1)
-      stop = sigint.raised
+      stop = _any_process(sigint.raised)
       if config_lib.crossed(config.checkpoint_every, before, after) or last or stop:
         _save(ckpt_path, carry, dict(meta, chunks_done=c + 1, env_steps=after, logger=logger.state()))
         saved = f"the last good checkpoint ({ckpt_path}, {after} env steps) is kept"
@@ -529,6 +744,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--seed", type=int, help="base seed S")
   parser.add_argument("--out", help="run folder (default runs/<preset>)")
   parser.add_argument("--resume", metavar="RUN", help="continue RUN from its last checkpoint (--steps may extend it)")
+  parser.add_argument("--devices", type=int, metavar="D",
+                      help="devices to split envs, replay and minibatch over (default: all; any D resumes any run)")
+  parser.add_argument("--coordinator", metavar="HOST:PORT",
+                      help="jax.distributed coordinator (process 0's address); or JAX_COORDINATOR_ADDRESS")
+  parser.add_argument("--num-processes", type=int, metavar="P", help="processes of a multi-host run; or JAX_NUM_PROCESSES")
+  parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "aux_weight", "track", "steps", "num_envs",
@@ -586,12 +807,45 @@ def _resolve_args(args) -> tuple:
   return config, track_json, run_dir, False, config_lib.run_record(config, track_json, args.config)
 
 
+def _env_int(name: str) -> int | None:
+  text = os.environ.get(name)
+  try:
+    return None if text is None else int(text)
+  except ValueError:
+    raise ValueError(f"{name} must be an integer, got {text!r}") from None
+
+
+def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None) -> bool:
+  """Host only: jax.distributed.initialize for a multi-process run; must come before JAX uses a device.
+
+  Each argument left None is read from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID.
+  Returns False (nothing done) when none of the three is given; ValueError when only some are.
+  """
+  coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
+  num_processes = _env_int("JAX_NUM_PROCESSES") if num_processes is None else num_processes
+  process_id = _env_int("JAX_PROCESS_ID") if process_id is None else process_id
+  given = {"--coordinator": coordinator, "--num-processes": num_processes, "--process-id": process_id}
+  if all(v is None for v in given.values()):
+    return False
+  missing = [k for k, v in given.items() if v is None]
+  if missing:
+    raise ValueError(f"a multi-process run needs --coordinator, --num-processes and --process-id (or "
+                     f"JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID); missing {missing[0]}")
+  if num_processes < 1 or not 0 <= process_id < num_processes:
+    raise ValueError(f"--process-id must be in 0 .. --num-processes - 1 and --num-processes >= 1, "
+                     f"got {process_id} and {num_processes}")
+  jax.distributed.initialize(coordinator, num_processes, process_id)
+  return True
+
+
 def main(args) -> int:
   """`mjx-racer train`: 0 when done, 130 after Ctrl-C (checkpoint written), 3 when training diverged
   (one line on stderr, the last checkpoint kept); ValueError on bad input, OSError on an unwritable run."""
   config, track_json, run_dir, resume, record = _resolve_args(args)
+  init_distributed(args.coordinator, args.num_processes, args.process_id)
   try:
-    return run(config, track_json, run_dir, resume, record=record)
+    return run(config, track_json, run_dir, resume, record=record, devices=args.devices)
   except TrainingDiverged as e:
     print(f"mjx-racer: error: {e}", file=sys.stderr)
     return DIVERGED
@@ -608,15 +862,16 @@ def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
 
 
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-               algo: str = "ddpg", hidden: int = 200) -> float:
-  """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step."""
+               algo: str = "ddpg", hidden: int = 200, devices: int = 1) -> float:
+  """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
+  on `devices` devices."""
   config = config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
                               batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
                               steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
                               buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
                               dropout="sensor", aux_weight=0.0, hidden=hidden)
   track_json = load_track(track).to_json()
-  trainer = make_trainer(config, json.dumps(track_json, sort_keys=True))
+  trainer = make_trainer(config, json.dumps(track_json, sort_keys=True), devices)
   carry = trainer.init(seed_keys(config))
   carry, _ = trainer.chunk(carry, jnp.int32(0))  # compile, and fill the buffer past the warmup
   jax.block_until_ready(carry)
