@@ -126,7 +126,8 @@ class RacerEnv(Env):
         self.sensors = check_sensors(sensors)
         self.track: Track = load_track(track)
         self.scene = scene_lib.build_scene(self.track, config.timestep)
-        self._model = mjx.put_model(self.scene.physics, impl="jax")
+        # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
+        self._model = mjx.put_model(self.scene.physics, device=jax.local_devices()[0], impl="jax")
         self._project = make_projector(self.track)
         self._ids = _model_ids(self.scene.physics)
         self._tire_forces = tires.make_tire_forces(self.scene.physics)

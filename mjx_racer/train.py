@@ -61,7 +61,6 @@ config.json and the rewritten metrics.csv are replaced atomically.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import functools
 import json
@@ -78,7 +77,6 @@ import numpy as np
 from brax.envs.base import State
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from mujoco import mjx
 
 from mjx_racer import agents, checkpoint, config as config_lib, replay, sensor_dropout
 from mjx_racer.agents import TrainState
@@ -462,28 +460,11 @@ def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int |
   return _make_trainer(config, track_json, make_mesh(config, devices))
 
 
-@contextlib.contextmanager
-def _mjx_model_on_a_local_device():
-  """Host only: mjx.put_model puts the model on jax.devices()[0], which under jax.distributed belongs
-  to process 0 alone (the others cannot embed it in their programs); while the envs are built, put it
-  on this process's first device instead. A workaround until env.py passes `device` itself."""
-  if jax.process_count() == 1:
-    yield
-    return
-  put_model = mjx.put_model
-  mjx.put_model = lambda m, device=None, **kw: put_model(m, device=device or jax.local_devices()[0], **kw)
-  try:
-    yield
-  finally:
-    mjx.put_model = put_model
-
-
 @functools.lru_cache(maxsize=8)
 def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -> Trainer:
   track = load_track(json.loads(track_json))
-  with _mjx_model_on_a_local_device():
-    env = make_env(track, config.sensors, **config_lib.env_options(config))
-    eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
+  env = make_env(track, config.sensors, **config_lib.env_options(config))
+  eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
   agent = agents.make_agent(config.agent, config.sensors)
   init_one = make_init(config, agent, env)
   template = jax.eval_shape(init_one, jax.ShapeDtypeStruct((2,), jnp.uint32))
