@@ -24,7 +24,7 @@ import multiprocessing
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
@@ -101,10 +101,11 @@ QUICK = Profile(
     name="quick", tracks=(("training", "tiny"), ("testing", "tiny")), preset="smoke",
     train=(("track", "tiny"), ("num_envs", 4), ("chunk_steps", 25), ("steps", 400), ("max_steps", 100),
            ("eval_max_steps", 100), ("warmup_steps", 100), ("buffer_capacity", 400), ("log_every", 100),
-           ("eval_every", 0), ("checkpoint_every", 400), ("batch_size", 8), ("hidden", 32), ("actor_lr", 1e-4)),
+           ("eval_every", 0), ("checkpoint_every", 400), ("batch_size", 8), ("hidden", 32), ("actor_lr", 1e-4),
+           ("updates_per_step", 1)),
     seeds=2, uni_algos=("ddpg",),
     multi_variants=(("ddpg", ("none", "dropout", "sd", "sd-aux")), ("naf", ("none", "sd"))),
-    aux_weight=0.1, eval_episodes=2, eval_max_steps=60, noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
+    aux_weight=0.1, eval_episodes=2, eval_max_steps=50, noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
     reference_episodes=3, reference_steps=80, meta_updates=100, meta_batch=32, jobs=2)
 """Tiny budgets: one tiny track for both roles, a few hundred env steps. Its numbers mean nothing."""
 
@@ -196,6 +197,10 @@ def run_dir(results: str, name: str) -> str:
     return os.path.join(results, "runs", name)
 
 
+_ATTEMPTED: set = set()
+"""(results folder, run name) of the runs this process has trained or tried to train."""
+
+
 def _run_state(path: str, record: dict, config) -> str:
     """'done', 'partial' (same config, checkpoint before the end), 'stale' (other config) or 'missing'."""
     cfg_path, ckpt = os.path.join(path, "config.json"), os.path.join(path, checkpoint.FILENAME)
@@ -225,16 +230,24 @@ def ensure_runs(profile: Profile, results: str, names: Optional[Sequence[str]] =
                 jobs: Optional[int] = None) -> Dict[str, str]:
     """Trains the runs that are missing or stale (resumes partial ones); returns {name: run dir}.
 
+    A run is tried once per process: when its training failed, later calls leave it missing
+    (so the experiments that need it fail, and the others go on).
+
     Args:
       profile: the budget profile.
       results: the results folder (runs live in results/runs/<name>).
       names: which runs (default: all of the profile's).
       jobs: training processes side by side (default: profile.jobs).
+    Raises:
+      RuntimeError naming the runs whose training failed (after training all the others).
     """
     specs = run_specs(profile)
     names = list(specs) if names is None else list(names)
     jobs_todo = []
     for name in names:
+        if (os.path.abspath(results), name) in _ATTEMPTED:
+            continue
+        _ATTEMPTED.add((os.path.abspath(results), name))
         config = train_config(profile, specs[name])
         track_json = load_track(config.track).to_json()
         record = config_lib.run_record(config, track_json, profile.preset)
@@ -255,14 +268,29 @@ def _train_all(todo: list, jobs: int) -> None:
     todo = sorted(todo, key=lambda j: -len(j[1].sensors) - 3 * ("camera" in j[1].sensors))
     t0 = time.time()
     log(f"training {len(todo)} run(s): {', '.join(j[0] for j in todo)} ({jobs} process(es))")
+    failed = []
     if jobs <= 1 or len(todo) == 1:
         for job in todo:
-            _train_job(job)
+            failed += _try(lambda: _train_job(job), job[0])
     else:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for name in pool.map(_train_job, todo):
-                log(f"trained {name}")
+            futures = {pool.submit(_train_job, job): job[0] for job in todo}
+            for future in as_completed(futures):
+                failed += _try(future.result, futures[future])
     log(f"training done in {time.time() - t0:.0f} s")
+    if failed:
+        raise RuntimeError(f"training failed for {', '.join(failed)}")
+
+
+def _try(train_one: Callable, name: str) -> list:
+    """[] when train_one() succeeds, else [name] (the error is logged)."""
+    try:
+        train_one()
+    except Exception as e:  # noqa: BLE001 - one failed run must not stop the others
+        log(f"training {name} FAILED: {type(e).__name__}: {e}")
+        return [name]
+    log(f"trained {name}")
+    return []
 
 
 def load_run(results: str, name: str) -> List[Policy]:

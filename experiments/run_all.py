@@ -96,6 +96,8 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     lines += [common.profile_note(profile, warn=False), "", "## Where we differ from the paper", "", DIFFERENCES, "",
               "## Claims", ""]
     rows, sections = [], []
+    if status.get(0):
+        rows.append(["-", "training", "", "", "FAILED: " + status[0]["error"]])
     for number, stem, figures in EXPERIMENTS:
         data, st = _load(results, stem), status.get(number)
         if st is not None and not st["ok"]:
@@ -140,7 +142,11 @@ def main(argv=None) -> int:
     profile, results = common.PROFILES[args.profile], common.results_dir(args.results)
     t0, status = time.time(), {}
     if not args.report_only:
-        common.ensure_runs(profile, results, jobs=args.jobs)
+        try:
+            common.ensure_runs(profile, results, jobs=args.jobs)
+        except RuntimeError as e:  # the experiments that need the failed runs fail below; the others run
+            common.log(str(e))
+            status[0] = {"ok": False, "wall_s": time.time() - t0, "error": str(e)}
         for number, stem, _ in EXPERIMENTS:
             if args.only and number not in args.only:
                 continue

@@ -66,7 +66,8 @@ def test_every_experiment_writes_json_markdown_and_figures(results):
         for png in figures:
             with Image.open(os.path.join(results, png)) as img:
                 assert img.width >= 200 and img.height >= 100
-                assert len(set(img.convert("L").getdata())) > 2, f"{png} is blank"
+                low, high = img.convert("L").getextrema()
+                assert high - low > 50, f"{png} is blank"
 
 
 def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
@@ -141,7 +142,8 @@ def test_pillow_figures_without_matplotlib(tmp_path, monkeypatch):
     ]
     for path in paths:
         with Image.open(path) as img:
-            assert img.width >= 400 and len(set(img.convert("L").getdata())) > 2
+            low, high = img.convert("L").getextrema()
+            assert img.width >= 400 and high - low > 50
 
 
 def test_metric_helpers():
@@ -160,3 +162,19 @@ def test_metric_helpers():
     cells = {"clean": {s: {"seed_means": [i, 2 * i]} for i, s in enumerate(common.CONFIGS)}}
     assert failure(cells)["seed_values"] == pytest.approx([3.0, 6.0])
     assert common.ratio(1.0, 0.0) != common.ratio(1.0, 0.0)  # NaN: no positive reference
+
+
+def test_a_failed_training_run_does_not_stop_the_others(tmp_path, monkeypatch):
+    trained = []
+
+    def fake_train(job):
+        if job[0] == "ddpg-laser":
+            raise RuntimeError("diverged")
+        trained.append(job[0])
+
+    monkeypatch.setattr(common, "_train_job", fake_train)
+    with pytest.raises(RuntimeError, match="ddpg-laser"):
+        common.ensure_runs(common.QUICK, str(tmp_path), jobs=1)
+    assert sorted(trained) == sorted(n for n in common.run_specs(common.QUICK) if n != "ddpg-laser")
+    common.ensure_runs(common.QUICK, str(tmp_path), jobs=1)  # each run is tried once per process
+    assert len(trained) == len(common.run_specs(common.QUICK)) - 1
