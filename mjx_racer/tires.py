@@ -115,8 +115,47 @@ def make_contact_forces(model: mujoco.MjModel, params: TireParams = TireParams()
     force: each tire's push on the car in the world frame (x, y), N; point: where it acts,
     the contact point below each wheel centre (world x, y; z = 0). Wheels in WHEELS order.
     """
-    params.validate()
+    tires = _make_tires(model, params, xp)
+
+    def contact_forces(qpos, qvel):
+        t = tires(qpos, qvel)
+        return t["force"], xp.stack([t["x"] + t["rx"], t["y"] + t["ry"]], axis=-1)
+
+    return contact_forces
+
+
+def make_tire_forces(model: mujoco.MjModel, params: TireParams = TireParams(), xp=jnp) -> Callable:
+    """Returns tire_forces(qpos, qvel) -> qfrc_applied (nv,) for one car (unbatched): the four
+    contact forces of make_contact_forces and the aerodynamic drag, as generalized forces.
+
+    Args:
+      model: the physics MjModel (planar chassis; see mjx_racer.scene).
+      params: tire grip and drag.
+      xp: jax.numpy (default, jittable) or numpy.
+    """
     lay = car_layout(model)
+    tires = _make_tires(model, params, xp, lay)
+    nv, radius = model.nv, scene_lib.WHEEL_RADIUS
+
+    def tire_forces(qpos, qvel):
+        t = tires(qpos, qvel)
+        force, rx, ry = t["force"], t["rx"], t["ry"]
+        vx, vy = qvel[lay.chassis_dofs[0]], qvel[lay.chassis_dofs[1]]
+        drag = params.drag * xp.sqrt(vx ** 2 + vy ** 2)
+        chassis = xp.stack([xp.sum(force[:, 0]) - drag * vx, xp.sum(force[:, 1]) - drag * vy,
+                            xp.sum(rx * force[:, 1] - ry * force[:, 0])])
+        qfrc = xp.zeros(nv, dtype=qvel.dtype)
+        # a push f_long at the contact point, R below the wheel centre, is a torque -R f_long on the spin
+        return _set(_set(qfrc, lay.chassis_dofs, chassis, xp), lay.spin_dofs, -radius * t["f_long"], xp)
+
+    return tire_forces
+
+
+def _make_tires(model: mujoco.MjModel, params: TireParams, xp, lay: CarLayout | None = None) -> Callable:
+    """The tire model once: (qpos, qvel) -> dict of the chassis position x, y, the wheel offsets
+    rx, ry (4,) in the world, each tire's longitudinal force f_long (4,) and its world force (4, 2)."""
+    params.validate()
+    lay = lay or car_layout(model)
     dt, radius = float(model.opt.timestep), scene_lib.WHEEL_RADIUS
     steered = lay.steer_qpos >= 0
     steer_adr = np.where(steered, lay.steer_qpos, 0)
@@ -124,7 +163,7 @@ def make_contact_forces(model: mujoco.MjModel, params: TireParams = TireParams()
     soft_lat = dt / (params.share_lat * lay.mass_lat)
     grip = params.mu * lay.load
 
-    def contact_forces(qpos, qvel):
+    def tires(qpos, qvel):
         x, y, yaw = qpos[lay.chassis_qpos[0]], qpos[lay.chassis_qpos[1]], qpos[lay.chassis_qpos[2]]
         vx, vy, wz = qvel[lay.chassis_dofs[0]], qvel[lay.chassis_dofs[1]], qvel[lay.chassis_dofs[2]]
         cy, sy = xp.cos(yaw), xp.sin(yaw)
@@ -142,41 +181,9 @@ def make_contact_forces(model: mujoco.MjModel, params: TireParams = TireParams()
         f_long = -k * slip_long / (1.0 + k * soft_long)
         f_lat = -k * slip_lat / (1.0 + k * soft_lat)
         force = xp.stack([ch * f_long - sh * f_lat, sh * f_long + ch * f_lat], axis=-1)
-        return force, xp.stack([x + rx, y + ry], axis=-1)
+        return dict(x=x, y=y, rx=rx, ry=ry, f_long=f_long, force=force)
 
-    return contact_forces
-
-
-def make_tire_forces(model: mujoco.MjModel, params: TireParams = TireParams(), xp=jnp) -> Callable:
-    """Returns tire_forces(qpos, qvel) -> qfrc_applied (nv,) for one car (unbatched): the four
-    contact forces of make_contact_forces and the aerodynamic drag, as generalized forces.
-
-    Args:
-      model: the physics MjModel (planar chassis; see mjx_racer.scene).
-      params: tire grip and drag.
-      xp: jax.numpy (default, jittable) or numpy.
-    """
-    lay = car_layout(model)
-    contact_forces = make_contact_forces(model, params, xp)
-    nv, radius = model.nv, scene_lib.WHEEL_RADIUS
-    steered = lay.steer_qpos >= 0
-    steer_adr = np.where(steered, lay.steer_qpos, 0)
-
-    def tire_forces(qpos, qvel):
-        force, point = contact_forces(qpos, qvel)
-        x, y, yaw = qpos[lay.chassis_qpos[0]], qpos[lay.chassis_qpos[1]], qpos[lay.chassis_qpos[2]]
-        vx, vy = qvel[lay.chassis_dofs[0]], qvel[lay.chassis_dofs[1]]
-        rx, ry = point[:, 0] - x, point[:, 1] - y
-        heading = yaw + xp.where(steered, qpos[steer_adr], 0.0)
-        f_long = xp.cos(heading) * force[:, 0] + xp.sin(heading) * force[:, 1]
-        drag = params.drag * xp.sqrt(vx ** 2 + vy ** 2)
-        chassis = xp.stack([xp.sum(force[:, 0]) - drag * vx, xp.sum(force[:, 1]) - drag * vy,
-                            xp.sum(rx * force[:, 1] - ry * force[:, 0])])
-        qfrc = xp.zeros(nv, dtype=qvel.dtype)
-        # a push f_long at the contact point, R below the wheel centre, is a torque -R f_long on the spin
-        return _set(_set(qfrc, lay.chassis_dofs, chassis, xp), lay.spin_dofs, -radius * f_long, xp)
-
-    return tire_forces
+    return tires
 
 
 def _tanh_over_x(x, xp):

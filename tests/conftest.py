@@ -141,3 +141,14 @@ def poses_index_full(current, index):
 
 def zeros_action():
     return jnp.zeros((BATCH, 2))
+
+
+def train_run(tmp_path_factory, config, track_json, name: str) -> str:
+    """Trains `config` on `track_json` into a fresh folder (config.json written by train.run) and
+    returns the folder: the run that policy and evaluation tests load."""
+    from mjx_racer import config as config_lib, train
+
+    run_dir = str(tmp_path_factory.mktemp(name))
+    record = config_lib.run_record(config, track_json, "smoke")
+    assert train.run(config, track_json, run_dir, record=record) == 0
+    return run_dir

@@ -6,14 +6,14 @@ the same shapes (2 seeds x 12 episodes of 15 steps), so the sweep compiles once.
 
 import dataclasses
 import json
-import os
 
 import jax
 import numpy as np
 import pytest
 from PIL import Image
 
-from mjx_racer import cli, config as config_lib, evaluate as ev, render, train
+from conftest import train_run
+from mjx_racer import cli, config as config_lib, evaluate as ev, render
 from mjx_racer.policy import load_policy
 from mjx_racer.track import load_track
 
@@ -29,11 +29,7 @@ SUBSETS = ["physical", "laser", "physical+laser"]  # sensor_dropout's table orde
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    path = str(tmp_path_factory.mktemp("eval_run"))
-    with open(os.path.join(path, "config.json"), "w") as f:
-        json.dump(config_lib.run_record(RUN, TRACK, "smoke"), f)
-    assert train.run(RUN, TRACK, path) == 0
-    return path
+    return train_run(tmp_path_factory, RUN, TRACK, "eval_run")
 
 
 @pytest.fixture(scope="module")

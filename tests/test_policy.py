@@ -7,7 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_racer import config as config_lib, train
+from conftest import train_run
+from mjx_racer import config as config_lib
 from mjx_racer.policy import load_policy
 from mjx_racer.track import load_track
 
@@ -21,12 +22,7 @@ CAMERA = dataclasses.replace(
 
 @pytest.fixture(scope="module")
 def camera_run(tmp_path_factory):
-  run_dir = str(tmp_path_factory.mktemp("camera_run"))
-  with open(os.path.join(run_dir, "config.json"), "w") as f:
-    import json
-    json.dump(config_lib.run_record(CAMERA, TRACK, "smoke"), f)
-  assert train.run(CAMERA, TRACK, run_dir) == 0
-  return run_dir
+  return train_run(tmp_path_factory, CAMERA, TRACK, "camera_run")
 
 
 def test_load_policy_acts_jitted_and_mask_matters(camera_run):
