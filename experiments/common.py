@@ -92,6 +92,8 @@ class Profile:
     """Training processes run side by side (compilation is mostly single-threaded)."""
     eval_seed: int = 0
     """PRNG seed of the evaluation episodes (paired across every sweep)."""
+    naf_preset: Optional[str] = None
+    """config preset of the NAF runs (None: `preset`)."""
 
     def track(self, role: str) -> str:
         return dict(self.tracks)[role]
@@ -111,7 +113,7 @@ QUICK = Profile(
 
 FULL = Profile(
     name="full", tracks=(("training", "training"), ("testing", "testing")), preset="cpu-default",
-    train=(("track", "training"),), seeds=3, uni_algos=("ddpg", "naf"),
+    naf_preset="cpu-naf", train=(("track", "training"),), seeds=3, uni_algos=("ddpg", "naf"),
     multi_variants=tuple((algo, ("none", "dropout", "sd", "sd-aux", "sd2")) for algo in ("ddpg", "naf")),
     aux_weight=0.1, eval_episodes=5, eval_max_steps=1500, noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
     reference_episodes=6, reference_steps=400, meta_updates=3000, meta_batch=64, jobs=1)
@@ -190,7 +192,8 @@ def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
     overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
     if spec.variant == "sd-aux":
         overrides["aux_weight"] = profile.aux_weight
-    return config_lib.resolve(profile.preset, **overrides)
+    preset = profile.naf_preset if spec.algo == "naf" and profile.naf_preset else profile.preset
+    return config_lib.resolve(preset, **overrides)
 
 
 def run_dir(results: str, name: str) -> str:

@@ -21,8 +21,9 @@ __all__ = ["EnvConfig", "EnvConfigError", "RacerEnv", "SENSORS", "Track", "Track
            "make_env", "shipped_tracks", "load_policy"]
 
 
-def load_policy(run_dir):
-    """Loads a trained policy from a run directory (see mjx_racer.policy)."""
+def load_policy(run_dir, seed=0, which="last"):
+    """Loads a trained policy from a run directory: its last checkpoint or, with which="best",
+    its best training evaluation (see mjx_racer.policy.load_policy)."""
     from mjx_racer.policy import load_policy as _load
 
-    return _load(run_dir)
+    return _load(run_dir, seed, which)

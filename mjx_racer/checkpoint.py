@@ -36,6 +36,8 @@ import numpy as np
 
 FORMAT = "mjx_racer.checkpoint/1"
 FILENAME = "checkpoint.npz"
+BEST_FILENAME = "best.npz"
+"""The train state of each seed's best evaluation so far (mjx_racer.train keeps it)."""
 MANIFEST = "__manifest__"
 
 

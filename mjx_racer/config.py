@@ -168,11 +168,21 @@ SMOKE = TrainConfig(
 CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
     agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.005,
-                      actor_lr=3e-4, critic_lr=1e-3),
+                      actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
     chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=32_000,
-    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.3)
-"""DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU."""
+    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0)
+"""DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
+
+Sensor Dropout masks the actor only (critic_dropout=False); the pre-tanh penalty of 1e-2 and
+unbiased exploration noise keep the throttle off its +1 bound, so the policy can learn to brake
+(with a saturated tanh the noise could only lift off the throttle, never brake)."""
+
+CPU_NAF = dataclasses.replace(
+    CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
+"""NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage
+term, so it gets the weaker pre-tanh penalty (1e-3) and throttle-biased noise (0.3); with
+cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start."""
 
 PAPER = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,
@@ -183,7 +193,7 @@ PAPER = TrainConfig(
     noise_start=1.0, noise_end=0.1, noise_decay_steps=1_000_000)
 """Supplementary B hyper-parameters: minibatch 16, Adam 1e-4 / 1e-3, one env, OU noise."""
 
-PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "paper": PAPER}
+PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
 
 AGENT_FIELDS = frozenset(f.name for f in dataclasses.fields(AgentConfig))
 TRAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(TrainConfig))
@@ -250,6 +260,7 @@ def from_record(record: dict) -> tuple:
 def from_dict(data: dict) -> TrainConfig:
   """Inverse of to_dict (extra keys such as `preset` are ignored)."""
   agent = dict(data["agent"])
+  agent.setdefault("critic_dropout", True)  # runs recorded before the field existed dropped it too
   if agent.get("dropout_probs") is not None:
     agent["dropout_probs"] = tuple(agent["dropout_probs"])
   fields = {k: v for k, v in data.items() if k in TRAIN_FIELDS and k != "agent"}

@@ -396,17 +396,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes")
     parser.add_argument("--max-steps", type=int, help="episode length (default: the run's eval_max_steps)")
     parser.add_argument("--start", choices=STARTS, default="random", help="episode start on the centerline")
+    parser.add_argument("--checkpoint", choices=("last", "best"), default="last",
+                        help="the run's last checkpoint or each seed's best training evaluation")
     parser.add_argument("--json", help="write the full result here")
 
 
 def main(args) -> int:
     """`mjx-racer eval`: prints the table, writes --json; ValueError on bad input."""
-    first = load_policy(args.run, 0)
+    first = load_policy(args.run, 0, args.checkpoint)
     seeds = range(first.config.seeds) if args.seeds is None else args.seeds
-    policies = [first if s == 0 else load_policy(args.run, s) for s in seeds]
+    policies = [first if s == 0 else load_policy(args.run, s, args.checkpoint) for s in seeds]
     result = evaluate(policies, args.track or [None], args.episodes, args.noise, args.failures,
                       jax.random.PRNGKey(args.seed), args.max_steps, args.start)
-    result = dict(run=args.run, key_seed=args.seed, **result)
+    result = dict(run=args.run, checkpoint=args.checkpoint, key_seed=args.seed, **result)
     print(format_table(result))
     if args.json:
         with open(args.json, "w") as f:

@@ -1,6 +1,7 @@
 """Trained policies from a run folder (host code that builds jittable closures).
 
     policy = load_policy("runs/default")            # seed 0 of the run's last checkpoint
+    best = load_policy("runs/default", which="best") # its best training evaluation
     env = policy.make_env()                          # the env it trained in (or make_env("testing"))
     state = env.reset(key)
     action = jax.jit(policy.act)(state.obs, mask)    # deterministic (2,) action, mask (M,) bool
@@ -34,6 +35,8 @@ class Policy:
     config: the run's TrainConfig.
     train_state: the seed's agents.TrainState.
     seed: which of the run's seeds this is.
+    evaluation: for a "best" policy, the training evaluation it was kept for (env_steps,
+      eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps); None for "last".
   """
 
   sensors: tuple
@@ -42,17 +45,25 @@ class Policy:
   config: config_lib.TrainConfig
   train_state: agents.TrainState
   seed: int
+  evaluation: dict | None = None
 
 
-def load_policy(run_dir: str, seed: int = 0) -> Policy:
-  """Loads seed `seed` of the last checkpoint of `run_dir`.
+WHICH = ("last", "best")
+
+
+def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
+  """Loads seed `seed` of `run_dir`, from its last checkpoint or its best evaluation.
 
   Args:
-    run_dir: a folder written by `mjx-racer train` (config.json, checkpoint.npz).
+    run_dir: a folder written by `mjx-racer train` (config.json, checkpoint.npz, best.npz).
     seed: index in [0, K) of the run's seeds.
+    which: "last" (where training stopped) or "best" (the seed's highest evaluation return
+      during training; Policy.evaluation says which evaluation that was).
   Returns:
     Policy. Raises ValueError for a missing / damaged checkpoint or a bad seed index.
   """
+  if which not in WHICH:
+    raise ValueError(f"which must be 'last' or 'best', got {which!r}")
   path = os.path.join(run_dir, "config.json")
   if not os.path.isfile(path):
     raise ValueError(f"{run_dir}: no config.json (not a training run)")
@@ -64,7 +75,15 @@ def load_policy(run_dir: str, seed: int = 0) -> Policy:
   shapes = jax.eval_shape(agent.init, jax.ShapeDtypeStruct((2,), jnp.uint32))
   template = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((config.seeds,) + s.shape, s.dtype), shapes)
   expect = dict(sensors=list(config.sensors), algo=config.agent.algo)
-  stacked, _ = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), template, expect, prefix=".train_state")
+  if which == "last":
+    stacked, _ = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), template, expect, prefix=".train_state")
+    evaluation = None
+  else:
+    path = os.path.join(run_dir, checkpoint.BEST_FILENAME)
+    if not os.path.isfile(path):
+      raise ValueError(f"{path}: no best checkpoint (the run has not evaluated yet; it needs eval_every > 0)")
+    stacked, meta = checkpoint.load(path, template, expect)
+    evaluation = meta["best"][int(seed)]
   train_state = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[int(seed)]), stacked)
   track = load_track(track_json)
 
@@ -76,4 +95,4 @@ def load_policy(run_dir: str, seed: int = 0) -> Policy:
     return make_racer_env(track if track_name is None else track_name, config.sensors, **options)
 
   return Policy(sensors=config.sensors, act=act, make_env=make_env, config=config,
-                train_state=train_state, seed=int(seed))
+                train_state=train_state, seed=int(seed), evaluation=evaluation)

@@ -14,7 +14,8 @@ vectorized env step, so one insert pointer is shared. A stored step t holds
   is_first_t    True when obs_t is the first observation of an episode.
 
 Transition t is (obs_t, a_t, r_t, obs_{t+1}) with obs_{t+1} the next stored step of
-the same env. Stacked sensors (laser, camera) are rebuilt at sample time: row k is
+the same env; with n-step returns (n_step > 1) it is (obs_t, a_t, sum_k gamma^k r_{t+k},
+obs_{t+m}) with m <= n cut at the episode's end, at a truncation and at the newest step. Stacked sensors (laser, camera) are rebuilt at sample time: row k is
 the frame at t-k, except that the walk back stops at the episode's first step (or
 at the oldest stored step), whose frame is repeated -- the env fills its stack at
 reset with copies of the first frame, so this reproduces its observations exactly.
@@ -241,7 +242,8 @@ def _gather_obs(buffer: ReplayBuffer, age: jax.Array, env: jax.Array) -> dict:
   return obs
 
 
-def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99) -> Transition:
+def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99,
+           n_step: int = 1) -> Transition:
   """Samples transitions uniformly (with replacement) from the valid range.
 
   Args:
@@ -249,6 +251,7 @@ def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0
     key: PRNG key.
     batch_size: B (Python int).
     gamma: discount factor put in `discount` for non-terminal transitions.
+    n_step: n of the n-step returns (1 = the one-step transitions; see _n_step).
 
   Returns:
     Transition with leading dim B. If nothing can be sampled yet (fewer than 2
@@ -257,7 +260,7 @@ def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0
   num_envs = buffer.reward.shape[1]
   total = num_sampleable(buffer)
   index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(total, 1))
-  return _transitions(buffer, 1 + index // num_envs, index % num_envs, total > 0, gamma)
+  return _transitions(buffer, 1 + index // num_envs, index % num_envs, total > 0, gamma, n_step)
 
 
 def num_strata(batch_size: int, num_envs: int) -> int:
@@ -266,7 +269,7 @@ def num_strata(batch_size: int, num_envs: int) -> int:
 
 
 def stratified_sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99,
-                      shard: int | jax.Array = 0, num_shards: int = 1) -> Transition:
+                      shard: int | jax.Array = 0, num_shards: int = 1, n_step: int = 1) -> Transition:
   """Samples a minibatch stratified over envs; a device holding a slice of the envs draws its share.
 
   The E envs form S = num_strata(B, E) strata of E/S consecutive envs; stratum s
@@ -285,6 +288,7 @@ def stratified_sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma
     gamma: discount factor put in `discount` for non-terminal transitions.
     shard: index of this shard (traced inside shard_map: lax.axis_index).
     num_shards: number of shards the envs are split into (Python int).
+    n_step: n of the n-step returns (see `sample`).
 
   Returns:
     Transition with leading dim B/num_shards; every weight is 0 while nothing can be sampled.
@@ -298,21 +302,48 @@ def stratified_sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma
   index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(pairs, 1))
   index = jax.lax.dynamic_slice_in_dim(index, shard * share, share)
   env = (jnp.arange(share) // samples_per) * envs_per + index % envs_per  # local env of each sample
-  return _transitions(buffer, 1 + index // envs_per, env, pairs > 0, gamma)
+  return _transitions(buffer, 1 + index // envs_per, env, pairs > 0, gamma, n_step)
+
+
+def _n_step(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, gamma: float, n_step: int):
+  """(reward, discount, horizon m) of the m-step returns from steps at `age` (B,) of envs `env`.
+
+  reward = sum_{k<m} gamma^k r_{t+k}; discount = gamma^m, or 0 when step t+m-1 ended the episode.
+  m <= n_step stops early at the episode's end (that step included: no bootstrap), before a
+  step cut by the time limit or discarded (its successor is not stored; we bootstrap from its
+  own observation instead), and at the newest stored step (whose successor is not stored yet).
+  """
+  reward = jnp.zeros(age.shape, jnp.float32)
+  scale = jnp.ones(age.shape, jnp.float32)
+  horizon = jnp.zeros(age.shape, jnp.int32)
+  open_ = jnp.ones(age.shape, bool)  # the window can still grow
+  terminal = jnp.zeros(age.shape, bool)
+  for k in range(n_step):
+    slot = _slot(buffer, age - k)
+    take = open_ & (age - k >= 1)
+    if k > 0:
+      take = take & ~buffer.truncation[slot, env]
+    done = buffer.done[slot, env]
+    reward = reward + jnp.where(take, scale * buffer.reward[slot, env], 0.0)
+    scale = jnp.where(take, scale * gamma, scale)
+    horizon = horizon + take.astype(jnp.int32)
+    terminal = terminal | (take & done)
+    open_ = take & ~done
+  return reward, jnp.where(terminal, 0.0, scale), horizon
 
 
 def _transitions(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, any_valid: jax.Array,
-                 gamma: float) -> Transition:
+                 gamma: float, n_step: int = 1) -> Transition:
   """The transitions at ages (B,) >= 1 of envs (B,); weight 0 for truncated ones or when nothing is valid."""
   slot = _slot(buffer, age)
-  done = buffer.done[slot, env]
   weight = any_valid & ~buffer.truncation[slot, env]
+  reward, discount, horizon = _n_step(buffer, age, env, gamma, n_step)
   return Transition(
       obs=_gather_obs(buffer, age, env),
       action=buffer.action[slot, env],
-      reward=buffer.reward[slot, env],
-      discount=jnp.where(done, 0.0, gamma).astype(jnp.float32),
-      next_obs=_gather_obs(buffer, age - 1, env),
+      reward=reward,
+      discount=discount.astype(jnp.float32),
+      next_obs=_gather_obs(buffer, age - jnp.maximum(horizon, 1), env),
       weight=weight.astype(jnp.float32),
   )
 

@@ -322,7 +322,7 @@ def make_env_step(config, agent, env, num_shards: int) -> Callable:
         episodes=carry.episodes + done.astype(jnp.int32))
     shard = jax.lax.axis_index(AXIS)
     batches = jax.vmap(lambda k: replay.stratified_sample(buffer, k, config.agent.batch_size, config.agent.gamma,
-                                                          shard, num_shards))(sample_keys)
+                                                          shard, num_shards, config.agent.n_step))(sample_keys)
     return carry, batches, (reward, done, bad)
 
   return env_step
@@ -578,6 +578,44 @@ def _save(ckpt_path: str, carry: Carry, meta: dict) -> None:
                   ckpt_path) from e
 
 
+class _BestKeeper:
+  """Host only: RUN/best.npz holds, per seed, the train state of its highest evaluation return so far.
+
+  The last checkpoint is where training stopped; this one is the policy that drove best in the
+  deterministic evaluation episode (`load_policy(RUN, which="best")`). Its manifest lists, per
+  seed, the evaluation it won with. Every process calls `add` alike (the gather is a collective);
+  process 0 writes.
+  """
+
+  def __init__(self, run_dir: str, meta: dict, seeds: int, resume: bool):
+    self.path, self.meta, self.tree = os.path.join(run_dir, checkpoint.BEST_FILENAME), meta, None
+    self.best = [None] * seeds
+    if resume and os.path.isfile(self.path):
+      saved = checkpoint.read_manifest(self.path)["meta"]
+      if saved.get("config_hash") == meta["config_hash"] and len(saved.get("best", [])) == seeds:
+        self.best = saved["best"]
+
+  def add(self, result: dict, train_state, env_steps: int) -> None:
+    scores = np.asarray(result["eval_return"], np.float64)
+    better = np.array([b is None or s > b["eval_return"] for s, b in zip(scores, self.best)])
+    if jax.process_count() > 1:  # process 0's file decides; the others join the gather
+      better = np.asarray(multihost_utils.broadcast_one_to_all(better))
+    if not better.any():
+      return
+    if jax.process_count() > 1:
+      train_state = multihost_utils.process_allgather(train_state, tiled=True)
+    if jax.process_index() != 0:
+      return
+    current = jax.device_get(train_state)
+    if self.tree is None and not better.all():
+      self.tree = checkpoint.load(self.path, current)[0]  # resumed run: the other seeds' best so far
+    pick = lambda new, old: np.where(better.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+    self.tree = current if self.tree is None else jax.tree_util.tree_map(pick, current, self.tree)
+    for k in np.flatnonzero(better):
+      self.best[k] = dict(env_steps=int(env_steps), **{n: float(np.asarray(v)[k]) for n, v in result.items()})
+    checkpoint.save(self.path, self.tree, dict(self.meta, best=self.best))
+
+
 class _NoLogger:
   """Host only: the logger of processes other than 0 under jax.distributed (process 0 writes the run folder)."""
 
@@ -672,12 +710,13 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
   saved = f"the last good checkpoint ({ckpt_path}, {start * per_chunk} env steps) is kept" if start else \
       "no checkpoint had been written yet"
   try:
-    return _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chunk)
+    best = _BestKeeper(run_dir, meta, config.seeds, resume)
+    return _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk)
   finally:
     logger.close()
 
 
-def _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chunk) -> int:
+def _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk) -> int:
   """The chunks of `run` from `start`: train, check, log, evaluate, checkpoint."""
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
   rate_t, rate_steps = time.time(), start * per_chunk
@@ -689,7 +728,9 @@ def _loop(config, trainer, carry, start, logger, meta, ckpt_path, saved, on_chun
       _check_finite(summary, before, after, saved)
       logger.add_chunk(summary)
       if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
-        logger.add_eval(jax.device_get(trainer.evaluate(carry.train_state)))
+        result = jax.device_get(trainer.evaluate(carry.train_state))
+        logger.add_eval(result)
+        best.add(result, carry.train_state, after)
       if config_lib.crossed(config.log_every, before, after) or last:
         logger.write_rows(after)
       now = time.time()
@@ -716,6 +757,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--dropout-probs", metavar="P,P,...",
                       help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)")
   parser.add_argument("--aux-weight", type=float, help="lambda of the auxiliary loss (needs --dropout sensor)")
+  parser.add_argument("--critic-dropout", action=argparse.BooleanOptionalAction, default=None,
+                      help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
+  parser.add_argument("--n-step", type=int, help="n of the n-step returns (1 = one-step targets, the paper's)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
   parser.add_argument("--num-envs", type=int)
@@ -733,7 +777,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
-_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "aux_weight", "track", "steps", "num_envs",
+_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

@@ -164,15 +164,19 @@ def test_ddpg_actor_loss_gradient_does_not_touch_critic():
   assert float(jnp.abs(grads["actor"]["fc0"]["w"]).max()) > 0.0
 
 
+def _laser_swapped(batch):
+  return dataclasses.replace(batch, obs=dict(batch.obs, laser=_obs(9, 8)["laser"]),
+                             next_obs=dict(batch.next_obs, laser=_obs(10, 8)["laser"]))
+
+
 @pytest.mark.parametrize("algo", ALGOS)
-def test_sensor_mask_reaches_every_network(algo):
-  """Only 'physical' ever on: laser inputs (obs AND next_obs) cannot change the update."""
-  config = agents.AgentConfig(algo=algo, dropout_probs=(1, 0, 0), **SD)
+def test_sensor_mask_reaches_every_network_with_critic_dropout(algo):
+  """Only 'physical' ever on, critic dropped too: laser inputs (obs AND next_obs) cannot change the update."""
+  config = agents.AgentConfig(algo=algo, dropout_probs=(1, 0, 0), critic_dropout=True, **SD)
   _, init, update = _compiled(config)
   state = init(jax.random.key(0))
   batch = _batch(5)
-  other = dataclasses.replace(batch, obs=dict(batch.obs, laser=_obs(9, 8)["laser"]),
-                              next_obs=dict(batch.next_obs, laser=_obs(10, 8)["laser"]))
+  other = _laser_swapped(batch)
   s1, m1 = update(state, batch, jax.random.key(1))
   s2, m2 = update(state, other, jax.random.key(1))
   for k in m1:
@@ -184,6 +188,24 @@ def test_sensor_mask_reaches_every_network(algo):
   f1, _ = update_full(state, batch, jax.random.key(1))
   f2, _ = update_full(state, other, jax.random.key(1))
   assert not _leaves_close(f1.params, f2.params)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_critic_sees_every_sensor_by_default(algo):
+  """critic_dropout=False: the policy is masked to 'physical', the critic still reads the laser."""
+  config = agents.AgentConfig(algo=algo, dropout_probs=(1, 0, 0), **SD)
+  assert not config.critic_dropout
+  agent, init, update = _compiled(config)
+  state = init(jax.random.key(0))
+  batch = _batch(5)
+  other = _laser_swapped(batch)
+  physical = np.array([[True, False]] * 8)
+  np.testing.assert_allclose(agent.act_batch(state, batch.obs, physical),
+                             agent.act_batch(state, other.obs, physical), rtol=1e-6)
+  (s1, m1), (s2, m2) = update(state, batch, jax.random.key(1)), update(state, other, jax.random.key(1))
+  critic = "critic" if algo == "ddpg" else "value"
+  assert not np.allclose(m1["critic_loss"], m2["critic_loss"])
+  assert not _leaves_close(s1.params[critic], s2.params[critic])
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -219,6 +241,7 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(algo="sac"), "algo"), (dict(dropout="block"), "dropout"), (dict(tau=2.0), "tau"),
     (dict(aux_weight=0.1), "aux_weight"), (dict(dropout="sensor", dropout_probs=(0.5, 0.5)), "entries"),
     (dict(actor_lr=0.0), "actor_lr"), (dict(standard_dropout_rate=1.0), "standard_dropout_rate"),
+    (dict(critic_dropout=1), "critic_dropout"),
 ])
 def test_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):

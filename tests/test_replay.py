@@ -122,6 +122,35 @@ def test_stratified_sample_draws_valid_transitions_a_fixed_number_per_env(num_st
   assert [e for _, e in seen] == [e for e in range(NUM_ENVS) for _ in range(1500 // NUM_ENVS)]  # strata in order
 
 
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_n_step_returns_match_a_python_walk(n_step):
+  """m-step reward sums and bootstraps, cut at episode ends, truncations and the newest step."""
+  num_steps, gamma = 40, 0.9
+  records, steps = _simulate(num_steps, seed=3)
+  at = {(r["t"], r["e"]): r for k, r in records.items() if not isinstance(k, tuple)}
+  batch = jax.tree_util.tree_map(np.asarray, jax.jit(replay.sample, static_argnums=(2, 3, 4))(
+      _fill(steps), jax.random.key(2), 600, gamma, n_step))
+  horizons = set()
+  for i in range(600):
+    rec = records[int(batch.obs["physical"][i, 0])]
+    t, e = rec["t"], rec["e"]
+    ret, scale, m, terminal = 0.0, 1.0, 0, False
+    while m < n_step and t + m < num_steps - 1 and (m == 0 or not at[(t + m, e)]["trunc"]):
+      ret += scale * at[(t + m, e)]["reward"]
+      scale, m = scale * gamma, m + 1
+      if at[(t + m - 1, e)]["done"]:
+        terminal = True
+        break
+    horizons.add(m)
+    assert batch.reward[i] == pytest.approx(ret, rel=1e-5, abs=1e-6)
+    assert batch.discount[i] == pytest.approx(0.0 if terminal else scale, rel=1e-6)
+    if not terminal and not rec["trunc"]:
+      nxt = at[(t + m, e)]["obs"] if m > 1 else records[("next", t, e)]
+      for k in ("physical", "laser", "camera"):
+        np.testing.assert_array_equal(batch.next_obs[k][i], nxt[k])
+  assert horizons == set(range(1, n_step + 1))
+
+
 def _random_buffer(num_envs, steps=30, capacity=16):
   rng = np.random.default_rng(num_envs)
   example = dict(physical=np.zeros(3, np.float32), laser=np.zeros((STACK, 5), np.float32))

@@ -91,6 +91,43 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
   assert _strip(_rows(part)) == _strip(_rows(full))
 
 
+def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path):
+  from mjx_racer.policy import load_policy
+  run_dir, _ = _train(tmp_path, "best", record=config_lib.run_record(SHORT, TRACK, "smoke"))
+  evals = [(float(r["eval_return"]), int(r["env_steps"])) for r in _rows(run_dir) if r["eval_return"] != ""]
+  assert len(evals) == 2
+  best = load_policy(run_dir, which="best")
+  assert (best.evaluation["eval_return"], best.evaluation["env_steps"]) == pytest.approx(max(evals))
+  trainer = train.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
+  stacked = jax.tree_util.tree_map(lambda x: x[None], best.train_state)
+  again = jax.device_get(trainer.evaluate(stacked))
+  np.testing.assert_allclose(again["eval_return"][0], best.evaluation["eval_return"], rtol=1e-5)
+  with pytest.raises(ValueError, match="which"):
+    load_policy(run_dir, which="first")
+  never = dataclasses.replace(SHORT, eval_every=0)
+  with pytest.raises(ValueError, match="best checkpoint"):
+    load_policy(_train(tmp_path, "never", never, record=config_lib.run_record(never, TRACK, "smoke"))[0],
+                which="best")
+
+
+def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
+  meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
+  state = lambda a, b: {"w": np.array([[a, a], [b, b]], np.float32)}  # two seeds
+  result = lambda a, b: {"eval_return": np.array([a, b]), "eval_laps": np.zeros(2)}
+  keeper = train._BestKeeper(str(tmp_path), meta, 2, resume=False)
+  keeper.add(result(5.0, 1.0), state(10, 20), 100)
+  keeper.add(result(4.0, 3.0), state(11, 21), 200)  # only seed 1 improves
+  path = os.path.join(tmp_path, "best.npz")
+  tree, saved = train.checkpoint.load(path, state(0, 0))
+  np.testing.assert_array_equal(tree["w"][:, 0], [10, 21])
+  assert [b["env_steps"] for b in saved["best"]] == [100, 200]
+  resumed = train._BestKeeper(str(tmp_path), meta, 2, resume=True)
+  resumed.add(result(6.0, 2.0), state(12, 22), 300)  # seed 0 improves; seed 1's best comes from the file
+  tree, saved = train.checkpoint.load(path, state(0, 0))
+  np.testing.assert_array_equal(tree["w"][:, 0], [12, 21])
+  assert [b["eval_return"] for b in saved["best"]] == [6.0, 3.0]
+
+
 def test_resume_refuses_a_checkpoint_of_another_sensor_set(tmp_path):
   run_dir, _ = _train(tmp_path, "run")
   other = dataclasses.replace(SHORT, sensors=("physical",))
@@ -114,7 +151,7 @@ def test_seeds_get_different_keys_params_and_masks():
     (dict(algo="ppo"), "algo"), (dict(dropout="block"), "dropout"), (dict(dropout_probs=(0.5, 0.5)), "dropout_probs"),
     (dict(sensors="physical,sonar"), "sensor"), (dict(updates_per_step=0), "updates_per_step"),
     (dict(aux_weight=0.5, dropout="none"), "aux_weight"), (dict(warmup_steps=10**9), "warmup_steps"),
-    (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds")])
+    (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
     config_lib.resolve("smoke", **overrides)
@@ -136,11 +173,14 @@ def test_presets_validate_and_record_round_trips():
   assert record["track"]["name"] == "tiny" and len(record["track"]["points"]) == len(TRACK["points"])
   config, track_json = config_lib.from_record(record)
   assert config == config_lib.CPU_DEFAULT and track_json == TRACK
+  del record["agent"]["critic_dropout"]  # a run recorded before the field existed masked its critic
+  assert config_lib.from_record(record)[0].agent.critic_dropout is True
 
 
 @pytest.mark.parametrize("argv, needle", [
     (["--config", "smoke", "--num-envs", "0"], "num_envs"),
     (["--config", "smoke", "--sensors", "physical,sonar"], "sonar"),
+    (["--config", "smoke", "--n-step", "0"], "n_step"),
     (["--resume", "/nonexistent/run"], "config.json")])
 def test_cli_errors_exit_2_with_one_line(tmp_path, argv, needle):
   cmd = [sys.executable, "-m", "mjx_racer.cli", "train", "--out", str(tmp_path / "r")] + argv

@@ -23,6 +23,8 @@ class AgentConfig:
   """'ddpg' (actor-critic) or 'naf' (normalized advantage functions)."""
   gamma: float = 0.99
   """Discount; the training loop passes it to replay.sample (batch.discount)."""
+  n_step: int = 1
+  """n of the n-step returns the replay buffer forms (1 = the paper's one-step targets)."""
   tau: float = 1e-3
   """Polyak rate of the target networks (DDPG paper value)."""
   actor_lr: float = 1e-4
@@ -39,6 +41,11 @@ class AgentConfig:
   """Sensor Dropout configuration probabilities (see sensor_dropout.config_probs); None = uniform."""
   standard_dropout_rate: float = 0.5
   """Drop rate of the 'standard' baseline."""
+  critic_dropout: bool = False
+  """Drop sensors (or units, for 'standard') in the critic (NAF: the V-and-L network) too.
+  False: only the policy's sub-policies are dropped and the critic always sees every
+  sensor, as the auxiliary loss already uses it: each sub-policy mu_c is trained to
+  maximise one well-informed Q(s, a). True: the critic gets the same per-sample mask."""
   aux_weight: float = 0.0
   """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
   bn_momentum: float = 0.99
@@ -66,12 +73,16 @@ class AgentConfig:
     for name in ("actor_lr", "critic_lr", "reward_scale", "naf_min_diag", "head_init_scale"):
       if not getattr(self, name) > 0:
         raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    if not (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and 1 <= self.n_step <= 100):
+      raise ValueError(f"n_step must be an int in [1, 100], got {self.n_step!r}")
     if int(self.hidden) < 1 or int(self.batch_size) < 1:
       raise ValueError(f"hidden and batch_size must be >= 1, got {self.hidden}, {self.batch_size}")
     if not 0 <= self.standard_dropout_rate < 1:
       raise ValueError(f"standard_dropout_rate must be in [0, 1), got {self.standard_dropout_rate}")
     if not 0 <= self.bn_momentum < 1:
       raise ValueError(f"bn_momentum must be in [0, 1), got {self.bn_momentum}")
+    if not isinstance(self.critic_dropout, bool):
+      raise ValueError(f"critic_dropout must be True or False, got {self.critic_dropout!r}")
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
     if not self.preact_reg >= 0:
@@ -185,6 +196,13 @@ def training_masks(key: PRNGKey, config: AgentConfig, num_sensors: int, batch: i
     return sensor_dropout.all_on(batch, num_sensors)
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
   return sensor_dropout.sample_masks(key, probs, batch)
+
+
+def critic_inputs(config: AgentConfig, mask: jax.Array, key):
+  """(mask, dropout key) the critic / value network gets: the policy's, or all on and None."""
+  if config.critic_dropout:
+    return mask, key
+  return jnp.ones_like(mask), None
 
 
 def dropout_keys(key: PRNGKey, config: AgentConfig, count: int) -> list:

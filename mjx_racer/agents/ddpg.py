@@ -3,7 +3,8 @@ auxiliary loss of section 4.
 
 Networks: actor mu(s) = tanh(net(s)) and critic Q(s, a) = net(s, a), each with its
 own feature extractors; the action enters the critic at its second hidden layer.
-One update (all with the SAME per-sample dropping configuration c_i):
+One update (the actor with a per-sample dropping configuration c_i; the critic with
+the same c_i only when critic_dropout, else with every sensor on):
   1. critic: minimise mean_i w_i (Q(s_i, a_i) - y_i)^2,
      y_i = reward_scale r_i + discount_i Q~(s'_i, mu~(s'_i))  (targets, eval mode);
   2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux + preact_reg * mean ||z_i||^2
@@ -41,9 +42,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def critic_loss(critic_params, state, batch: Transition, mask, key):
     tp, tb = state.target_params, state.target_bn_state
     next_a, _ = policy(tp["actor"], tb["actor"], batch.next_obs, mask, False)
-    next_q, _ = q_fn(tp["critic"], tb["critic"], batch.next_obs, next_a, mask, False)
+    c_mask, key = common.critic_inputs(config, mask, key)
+    next_q, _ = q_fn(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, False)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
-    q, new_bn = q_fn(critic_params, state.bn_state["critic"], batch.obs, batch.action, mask, True, key)
+    q, new_bn = q_fn(critic_params, state.bn_state["critic"], batch.obs, batch.action, c_mask, True, key)
     loss = common.weighted_mean(jnp.square(q - y), batch.weight)
     return loss, (new_bn, dict(q_mean=common.weighted_mean(q, batch.weight),
                                target_q_mean=common.weighted_mean(y, batch.weight)))
@@ -65,7 +67,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
     actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(params["critic"])
-    q, _ = q_fn(critic_params, state.bn_state["critic"], batch.obs, actions, mask, True)
+    q, _ = q_fn(critic_params, state.bn_state["critic"], batch.obs, actions,
+                common.critic_inputs(config, mask, None)[0], True)
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (aux_term(actions, state, batch) if config.aux_weight > 0
                  else (jnp.zeros(()), jnp.full((), -1, jnp.int32)))

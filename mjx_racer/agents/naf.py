@@ -6,7 +6,8 @@ auxiliary loss of section 4.
                               naf_min_diag on the diagonal so P is positive definite.
 
 Two extractor stacks, as in the paper: "mu" (tanh head, lr actor_lr) and "value"
-(head [V, L entries], lr critic_lr). The single loss is
+(head [V, L entries], lr critic_lr); Sensor Dropout masks mu, and the value stack too
+only when critic_dropout (else it sees every sensor). The single loss is
   mean_i w_i (Q(s_i, a_i) - y_i)^2 + L_aux + preact_reg * mean_i ||z_i||^2,
   y_i = reward_scale r_i + discount_i V~(s'_i), z = mu's pre-tanh output
 (max_a Q~(s', a) = V~(s')). For L_aux, Q~(s, mu~_{c_j}(s)) uses the target V~, the
@@ -84,11 +85,12 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def loss(params, state, batch: Transition, mask, key_mu, key_value):
     tp, tb, bn = state.target_params, state.target_bn_state, state.bn_state
-    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, mask, False)
+    v_mask, key_value = common.critic_inputs(config, mask, key_value)
+    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, False)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_v)
     mu_pre, mu_bn = mu_net.apply(params["mu"], bn["mu"], batch.obs, mask, True, dropout_key=key_mu)
     mu = jnp.tanh(mu_pre)
-    v, l, v_bn = value(params["value"], bn["value"], batch.obs, mask, True, key_value)
+    v, l, v_bn = value(params["value"], bn["value"], batch.obs, v_mask, True, key_value)
     q = v + advantage(batch.action, mu, l)
     td = common.weighted_mean(jnp.square(q - y), batch.weight)
     aux, best = (aux_term(mu, state, batch) if config.aux_weight > 0
