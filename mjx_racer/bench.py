@@ -29,7 +29,7 @@ def add_arguments(p) -> None:
     p.add_argument("--track", default="training", help="track name or JSON path (default: training)")
     p.add_argument("--num-envs", type=int, default=64, help="environments stepped together (default 64)")
     p.add_argument("--steps", type=int, default=20, help="control steps per timed jitted chunk (default 20)")
-    p.add_argument("--repeats", type=int, default=5, help="timed chunks per figure, best is kept (default 5)")
+    p.add_argument("--repeats", type=int, default=10, help="timed chunks per figure, best is kept (default 10)")
     p.add_argument("--native-steps", type=int, default=60, help="control steps of the native Python loop")
     p.add_argument("--skip", default="", help="comma list of parts to skip: native,rollout,learn")
     p.add_argument("--sweep", default="", help="comma list of extra batch sizes for env steps/s (e.g. 1024,4096,8192 "
@@ -147,8 +147,9 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2, mesh=None):
     return mjx_rate, n_envs * n_steps * 10 / best
 
 
-def _native_loop_rate(env, n_steps):
-    """Control steps/s of the plain Python loop a user would write without this project."""
+def _native_loop_rate(env, n_steps, repeats=3):
+    """Control steps/s of the plain Python loop a user would write without this project (best of
+    `repeats` runs of n_steps, as the jitted figures are best-of too)."""
     import mujoco
 
     m = env.scene.full
@@ -163,21 +164,25 @@ def _native_loop_rate(env, n_steps):
     group = np.array([0, 1, 0, 0, 0, 0], np.uint8)
     gid = np.zeros(1, np.int32)
     rng = np.random.default_rng(0)
-    t = time.perf_counter()
-    for _ in range(n_steps):
-        a = rng.uniform(-1, 1, 2)
-        d.ctrl[:] = [a[0] * 0.45, a[0] * 0.45, max(a[1], 0), max(a[1], 0)] + [max(-a[1], 0)] * 4
-        for _ in range(env.config.substeps):
-            d.qfrc_applied[:] = tire_forces(d.qpos, d.qvel)
-            mujoco.mj_step(m, d)
-        rot = d.site_xmat[site].reshape(3, 3)
-        for ang in angles:
-            mujoco.mj_ray(m, d, d.site_xpos[site], rot @ [math.cos(ang), math.sin(ang), 0], group, 1, -1, gid)
-        renderer.update_scene(d, camera="front")
-        renderer.render()
-    rate = n_steps / (time.perf_counter() - t)
+
+    def timed_run():
+        t = time.perf_counter()
+        for _ in range(n_steps):
+            a = rng.uniform(-1, 1, 2)
+            d.ctrl[:] = [a[0] * 0.45, a[0] * 0.45, max(a[1], 0), max(a[1], 0)] + [max(-a[1], 0)] * 4
+            for _ in range(env.config.substeps):
+                d.qfrc_applied[:] = tire_forces(d.qpos, d.qvel)
+                mujoco.mj_step(m, d)
+            rot = d.site_xmat[site].reshape(3, 3)
+            for ang in angles:
+                mujoco.mj_ray(m, d, d.site_xpos[site], rot @ [math.cos(ang), math.sin(ang), 0], group, 1, -1, gid)
+            renderer.update_scene(d, camera="front")
+            renderer.render()
+        return n_steps / (time.perf_counter() - t)
+
+    best = max(timed_run() for _ in range(repeats))
     renderer.close()
-    return rate
+    return best
 
 
 def _compile_time(track):
