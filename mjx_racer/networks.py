@@ -178,29 +178,6 @@ def batch_norm(params: Params, state: Params, x: jax.Array, train: bool,
   return y * params["scale"] + params["bias"], state
 
 
-def conv1d_patches(x: jax.Array, w: jax.Array) -> jax.Array:
-  """VALID stride-1 1-D convolution as one matmul over unfolded windows (B, W, C) x (k, C, O).
-
-  The same numbers as lax.conv_general_dilated; on a CPU the laser's tiny convolutions run
-  about 3.5x faster forward + backward this way (batch 64), as XLA's convolution has a large
-  fixed cost per call.
-  """
-  k = w.shape[0]
-  n = x.shape[1] - k + 1
-  windows = jnp.stack([x[:, j:j + n] for j in range(k)], axis=2)  # (B, n, k, C)
-  return jnp.einsum("bnkc,kco->bno", windows, w)
-
-
-def _conv(x: jax.Array, w: jax.Array, stride: int) -> jax.Array:
-  """VALID convolution of channels-last x (B, *spatial, C) with w (*kernel, C, O)."""
-  ndim = x.ndim - 2
-  if ndim == 1 and stride == 1:
-    return conv1d_patches(x, w)
-  spatial = "HW"[:ndim] if ndim == 2 else "W"
-  return jax.lax.conv_general_dilated(x, w, (stride,) * ndim, "VALID",
-                                      dimension_numbers=("N" + spatial + "C", spatial + "IO", "N" + spatial + "C"))
-
-
 def _extractor_apply(params, state, x, convs, train, momentum):
   """Runs conv -> relu -> BN layers on channels-last x; returns (flat (B, K), state).
 
@@ -210,9 +187,14 @@ def _extractor_apply(params, state, x, convs, train, momentum):
   drift by about lr * 512 * 0.4 per update and saturate within a hundred updates, for
   every observation alike (measured: steering and throttle stuck at +-1).
   """
+  ndim = x.ndim - 2
+  spatial = "HW"[:ndim] if ndim == 2 else "W"
+  dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
   new_state = {}
   for i, (_, stride, _) in enumerate(convs):
-    x = jax.nn.relu(_conv(x, params[f"conv{i}"]["w"], stride))
+    x = jax.lax.conv_general_dilated(x, params[f"conv{i}"]["w"], (stride,) * ndim, "VALID",
+                                     dimension_numbers=dims)
+    x = jax.nn.relu(x)
     x, new_state[f"bn{i}"] = batch_norm(params[f"bn{i}"], state[f"bn{i}"], x, train, momentum)
   return x.reshape(x.shape[0], -1), new_state
 

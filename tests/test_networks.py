@@ -178,13 +178,3 @@ def test_two_seeds_differ():
   b, _ = net.init(jax.random.key(1))
   assert not np.allclose(a["laser"]["conv0"]["w"], b["laser"]["conv0"]["w"])
   assert not np.allclose(a["fc0"]["w"], b["fc0"]["w"])
-
-
-def test_conv1d_patches_equals_lax_convolution_and_its_gradients():
-  rng = np.random.default_rng(3)
-  x = jnp.asarray(rng.normal(size=(5, 19, 4)), jnp.float32)
-  w = jnp.asarray(rng.normal(size=(4, 4, 3)), jnp.float32)
-  lax_conv = lambda x, w: jax.lax.conv_general_dilated(x, w, (1,), "VALID", dimension_numbers=("NWC", "WIO", "NWC"))
-  np.testing.assert_allclose(networks.conv1d_patches(x, w), lax_conv(x, w), rtol=1e-5, atol=1e-5)
-  grads = [jax.grad(lambda w, f=f: jnp.sum(jnp.sin(f(x, w))))(w) for f in (networks.conv1d_patches, lax_conv)]
-  np.testing.assert_allclose(grads[0], grads[1], rtol=1e-4, atol=1e-4)
