@@ -613,7 +613,11 @@ class _BestKeeper:
     self.tree = current if self.tree is None else jax.tree_util.tree_map(pick, current, self.tree)
     for k in np.flatnonzero(better):
       self.best[k] = dict(env_steps=int(env_steps), **{n: float(np.asarray(v)[k]) for n, v in result.items()})
-    checkpoint.save(self.path, self.tree, dict(self.meta, best=self.best))
+    try:
+      checkpoint.save(self.path, self.tree, dict(self.meta, best=self.best))
+    except OSError as e:  # as _save: say what was kept
+      raise OSError(e.errno, f"{e.strerror or e}; the best checkpoint was not written and the previous one is kept",
+                    self.path) from e
 
 
 class _NoLogger:

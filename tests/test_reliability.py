@@ -135,7 +135,7 @@ def test_bad_option_one_line_exit_2_and_nothing_written(case, reference, tmp_pat
 
 def test_unknown_preset(tmp_path, capsys):
   message = _one_line_error(*_cli(capsys, "--config", "huge", "--out", tmp_path / "r"), "'huge'",
-                            "smoke, cpu-default, paper")
+                            ", ".join(config_lib.PRESETS))
   with pytest.raises(ValueError) as api:
     config_lib.resolve("huge")
   assert str(api.value) == message
@@ -368,17 +368,34 @@ def test_resume_before_the_first_checkpoint_starts_over(reference, tmp_path, cap
   assert _rows(run_dir) == _rows(reference)
 
 
-def test_disk_full_keeps_the_previous_checkpoint(reference, tmp_path, capsys, monkeypatch, smoke_is_short):
-  real_savez, calls = np.savez, []
+def _failing_savez(real_savez, which: str, nth: int):
+  """np.savez that writes a few bytes and raises ENOSPC at the nth save of `which` ('checkpoint' or 'best')."""
+  calls = []
 
   def savez(f, **arrays):
-    calls.append(1)
-    if len(calls) == 2:
+    main = b"chunks_done" in bytes(arrays[checkpoint.MANIFEST])  # only checkpoint.npz records it
+    calls.append(main == (which == "checkpoint"))
+    if sum(calls) == nth and calls[-1]:
       f.write(b"PK\x03\x04 the first bytes")
       raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
     real_savez(f, **arrays)
 
-  monkeypatch.setattr(checkpoint.np, "savez", savez)
+  return savez
+
+
+def test_disk_full_while_saving_the_best_checkpoint_says_so(tmp_path, capsys, monkeypatch, smoke_is_short):
+  monkeypatch.setattr(checkpoint.np, "savez", _failing_savez(np.savez, "best", 1))
+  run_dir = tmp_path / "run"
+  code, lines = _cli(capsys, "--config", "smoke", "--steps", 3200, "--out", run_dir)
+  assert code == 2, lines
+  assert "No space left on device" in lines[-1] and "best checkpoint was not written" in lines[-1], lines
+  assert str(run_dir / checkpoint.BEST_FILENAME) in lines[-1]
+  assert not [n for n in os.listdir(run_dir) if n.endswith(".tmp")]
+
+
+def test_disk_full_keeps_the_previous_checkpoint(reference, tmp_path, capsys, monkeypatch, smoke_is_short):
+  real_savez = np.savez
+  monkeypatch.setattr(checkpoint.np, "savez", _failing_savez(real_savez, "checkpoint", 2))
   run_dir = tmp_path / "run"
   code, lines = _cli(capsys, "--config", "smoke", "--steps", 3200, "--out", run_dir)
   assert code == 2, lines
