@@ -37,7 +37,7 @@ import numpy as np
 from brax.envs.base import State
 
 from mjx_racer import agents, sensor_dropout, wrappers
-from mjx_racer.policy import Policy, load_policy
+from mjx_racer.policy import WHICH, Policy, load_policy
 from mjx_racer.track import load_track
 from mjx_racer.types import PRNGKey
 
@@ -396,7 +396,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes")
     parser.add_argument("--max-steps", type=int, help="episode length (default: the run's eval_max_steps)")
     parser.add_argument("--start", choices=STARTS, default="random", help="episode start on the centerline")
-    parser.add_argument("--checkpoint", choices=("last", "best"), default="last",
+    parser.add_argument("--checkpoint", choices=WHICH, default="last",
                         help="the run's last checkpoint or each seed's best training evaluation")
     parser.add_argument("--json", help="write the full result here")
 

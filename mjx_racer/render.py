@@ -24,7 +24,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from mjx_racer.env import check_sensors
-from mjx_racer.policy import Policy, load_policy
+from mjx_racer.policy import WHICH, Policy, load_policy
 from mjx_racer.wrappers import SensorFailure
 
 CHASE_SIZE = (480, 360)  # width, height of the chase view (the full scene's framebuffer is 640x480)
@@ -168,7 +168,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--track", help="track to drive (default: the run's track)")
     parser.add_argument("--sensors", help="comma-separated working sensors (default: all of the policy's)")
     parser.add_argument("--seed", type=int, default=0, help="which of the run's seeds drives")
-    parser.add_argument("--checkpoint", choices=("last", "best"), default="last",
+    parser.add_argument("--checkpoint", choices=WHICH, default="last",
                         help="the run's last checkpoint or the seed's best training evaluation")
     parser.add_argument("--steps", type=int, default=300, help="at most this many control steps")
     parser.add_argument("--out", required=True, help="video file: .gif, or .mp4 with imageio-ffmpeg")

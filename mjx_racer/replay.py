@@ -15,7 +15,8 @@ vectorized env step, so one insert pointer is shared. A stored step t holds
 
 Transition t is (obs_t, a_t, r_t, obs_{t+1}) with obs_{t+1} the next stored step of
 the same env; with n-step returns (n_step > 1) it is (obs_t, a_t, sum_k gamma^k r_{t+k},
-obs_{t+m}) with m <= n cut at the episode's end, at a truncation and at the newest step. Stacked sensors (laser, camera) are rebuilt at sample time: row k is
+obs_{t+m}) with m <= n cut at the episode's end, at a truncation and at the newest step.
+Stacked sensors (laser, camera) are rebuilt at sample time: row k is
 the frame at t-k, except that the walk back stops at the episode's first step (or
 at the oldest stored step), whose frame is repeated -- the env fills its stack at
 reset with copies of the first frame, so this reproduces its observations exactly.

@@ -571,11 +571,16 @@ def _save(ckpt_path: str, carry: Carry, meta: dict) -> None:
     carry = multihost_utils.process_allgather(carry, tiled=True)
   if jax.process_index() != 0:
     return
+  _write(ckpt_path, carry, meta, "checkpoint")
+
+
+def _write(path: str, tree, meta: dict, what: str) -> None:
+  """checkpoint.save; an OSError (disk full, folder gone or read-only) says what was kept."""
   try:
-    checkpoint.save(ckpt_path, carry, meta)
-  except OSError as e:  # disk full, folder gone or read-only: say what was kept
-    raise OSError(e.errno, f"{e.strerror or e}; the checkpoint was not written and the previous one is kept",
-                  ckpt_path) from e
+    checkpoint.save(path, tree, meta)
+  except OSError as e:
+    raise OSError(e.errno, f"{e.strerror or e}; the {what} was not written and the previous one is kept",
+                  path) from e
 
 
 class _BestKeeper:
@@ -613,11 +618,7 @@ class _BestKeeper:
     self.tree = current if self.tree is None else jax.tree_util.tree_map(pick, current, self.tree)
     for k in np.flatnonzero(better):
       self.best[k] = dict(env_steps=int(env_steps), **{n: float(np.asarray(v)[k]) for n, v in result.items()})
-    try:
-      checkpoint.save(self.path, self.tree, dict(self.meta, best=self.best))
-    except OSError as e:  # as _save: say what was kept
-      raise OSError(e.errno, f"{e.strerror or e}; the best checkpoint was not written and the previous one is kept",
-                    self.path) from e
+    _write(self.path, self.tree, dict(self.meta, best=self.best), "best checkpoint")
 
 
 class _NoLogger:

@@ -163,3 +163,17 @@ def test_render_writes_a_gif_of_the_short_episode(run_dir, tmp_path):
     assert chase.std() > 10  # a rendered scene, not a blank
     lidar = frame[render.PANEL:2 * render.PANEL, render.CHASE_SIZE[0]:]
     assert np.all(np.abs(lidar.astype(int) - render.BEAM).sum(-1) > 30)  # the failed laser draws no beams
+
+
+def test_drive_trace_summarises_one_deterministic_episode(run_dir, capsys):
+    import os, sys
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from experiments import drive_trace
+    policy = load_policy(run_dir)
+    t = drive_trace.trace(policy, 30)
+    assert 1 <= len(t["done"]) <= 30 and t["physical"].shape == (len(t["done"]), 10)
+    assert (t["done"][-1] == 1) == (len(t["done"]) < 30) and not t["done"][:-1].any()
+    assert drive_trace.main([run_dir, "--steps", "30", "--rows", "5"]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(t['done'])} steps" in out and "braking steps (accel < 0): " in out
+    assert len(out.strip().splitlines()) == 2 + 1 + min(5, len(t["done"]))
