@@ -94,6 +94,8 @@ class Profile:
     """PRNG seed of the evaluation episodes (paired across every sweep)."""
     naf_preset: Optional[str] = None
     """config preset of the NAF runs (None: `preset`)."""
+    narrowed: str = ""
+    """What `narrow` changed ('' for the profile as shipped), shown beside the profile's name."""
 
     def track(self, role: str) -> str:
         return dict(self.tracks)[role]
@@ -120,6 +122,32 @@ FULL = Profile(
 """The training / testing circuits, 3 seeds, cpu-default budgets (hours on a 2-core CPU)."""
 
 PROFILES = {"quick": QUICK, "full": FULL}
+
+
+def narrow(profile: Profile, seeds: Optional[int] = None, algos: Optional[Sequence[str]] = None) -> Profile:
+    """The profile with fewer seeds per run and / or only some algorithms' runs (for a first look
+    at the full budgets in less time; the experiments measure what the remaining runs allow).
+
+    Raises:
+      ValueError: seeds < 1, or an algorithm the profile does not train.
+    """
+    changes, notes = {}, []
+    if seeds is not None:
+        if seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {seeds}")
+        changes["seeds"] = seeds
+        notes.append(f"{seeds} seed(s)")
+    if algos is not None:
+        known = set(profile.uni_algos) | {a for a, _ in profile.multi_variants}
+        unknown = [a for a in algos if a not in known]
+        if unknown or not algos:
+            raise ValueError(f"algos must be a non-empty subset of {sorted(known)}, got {list(algos)}")
+        changes["uni_algos"] = tuple(a for a in profile.uni_algos if a in algos)
+        changes["multi_variants"] = tuple((a, v) for a, v in profile.multi_variants if a in algos)
+        notes.append("only " + ", ".join(a for a in sorted(known) if a in algos))
+    if not changes:
+        return profile
+    return dataclasses.replace(profile, narrowed="; ".join(filter(None, [profile.narrowed] + notes)), **changes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -496,7 +524,9 @@ def profile_note(profile: Profile, warn: bool = True) -> str:
     """One line on the profile's budgets (with the quick profile's warning when `warn`)."""
     steps = dict(profile.train).get("steps", config_lib.PRESETS[profile.preset].steps)
     tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
-    text = f"Profile `{profile.name}`: {profile.seeds} seeds per run, {steps} env steps per seed, {tracks}."
+    narrowed = f" (narrowed: {profile.narrowed})" if profile.narrowed else ""
+    text = (f"Profile `{profile.name}`{narrowed}: {profile.seeds} seed(s) per run, {steps} env steps per seed, "
+            f"{tracks}.")
     if warn and profile.name == "quick":
         text += " **Tiny budgets: these numbers only show that the pipeline runs; they mean nothing.**"
     return text

@@ -2,6 +2,7 @@
 
     python -m experiments.run_all --profile quick [--results DIR] [--only 1 3] [--jobs 2]
     python -m experiments.run_all --profile full          # hours on a 2-core CPU
+    python -m experiments.run_all --profile full --seeds 1 --algos ddpg --jobs 2   # a first look
     python -m experiments.run_all --report-only           # REPORT.md from the JSON already there
 
 All runs are trained first (results/runs/, reused when their config is unchanged), then
@@ -41,8 +42,9 @@ DIFFERENCES = """\
   not TORCS; the reward is the paper's (Lau's TORCS reward with the side-drift penalty), so scores
   are comparable in kind but not in scale (the paper's are x1e4 over long episodes).
 - Budgets: the paper trains for millions of steps per policy; the `full` profile uses the
-  cpu-default preset (160k env steps per seed), which does not yet produce lap-completing policies
-  (see README). Claims about trained behaviour are therefore tested on weakly trained policies.
+  cpu-default preset (160k env steps per seed; NAF runs cpu-naf). `make train`'s policy of that
+  budget drives 2 laps from the fixed start but leaves the track from half of 8 random starts (see
+  README), so claims about trained behaviour are tested on policies far less trained than the paper's.
 - Sensors: our multimodal policy stacks 4 frames of every sensor (the paper's multimodal state uses
   the current frame only).
 - Definitions we had to choose (each experiment's page says how): the meta-controller's objective
@@ -87,7 +89,7 @@ def _demote(markdown: str) -> str:
 def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
     """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
     lines = ["# Sensor Dropout experiments: our numbers beside the paper's", "",
-             f"Profile `{profile.name}`, commit `{_commit()}`, written {time.strftime('%Y-%m-%d %H:%M')}, "
+             f"Profile `{profile.name}`{f' (narrowed: {profile.narrowed})' if profile.narrowed else ''}, commit `{_commit()}`, written {time.strftime('%Y-%m-%d %H:%M')}, "
              f"{wall_s / 60:.1f} min for this pass; figures drawn with {plots.backend()}.", ""]
     if profile.name == "quick":
         lines += ["> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
@@ -135,11 +137,18 @@ def main(argv=None) -> int:
     parser.add_argument("--results", help=f"results folder (default ${common.RESULTS_ENV} or results)")
     parser.add_argument("--only", type=int, nargs="+", help="experiment numbers to run (default: all)")
     parser.add_argument("--jobs", type=int, help="training processes side by side (default: the profile's)")
+    parser.add_argument("--seeds", type=int, help="seeds per run (default: the profile's)")
+    parser.add_argument("--algos", help="comma list: train and analyse only these algorithms' runs (ddpg,naf)")
     parser.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the JSON files")
     args = parser.parse_args(argv)
     if args.jobs is not None and args.jobs < 1:
         raise SystemExit("--jobs must be >= 1")
-    profile, results = common.PROFILES[args.profile], common.results_dir(args.results)
+    try:
+        profile = common.narrow(common.PROFILES[args.profile], args.seeds,
+                                args.algos.split(",") if args.algos else None)
+    except ValueError as e:
+        raise SystemExit(f"run_all: {e}")
+    results = common.results_dir(args.results)
     t0, status = time.time(), {}
     if not args.report_only:
         try:

@@ -146,6 +146,21 @@ def test_pillow_figures_without_matplotlib(tmp_path, monkeypatch):
             assert img.width >= 400 and high - low > 50
 
 
+def test_narrow_keeps_only_the_asked_runs_and_seeds():
+    small = common.narrow(common.FULL, seeds=1, algos=["ddpg"])
+    names = set(common.run_specs(small))
+    assert names == {n for n in common.run_specs(common.FULL) if n.startswith("ddpg-")} and len(names) == 8
+    assert small.seeds == 1 and all(c.seeds == 1 for c in (common.train_config(small, s) for s in
+                                                           common.run_specs(small).values()))
+    assert "narrowed: 1 seed(s); only ddpg" in common.profile_note(small)
+    assert common.narrow(common.FULL) is common.FULL
+    for bad in (dict(seeds=0), dict(algos=["sac"]), dict(algos=[])):
+        with pytest.raises(ValueError, match="seeds|algos"):
+            common.narrow(common.FULL, **bad)
+    with pytest.raises(SystemExit, match="algos"):
+        run_all.main(["--profile", "quick", "--algos", "sac", "--report-only"])
+
+
 def test_metric_helpers():
     sensitivity = importlib.import_module("experiments.04_sensitivity").sensitivity
     t, per_dim = sensitivity(np.array([[3.0, 4.0, 5.0], [6.0, 8.0, 5.0]]), (10, 52, 512))
