@@ -3,7 +3,8 @@
 Both learners run on the same environment with flat `physical`+`laser`
 observations, the same number of environments, minibatch size and gradient
 updates per vectorized environment step, on one device; steps/s excludes
-compilation (brax: its own `training/sps` of the epochs after the first).
+compilation (brax: its own `training/sps` of the epochs after the first). Our
+training step is then split: the env step and the update, each timed alone.
 """
 
 from __future__ import annotations
@@ -67,6 +68,41 @@ def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, step
     return max(rates[1:] or rates)
 
 
+def step_breakdown(config, repeats: int = 5) -> dict:
+  """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
+  chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
+  'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
+  from mjx_racer import replay
+  from mjx_racer.train import warm_trainer
+
+  trainer, carry = warm_trainer(config)
+  one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
+  n, length, agent = config.num_envs, config.chunk_steps, trainer.agent
+  batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.agent.batch_size, config.agent.gamma)
+
+  def env_steps(state, key):
+    def env_step(s, k):
+      return jax.vmap(trainer.env.step)(s, jax.random.uniform(k, (n, 2), minval=-1.0, maxval=1.0)), None
+    return jax.lax.scan(env_step, state, jax.random.split(key, length))[0]
+
+  def updates(train_state, key):
+    def update_step(ts, k):
+      return agent.update(ts, batch, k)[0], None
+    return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
+
+  out = {}
+  for name, fn, arg in (("env", env_steps, one.env_state), ("update", updates, one.train_state)):
+    fn = jax.jit(fn)
+    jax.block_until_ready(fn(arg, jax.random.PRNGKey(0)))
+    best = math.inf
+    for r in range(repeats):
+      t = time.perf_counter()
+      jax.block_until_ready(fn(arg, jax.random.PRNGKey(r)))
+      best = min(best, time.perf_counter() - t)
+    out[name] = 1e3 * best / length
+  return out
+
+
 def learn_rows(args):
     """Rows (key, value, goal, format, note) for the learner part of the bench."""
     from mjx_racer import train as train_lib
@@ -79,6 +115,11 @@ def learn_rows(args):
                                 updates_per_step=updates, steps=steps, hidden=256)
     rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}",
                  f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}"))
+    parts = step_breakdown(train_lib.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
+                                                       hidden=256), repeats=args.repeats)
+    rows.append(("train_step_ms", 1e3 * num_envs / ours, None, "{:.2f}", f"one training step of {num_envs} envs"))
+    rows.append(("train_env_step_ms", parts["env"], None, "{:.2f}", f"of which: {num_envs} env steps alone"))
+    rows.append(("train_update_ms", parts["update"], None, "{:.2f}", f"of which: one update (batch {batch}) alone"))
     sac_rate = brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000)
     rows.append(("brax_sac_env_steps_per_s", sac_rate, None, "{:,.0f}", "brax defaults (2x256), same env, envs, batch, U"))
     rows.append(("train_speedup_vs_brax_sac", ours / sac_rate, lambda v: v >= 1.5, "{:.2f}x", "goal >= 1.5x"))

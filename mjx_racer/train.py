@@ -891,20 +891,29 @@ def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
   return replay.bytes_per_transition(buffer)
 
 
+def throughput_config(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
+                      algo: str = "ddpg", hidden: int = 200) -> config_lib.TrainConfig:
+  """The config `throughput` times: learning from the first vectorized step, Sensor Dropout, no aux loss."""
+  return config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
+                            batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
+                            steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
+                            buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
+                            dropout="sensor", aux_weight=0.0, hidden=hidden)
+
+
+def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
+  """(trainer, carry after one compiled chunk: its buffer holds chunk_steps steps of every env)."""
+  trainer = make_trainer(config, json.dumps(load_track(config.track).to_json(), sort_keys=True), devices)
+  carry, _ = trainer.chunk(trainer.init(seed_keys(config)), jnp.int32(0))
+  return trainer, jax.block_until_ready(carry)
+
+
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
                algo: str = "ddpg", hidden: int = 200, devices: int = 1) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
   on `devices` devices."""
-  config = config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
-                              batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
-                              steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
-                              buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
-                              dropout="sensor", aux_weight=0.0, hidden=hidden)
-  track_json = load_track(track).to_json()
-  trainer = make_trainer(config, json.dumps(track_json, sort_keys=True), devices)
-  carry = trainer.init(seed_keys(config))
-  carry, _ = trainer.chunk(carry, jnp.int32(0))  # compile, and fill the buffer past the warmup
-  jax.block_until_ready(carry)
+  config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden)
+  trainer, carry = warm_trainer(config, devices)
   chunks = max(1, config_lib.num_chunks(config) - 1)
   t = time.perf_counter()
   for c in range(1, chunks + 1):
