@@ -40,5 +40,5 @@ def test_step_breakdown_times_env_and_update_alone():
     config = train.throughput_config("tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0,
                                      hidden=16)
     assert config.warmup_steps == 2 and config.agent.aux_weight == 0 and config.agent.dropout == "sensor"
-    parts = step_breakdown(config_lib.SMOKE, repeats=1)  # the trainer test_train compiles: one compile for both
+    parts = step_breakdown(config_lib.SMOKE, repeats=1)  # about 50 s in CI, mostly compilation
     assert set(parts) == {"env", "update"} and all(0 < v < 1e3 for v in parts.values())
