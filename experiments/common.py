@@ -520,13 +520,16 @@ def experiment_markdown(title: str, profile: Profile, body: str, claims: Sequenc
     return "\n".join(lines)
 
 
+def profile_label(profile: Profile) -> str:
+    """The profile's name in backticks, with what `narrow` changed."""
+    return f"`{profile.name}`" + (f" (narrowed: {profile.narrowed})" if profile.narrowed else "")
+
+
 def profile_note(profile: Profile, warn: bool = True) -> str:
     """One line on the profile's budgets (with the quick profile's warning when `warn`)."""
     steps = dict(profile.train).get("steps", config_lib.PRESETS[profile.preset].steps)
     tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
-    narrowed = f" (narrowed: {profile.narrowed})" if profile.narrowed else ""
-    text = (f"Profile `{profile.name}`{narrowed}: {profile.seeds} seed(s) per run, {steps} env steps per seed, "
-            f"{tracks}.")
+    text = f"Profile {profile_label(profile)}: {profile.seeds} seed(s) per run, {steps} env steps per seed, {tracks}."
     if warn and profile.name == "quick":
         text += " **Tiny budgets: these numbers only show that the pipeline runs; they mean nothing.**"
     return text

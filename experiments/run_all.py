@@ -89,7 +89,8 @@ def _demote(markdown: str) -> str:
 def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
     """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
     lines = ["# Sensor Dropout experiments: our numbers beside the paper's", "",
-             f"Profile `{profile.name}`{f' (narrowed: {profile.narrowed})' if profile.narrowed else ''}, commit `{_commit()}`, written {time.strftime('%Y-%m-%d %H:%M')}, "
+             f"Profile {common.profile_label(profile)}, commit `{_commit()}`, "
+             f"written {time.strftime('%Y-%m-%d %H:%M')}, "
              f"{wall_s / 60:.1f} min for this pass; figures drawn with {plots.backend()}.", ""]
     if profile.name == "quick":
         lines += ["> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "

@@ -69,38 +69,38 @@ def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, step
 
 
 def step_breakdown(config, repeats: int = 5) -> dict:
-  """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
-  chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
-  'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
-  from mjx_racer import replay
-  from mjx_racer.train import warm_trainer
+    """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
+    chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
+    'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
+    from mjx_racer import replay
+    from mjx_racer.train import warm_trainer
 
-  trainer, carry = warm_trainer(config)
-  one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
-  n, length, agent = config.num_envs, config.chunk_steps, trainer.agent
-  batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.agent.batch_size, config.agent.gamma)
+    trainer, carry = warm_trainer(config)
+    one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
+    n, length, agent = config.num_envs, config.chunk_steps, trainer.agent
+    batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.agent.batch_size, config.agent.gamma)
 
-  def env_steps(state, key):
-    def env_step(s, k):
-      return jax.vmap(trainer.env.step)(s, jax.random.uniform(k, (n, 2), minval=-1.0, maxval=1.0)), None
-    return jax.lax.scan(env_step, state, jax.random.split(key, length))[0]
+    def env_steps(state, key):
+        def env_step(s, k):
+            return jax.vmap(trainer.env.step)(s, jax.random.uniform(k, (n, 2), minval=-1.0, maxval=1.0)), None
+        return jax.lax.scan(env_step, state, jax.random.split(key, length))[0]
 
-  def updates(train_state, key):
-    def update_step(ts, k):
-      return agent.update(ts, batch, k)[0], None
-    return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
+    def updates(train_state, key):
+        def update_step(ts, k):
+            return agent.update(ts, batch, k)[0], None
+        return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
 
-  out = {}
-  for name, fn, arg in (("env", env_steps, one.env_state), ("update", updates, one.train_state)):
-    fn = jax.jit(fn)
-    jax.block_until_ready(fn(arg, jax.random.PRNGKey(0)))
-    best = math.inf
-    for r in range(repeats):
-      t = time.perf_counter()
-      jax.block_until_ready(fn(arg, jax.random.PRNGKey(r)))
-      best = min(best, time.perf_counter() - t)
-    out[name] = 1e3 * best / length
-  return out
+    out = {}
+    for name, fn, arg in (("env", env_steps, one.env_state), ("update", updates, one.train_state)):
+        fn = jax.jit(fn)
+        jax.block_until_ready(fn(arg, jax.random.PRNGKey(0)))
+        best = math.inf
+        for r in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(arg, jax.random.PRNGKey(r)))
+            best = min(best, time.perf_counter() - t)
+        out[name] = 1e3 * best / length
+    return out
 
 
 def learn_rows(args):

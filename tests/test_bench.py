@@ -34,11 +34,11 @@ def test_bad_bench_options_fail_before_measuring(capsys):
 
 
 def test_step_breakdown_times_env_and_update_alone():
-    from mjx_racer import config as config_lib, train
+    from mjx_racer import train
     from mjx_racer.bench_learn import step_breakdown
 
     config = train.throughput_config("tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0,
                                      hidden=16)
     assert config.warmup_steps == 2 and config.agent.aux_weight == 0 and config.agent.dropout == "sensor"
-    parts = step_breakdown(config_lib.SMOKE, repeats=1)  # about 50 s in CI, mostly compilation
+    parts = step_breakdown(config, repeats=1)  # physical only: the cheapest trainer to compile
     assert set(parts) == {"env", "update"} and all(0 < v < 1e3 for v in parts.values())
