@@ -178,6 +178,43 @@ def batch_norm(params: Params, state: Params, x: jax.Array, train: bool,
   return y * params["scale"] + params["bias"], state
 
 
+def conv(x: jax.Array, w: jax.Array, stride: int) -> jax.Array:
+  """VALID convolution, no bias, written as one matrix product where it can be.
+
+  XLA's CPU convolutions, and above all their gradients, are slow at these small
+  shapes: the camera's three layers took 143 ms per forward and backward pass at
+  batch 64 against 5.9 ms as patches times a matrix. Two exact rewrites:
+  stride == kernel (the camera's layers): the patches do not overlap, so a reshape
+  and a dot; 1-D with another stride (the laser's): the banded matrix of the kernel,
+  (W * Cin, W_out * Cout), and a dot. Anything else is lax.conv_general_dilated.
+
+  Args:
+    x: (B, *spatial, Cin) channels-last input, 1 or 2 spatial axes.
+    w: (*kernel, Cin, Cout), the kernel square.
+    stride: the same along every spatial axis.
+  Returns:
+    (B, *spatial_out, Cout), spatial_out = (spatial - kernel) // stride + 1.
+  """
+  ndim, k, (cin, cout) = x.ndim - 2, w.shape[0], w.shape[-2:]
+  b, sizes = x.shape[0], x.shape[1:-1]
+  outs = tuple((n - k) // stride + 1 for n in sizes)
+  if stride == k:
+    x = x[(slice(None),) + tuple(slice(0, o * k) for o in outs)]
+    if ndim == 1:
+      return x.reshape(b, outs[0], k * cin) @ w.reshape(k * cin, cout)
+    x = x.reshape(b, outs[0], k, outs[1], k, cin).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, outs[0], outs[1], k * k * cin) @ w.reshape(k * k * cin, cout)
+  if ndim == 1:
+    band = np.zeros((sizes[0], outs[0], k), np.float32)  # band[o * stride + j, o, j] = 1
+    for o in range(outs[0]):
+      band[o * stride + np.arange(k), o, np.arange(k)] = 1.0
+    matrix = jnp.einsum("wok,kic->wioc", band, w).reshape(sizes[0] * cin, outs[0] * cout)
+    return (x.reshape(b, -1) @ matrix).reshape(b, outs[0], cout)
+  spatial = "HW"[:ndim] if ndim == 2 else "W"
+  dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
+  return jax.lax.conv_general_dilated(x, w, (stride,) * ndim, "VALID", dimension_numbers=dims)
+
+
 def _extractor_apply(params, state, x, convs, train, momentum):
   """Runs conv -> relu -> BN layers on channels-last x; returns (flat (B, K), state).
 
@@ -187,14 +224,9 @@ def _extractor_apply(params, state, x, convs, train, momentum):
   drift by about lr * 512 * 0.4 per update and saturate within a hundred updates, for
   every observation alike (measured: steering and throttle stuck at +-1).
   """
-  ndim = x.ndim - 2
-  spatial = "HW"[:ndim] if ndim == 2 else "W"
-  dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
   new_state = {}
   for i, (_, stride, _) in enumerate(convs):
-    x = jax.lax.conv_general_dilated(x, params[f"conv{i}"]["w"], (stride,) * ndim, "VALID",
-                                     dimension_numbers=dims)
-    x = jax.nn.relu(x)
+    x = jax.nn.relu(conv(x, params[f"conv{i}"]["w"], stride))
     x, new_state[f"bn{i}"] = batch_norm(params[f"bn{i}"], state[f"bn{i}"], x, train, momentum)
   return x.reshape(x.shape[0], -1), new_state
 

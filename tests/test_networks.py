@@ -72,6 +72,34 @@ def _np_conv(x, w, stride):
   return out
 
 
+@pytest.mark.parametrize("shape, kernel, stride", [
+    ((3, 19, 4), 4, 1),        # the laser's banded matrix
+    ((2, 21, 3), 3, 2),        # 1-D, another stride, a remainder
+    ((2, 16, 16, 12), 4, 4),   # the camera's patches
+    ((2, 10, 11, 5), 3, 3),    # patches with a remainder cropped
+    ((2, 9, 9, 3), 3, 2),      # 2-D overlapping: lax fallback
+])
+def test_conv_rewrites_equal_lax_conv_with_gradients(shape, kernel, stride):
+  kx, kw, kg = jax.random.split(jax.random.key(5), 3)
+  x = jax.random.normal(kx, shape)
+  w = jax.random.normal(kw, (kernel,) * (len(shape) - 2) + (shape[-1], 6))
+  spatial = "HW"[:len(shape) - 2] if len(shape) == 4 else "W"
+  dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
+
+  def ref(x, w):
+    return jax.lax.conv_general_dilated(x, w, (stride,) * (len(shape) - 2), "VALID", dimension_numbers=dims,
+                                        precision=jax.lax.Precision.HIGHEST)
+
+  got, want = networks.conv(x, w, stride), ref(x, w)
+  assert got.shape == want.shape
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  probe = jax.random.normal(kg, want.shape)
+  grads = [jax.grad(lambda x, w: jnp.sum(f(x, w) * probe), argnums=(0, 1))(x, w)
+           for f in (lambda x, w: networks.conv(x, w, stride), ref)]
+  for g, r in zip(*grads):
+    np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-4)
+
+
 @pytest.mark.parametrize("sensor", ["laser", "camera"])
 def test_extractor_matches_numpy_in_eval_mode(sensor):
   net = _jit(networks.make_network((sensor,), head_size=1, hidden=4))
