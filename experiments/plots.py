@@ -18,7 +18,7 @@ from PIL import Image, ImageDraw
 
 PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127))
-PANEL_W, PANEL_H, MARGIN = 420, 320, 48
+PANEL_W, PANEL_H, MARGIN = 420, 320, 60
 COLUMNS = 3
 """Panels per row; more panels wrap onto further rows."""
 
@@ -121,11 +121,22 @@ def _pillow(path: str, panels: Sequence[dict], title: str, draw_panel, xlabel: s
         box = (x0 + MARGIN, y0 + 20, x0 + PANEL_W - 12, y0 + PANEL_H - MARGIN)
         draw.text((box[0], y0 + 4), panel.get("title", ""), fill="black")
         draw.rectangle(box, outline="black")
-        draw.text((box[0], box[3] + 22), xlabel, fill="black")
-        draw.text((box[0] - MARGIN + 2, box[1] - 14), ylabel[:16], fill="black")
+        draw.text((box[0], box[3] + 32), xlabel, fill="black")
+        _vertical_text(img, (x0 + 2, (box[1] + box[3]) // 2), ylabel)
         draw_panel(draw, box, panel)
     img.save(path)
     return path
+
+
+def _vertical_text(img, center_left: tuple, text: str) -> None:
+    """Pastes `text` turned 90 degrees counter-clockwise, its left edge at x, centred on y."""
+    probe = ImageDraw.Draw(img)
+    width = int(probe.textlength(text)) + 2
+    label = Image.new("RGB", (width, 12), "white")
+    ImageDraw.Draw(label).text((1, 0), text, fill="black")
+    label = label.rotate(90, expand=True)
+    x, y = center_left
+    img.paste(label, (x, max(0, y - label.height // 2)))
 
 
 def _range(values: Sequence[float], include_zero: bool = False) -> tuple:
@@ -146,18 +157,22 @@ def _mapper(box, xr, yr):
 
 
 def _ticks(draw, box, xr: Optional[tuple], yr: tuple) -> None:
-    draw.text((box[0] - MARGIN + 2, box[3] - 10), f"{yr[0]:.3g}", fill="black")
-    draw.text((box[0] - MARGIN + 2, box[1]), f"{yr[1]:.3g}", fill="black")
+    for value, y in ((yr[0], box[3] - 10), (yr[1], box[1])):
+        text = f"{value:.3g}"
+        draw.text((box[0] - 3 - draw.textlength(text), y), text, fill="black")
     if xr is not None:
         draw.text((box[0], box[3] + 4), f"{xr[0]:.3g}", fill="black")
         draw.text((box[2] - 40, box[3] + 4), f"{xr[1]:.3g}", fill="black")
 
 
-def _legend(draw, box, labels: Sequence[str]) -> None:
+def _legend(draw, box, labels: Sequence[str], colors: Optional[Sequence] = None) -> None:
+    """Colour swatches and whole labels in the top right corner, as wide as the longest label."""
+    x = box[2] - 18 - max([draw.textlength(str(label)) for label in labels], default=0)
     for i, label in enumerate(labels):
         y = box[1] + 4 + 12 * i
-        draw.rectangle((box[2] - 110, y + 2, box[2] - 102, y + 10), fill=PALETTE[i % len(PALETTE)])
-        draw.text((box[2] - 98, y), str(label)[:18], fill="black")
+        color = PALETTE[i % len(PALETTE)] if colors is None else colors[i]
+        draw.rectangle((x, y + 2, x + 8, y + 10), fill=color)
+        draw.text((x + 12, y), str(label), fill="black")
 
 
 def _draw_lines(draw, box, panel) -> None:
@@ -189,8 +204,10 @@ def _draw_bars(draw, box, panel) -> None:
             x0 = g + 0.1 + i * width
             (px0, py0), (px1, py1) = to_px(x0, 0.0), to_px(x0 + width, v)
             draw.rectangle((px0, min(py0, py1), px1, max(py0, py1)), fill=PALETTE[i % len(PALETTE)])
+    slot = (box[2] - box[0]) / max(len(groups), 1)
+    rows = max(1, min(3, int(max([draw.textlength(str(n)) for n in groups], default=0) // slot) + 1))
     for g, name in enumerate(groups):
-        draw.text((to_px(g + 0.1, yr[0])[0], box[3] + 4 + 10 * (g % 2)), str(name)[:14], fill="black")
+        draw.text((to_px(g + 0.1, yr[0])[0], box[3] + 4 + 10 * (g % rows)), str(name), fill="black")
     zero = to_px(0.0, 0.0)[1]
     draw.line((box[0], zero, box[2], zero), fill="black")
     _ticks(draw, box, None, yr)
@@ -209,8 +226,5 @@ def _draw_points(draw, box, panel) -> None:
                 px, py = to_px(x, y)
                 draw.ellipse((px - 2, py - 2, px + 2, py + 2), fill=color)
     _ticks(draw, box, xr, yr)
-    for i, p in enumerate(points):
-        y = box[1] + 4 + 12 * i
-        color = tuple(p.get("color", PALETTE[i % len(PALETTE)]))
-        draw.rectangle((box[2] - 110, y + 2, box[2] - 102, y + 10), fill=color)
-        draw.text((box[2] - 98, y), str(p["label"])[:18], fill="black")
+    _legend(draw, box, [p["label"] for p in points],
+            [tuple(p.get("color", PALETTE[i % len(PALETTE)])) for i, p in enumerate(points)])

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageDraw
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
@@ -144,6 +144,21 @@ def test_pillow_figures_without_matplotlib(tmp_path, monkeypatch):
         with Image.open(path) as img:
             low, high = img.convert("L").getextrema()
             assert img.width >= 400 and high - low > 50
+
+
+def test_pillow_draws_long_labels_whole(tmp_path, monkeypatch):
+    monkeypatch.setenv("MJX_RACER_PLOTS", "pillow")
+    ylabel, legend = "normalized reward (mean over seeds)", "physical+laser+camera with SD"
+    path = plots.line_panels(str(tmp_path / "l.png"), [{"title": "a", "series": [
+        {"label": legend, "x": np.arange(3), "y": np.arange(3.0)}]}], "x", ylabel)
+    with Image.open(path) as img:
+        ink = np.asarray(img.convert("L")) < 128
+        measure = ImageDraw.Draw(img)
+        rows = np.nonzero(ink[:, :16].any(axis=1))[0]  # the turned y label, left of the tick values
+        assert rows.size and rows[-1] - rows[0] >= 0.9 * measure.textlength(ylabel)
+        left, right = plots.MARGIN + 2, plots.PANEL_W - 13  # inside the plot box's outline
+        cols = left + np.nonzero(ink[24 + 20 + 4:24 + 20 + 14, left:right].any(axis=0))[0]
+        assert right - cols[0] >= measure.textlength(legend)
 
 
 def test_narrow_keeps_only_the_asked_runs_and_seeds():
