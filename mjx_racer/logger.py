@@ -50,6 +50,7 @@ class Logger:
     self._prepare_csv()
     self._tb = _summary_writer(run_dir)
     self._rate_mark = (time.time(), None)
+    self._eta_mark = None
 
   def _empty_acc(self) -> dict:
     return {"chunks": 0, "learn": [0.0] * self.seeds, "sums": {}, "latest": {}, "eval": None}
@@ -131,12 +132,23 @@ class Logger:
     self.acc = self._empty_acc()
 
   def progress(self, env_steps: int, steps_per_s: float, episode_return, laps) -> None:
-    """The live carriage-return line on stderr."""
+    """The live carriage-return line on stderr: `print(self.progress_line(...))`."""
+    print(self.progress_line(env_steps, steps_per_s, episode_return, laps), end="", file=sys.stderr, flush=True)
+
+  def progress_line(self, env_steps: int, steps_per_s: float, episode_return, laps, now: float | None = None) -> str:
+    """The progress text. env_steps and total_steps count per seed; steps_per_s (the last chunk's,
+    shown) counts all seeds together. The ETA comes from the mean rate since the first call, which
+    already paid the compilation, so evaluations and a slow chunk do not make it jump."""
+    now = time.time() if now is None else now
+    if self._eta_mark is None:
+      self._eta_mark = (now, env_steps)
+    t0, s0 = self._eta_mark
+    rate = (env_steps - s0) / (now - t0) if env_steps > s0 and now > t0 else steps_per_s / self.seeds
+    eta = (self.total_steps - env_steps) / rate if rate > 0 else math.nan
+    seeds = f" ({self.seeds} seeds)" if self.seeds > 1 else ""
     frac = env_steps / max(self.total_steps, 1)
-    eta = (self.total_steps - env_steps) / steps_per_s if steps_per_s > 0 else math.nan
-    line = (f"\r\033[K[{100 * frac:5.1f}%] {env_steps}/{self.total_steps} steps  {steps_per_s:7.0f} steps/s  "
+    return (f"\r\033[K[{100 * frac:5.1f}%] {env_steps}/{self.total_steps} steps  {steps_per_s:7.0f} steps/s{seeds}  "
             f"ETA {_fmt_time(eta)}  return {_fmt(_mean(episode_return))}  laps {_fmt(_mean(laps))}")
-    print(line, end="", file=sys.stderr, flush=True)
 
   def close(self) -> None:
     print("", file=sys.stderr, flush=True)
