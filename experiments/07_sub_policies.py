@@ -47,12 +47,20 @@ def claims_for(algo: str, role: str, cells: dict, ref: float) -> list:
                                 "(better than the naive policy)", "Fig. 7 (qualitative)",
                                 f"score, physical only: SD {show(a)}, naive {show(b)}", a > b))
     full = {v: r[common.FULL_SUBSET] for v, r in score.items()}
-    if "none" in full and full["none"] > 0:
-        rel = {v: full[v] / full["none"] for v in ("dropout", "sd") if v in full}
-        out.append(common.claim(f"{algo.upper()}, {role}: the regularization does not degrade the full-sensor policy "
-                                "(>= 90% of the naive one's score)", "Fig. 7 (qualitative)",
-                                ", ".join(f"{common.LABELS[v]} {common.fmt(r)}" for v, r in rel.items()),
-                                all(r >= 0.9 for r in rel.values())))
+    if "none" in full:
+        # A naive policy that hardly drives (under 1% of the best full-sensor score) is no baseline:
+        # every ratio over it is huge and says only that it failed.
+        text = (f"{algo.upper()}, {role}: the regularization does not degrade the full-sensor policy "
+                "(>= 90% of the naive one's score)")
+        if full["none"] <= 0.01 * max(full.values()):
+            out.append(common.claim(text, "Fig. 7 (qualitative)",
+                                    f"naive full-sensor score {show(full['none'])}, under 1% of the best: no baseline",
+                                    None))
+        else:
+            rel = {v: full[v] / full["none"] for v in ("dropout", "sd") if v in full}
+            out.append(common.claim(text, "Fig. 7 (qualitative)",
+                                    ", ".join(f"{common.LABELS[v]} {common.fmt(r)}" for v, r in rel.items()),
+                                    all(r >= 0.9 for r in rel.values())))
     return out
 
 
