@@ -34,6 +34,9 @@ class TrainConfig:
   """Training resets start at a uniformly random centerline point (EnvConfig.random_start)."""
   start_speed: float = 0.0
   """Initial forward speed of training episodes, m/s (EnvConfig.start_speed)."""
+  start_speed_max: float = 0.0
+  """When above start_speed, training resets draw their speed uniformly from
+  [start_speed, start_speed_max] m/s (EnvConfig.start_speed_max); 0 = off."""
   eval_max_steps: int = 2500
   """Control-step limit of the deterministic evaluation episode (fixed start, speed 0)."""
   agent: AgentConfig = AgentConfig(algo="ddpg", dropout="sensor")
@@ -73,6 +76,9 @@ class TrainConfig:
   """Volatility of the Ornstein-Uhlenbeck noise."""
   ou_mean_accel: float = 0.0
   """Long-run mean of the OU noise on the accelerator (0 = unbiased; > 0 pushes throttle)."""
+  brake_prob: float = 0.0
+  """Probability per env and step (after warm-up) that exploration replaces the accelerator by
+  a uniform brake in [-1, 0]; 0 = off. Additive noise on a throttle saturated at +1 never brakes."""
 
   def validate(self) -> "TrainConfig":
     """Raises ValueError naming the bad field and what is allowed; returns self."""
@@ -108,6 +114,7 @@ class TrainConfig:
              getattr(self, name))
     _check(0 <= self.ou_theta <= 1, "ou_theta", "in [0, 1]", self.ou_theta)
     _check(-1 <= self.ou_mean_accel <= 1, "ou_mean_accel", "in [-1, 1]", self.ou_mean_accel)
+    _check(0 <= self.brake_prob <= 1, "brake_prob", "in [0, 1]", self.brake_prob)
     try:
       env_lib.EnvConfig(**env_options(self)).validate()
     except ValueError as e:
@@ -127,7 +134,8 @@ def _check(ok, field: str, allowed: str, got) -> None:
 # --- derived values (computed, never stored) --------------------------------------
 def env_options(config: TrainConfig) -> dict:
   """EnvConfig fields of the training env."""
-  return dict(max_steps=config.max_steps, random_start=config.random_start, start_speed=config.start_speed)
+  return dict(max_steps=config.max_steps, random_start=config.random_start, start_speed=config.start_speed,
+              start_speed_max=config.start_speed_max)
 
 
 def eval_env_options(config: TrainConfig) -> dict:
@@ -167,22 +175,28 @@ SMOKE = TrainConfig(
 
 CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.005,
-                      actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2),
+    start_speed_max=20.0,
+    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.01,
+                      gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
     chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=32_000,
-    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0)
+    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
 Sensor Dropout masks the actor only (critic_dropout=False); the pre-tanh penalty of 1e-2 and
-unbiased exploration noise keep the throttle off its +1 bound, so the policy can learn to brake
-(with a saturated tanh the noise could only lift off the throttle, never brake)."""
+unbiased exploration noise keep the throttle off its +1 bound. Two exploration aids let the
+policy learn to brake before corners: training episodes start at a random point AND a random
+speed in [0, 20] m/s (so the car meets every corner fast, not only after a standing start), and
+10% of steps brake by a uniform amount (additive noise never brakes a saturated throttle).
+3-step returns, gamma 0.97 and tau 0.01 let the critic's value reach the next corner within the
+run's 10k updates (with gamma 0.99 and tau 0.005 its Q was still rising linearly at the end)."""
 
 CPU_NAF = dataclasses.replace(
     CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
 """NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage
 term, so it gets the weaker pre-tanh penalty (1e-3) and throttle-biased noise (0.3); with
-cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start."""
+cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start. It shares
+cpu-default's exploring starts, brake exploration, 3-step returns, gamma and tau."""
 
 PAPER = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,

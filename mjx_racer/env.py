@@ -60,6 +60,10 @@ class EnvConfig:
     """Start at a uniformly random point of the centerline instead of points[0]."""
     start_speed: float = 0.0
     """Initial forward speed, m/s."""
+    start_speed_max: float = 0.0
+    """When above start_speed, each reset draws its forward speed uniformly from
+    [start_speed, start_speed_max] m/s (exploring starts: with random_start, the car then
+    meets every corner at every speed, not only at the speed it reaches from a standstill)."""
 
     def validate(self) -> None:
         checks = [
@@ -70,6 +74,8 @@ class EnvConfig:
             (isinstance(self.image_size, int) and 8 <= self.image_size <= 512, f"image_size must be an int in [8, 512], got {self.image_size}"),
             (self.stall_steps >= 1, f"stall_steps must be >= 1, got {self.stall_steps}"),
             (0 <= self.start_speed <= 80, f"start_speed must be in [0, 80] m/s, got {self.start_speed}"),
+            (self.start_speed_max == 0 or self.start_speed <= self.start_speed_max <= 80,
+             f"start_speed_max must be 0 (off) or in [start_speed, 80] m/s, got {self.start_speed_max}"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -218,6 +224,12 @@ class RacerEnv(Env):
     # --- pieces -------------------------------------------------------------
     def _start_state(self, key):
         tr = self.track
+        lo, hi = self.config.start_speed, self.config.start_speed_max
+        if hi > lo:
+            key, key_speed = jax.random.split(key)
+            v = jax.random.uniform(key_speed, (), jnp.float32, lo, hi)
+        else:
+            v = lo
         if self.config.random_start:
             i = jax.random.randint(key, (), 0, len(tr.xy))
             xy, yaw = jnp.asarray(tr.xy, jnp.float32)[i], jnp.asarray(tr.heading, jnp.float32)[i]
@@ -226,7 +238,6 @@ class RacerEnv(Env):
             xy, yaw = jnp.asarray(p, jnp.float32), jnp.float32(h)
         qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32).at[:3].set(jnp.stack([xy[0], xy[1], yaw]))
         qvel = jnp.zeros(self.scene.physics.nv, jnp.float32)
-        v = self.config.start_speed
         qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
         qvel = qvel.at[jnp.asarray(self._ids["spin_dofs"])].set(v / scene_lib.WHEEL_RADIUS)
         return qpos, qvel

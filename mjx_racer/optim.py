@@ -1,4 +1,5 @@
-"""Pure-JAX optimisation helpers: Adam with bias correction and Polyak averaging.
+"""Pure-JAX optimisation helpers: Adam with bias correction, global-norm gradient clipping and
+Polyak averaging.
 
 `adam(lr)` returns an init/update pair shaped like an optax GradientTransformation
 (Kingma & Ba 2015, Algorithm 1, epsilon outside the square root, as optax.adam):
@@ -78,6 +79,21 @@ def adam(learning_rate: float, b1: float = 0.9, b2: float = 0.999, eps: float = 
     return updates, AdamState(mu=mu, nu=nu, count=count)
 
   return Optimizer(init=init, update=update)
+
+
+def global_norm(tree: Params) -> jax.Array:
+  """() L2 norm over every leaf of `tree`."""
+  return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree_util.tree_leaves(tree)))
+
+
+def clip_by_global_norm(grads: Params, max_norm: float) -> Params:
+  """grads scaled by min(1, max_norm / ||grads||) (the global L2 norm over every leaf, as
+  optax.clip_by_global_norm); max_norm <= 0 returns grads unchanged."""
+  if max_norm <= 0:
+    return grads
+  norm = global_norm(grads)
+  scale = jnp.where(norm < max_norm, 1.0, max_norm / jnp.maximum(norm, 1e-30))
+  return jax.tree_util.tree_map(lambda g: (g * scale).astype(g.dtype), grads)
 
 
 def apply_updates(params: Params, updates: Params) -> Params:

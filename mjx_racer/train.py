@@ -16,7 +16,9 @@ Outline (K seeds are vmapped; one seed shown; D devices on a 1-D mesh, axis "dev
     evaluate(train_state)                         # jit: one deterministic episode, all sensors on
 
 Exploration: OU noise per env (theta, sigma, long-run accelerator mean
-`ou_mean_accel`), scaled by a linear decay from noise_start to noise_end.
+`ou_mean_accel`), scaled by a linear decay from noise_start to noise_end; on top, with
+probability `brake_prob` per env and step, the accelerator is replaced by a uniform brake in
+[-1, 0] (a saturated throttle is never lifted into braking by additive noise).
 Sensor Dropout while acting: one dropping configuration per env per EPISODE,
 drawn from P at every reset (the updates draw their own per-sample masks).
 Keys: seed k starts from fold_in(PRNGKey(S), k); the carry's key is split at each
@@ -198,6 +200,8 @@ class StepDraws:
     ou: (N, 2) Ornstein-Uhlenbeck state after this step's increment.
     noise: (N, 2) exploration noise (OU state times the decayed scale).
     uniform: (N, 2) warm-up actions, uniform in [-1, 1].
+    brake: (N,) bool, exploration brakes this env this step (probability config.brake_prob).
+    brake_level: (N,) accelerator value of such a step, uniform in [-1, 0].
     reset_keys: (N, 2) key of each env's reset should this step end its episode.
     masks: (N, M) bool acting dropping configuration of the episode such a reset starts.
   """
@@ -205,6 +209,8 @@ class StepDraws:
   ou: jax.Array
   noise: jax.Array
   uniform: jax.Array
+  brake: jax.Array
+  brake_level: jax.Array
   reset_keys: jax.Array
   masks: jax.Array
 
@@ -267,12 +273,22 @@ def make_mesh(config: config_lib.TrainConfig, devices: int | None = None) -> Mes
 def make_draws(config, ou: jax.Array, t, key: PRNGKey) -> StepDraws:
   """This step's StepDraws for all N envs (t = global vectorized step)."""
   n = config.num_envs
-  key_noise, key_random, key_reset, key_mask = jax.random.split(key, 4)
+  key_noise, key_random, key_reset, key_mask, key_brake, key_level = jax.random.split(key, 6)
   scale = agents.noise_scale(t * n, config.noise_start, config.noise_end, config.noise_decay_steps)
   mean = jnp.array([0.0, config.ou_mean_accel], jnp.float32)
   ou, noise = agents.ou_step(ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
   return StepDraws(ou=ou, noise=noise, uniform=jax.random.uniform(key_random, (n, 2), minval=-1.0, maxval=1.0),
+                   brake=jax.random.bernoulli(key_brake, config.brake_prob, (n,)),
+                   brake_level=jax.random.uniform(key_level, (n,), minval=-1.0, maxval=0.0),
                    reset_keys=jax.random.split(key_reset, n), masks=_acting_masks(config, key_mask, n))
+
+
+def exploration_action(policy: jax.Array, draws: StepDraws, warm: jax.Array) -> jax.Array:
+  """(N, 2) acting actions: uniform during warm-up; after it the policy plus noise, clipped to
+  [-1, 1], with the accelerator replaced by draws.brake_level where draws.brake."""
+  explore = jnp.clip(policy + draws.noise, -1.0, 1.0)
+  explore = explore.at[:, 1].set(jnp.where(draws.brake, draws.brake_level, explore[:, 1]))
+  return jnp.where(warm, explore, draws.uniform)
 
 
 def _nonfinite_step(state: State) -> jax.Array:
@@ -298,8 +314,7 @@ def make_env_step(config, agent, env, num_shards: int) -> Callable:
   """
   def env_step(carry: Carry, draws: StepDraws, t, sample_keys):
     policy = agent.act_batch(carry.train_state, carry.env_state.obs, carry.mask)
-    warm = t * config.num_envs >= config.warmup_steps
-    action = jnp.where(warm, jnp.clip(policy + draws.noise, -1.0, 1.0), draws.uniform)
+    action = exploration_action(policy, draws, t * config.num_envs >= config.warmup_steps)
     state = jax.vmap(env.step)(carry.env_state, action)
     bad = _nonfinite_step(state)
     done = (state.done > 0) | bad
@@ -621,6 +636,13 @@ class _BestKeeper:
     _write(self.path, self.tree, dict(self.meta, best=self.best), "best checkpoint")
 
 
+  def summary(self) -> list:
+    """One line per evaluated seed: its best evaluation and where it is kept."""
+    return [f"best evaluation of seed {k}: {b['eval_laps']:.0f} laps, lap time {b['eval_lap_time']:.1f} s, "
+            f"{b['eval_progress']:.0f} m, score {b['eval_return']:,.0f} at {b['env_steps']:,} env steps "
+            f"-> {self.path} (--checkpoint best)" for k, b in enumerate(self.best) if b is not None]
+
+
 class _NoLogger:
   """Host only: the logger of processes other than 0 under jax.distributed (process 0 writes the run folder)."""
 
@@ -716,9 +738,13 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
       "no checkpoint had been written yet"
   try:
     best = _BestKeeper(run_dir, meta, config.seeds, resume)
-    return _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk)
+    code = _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk)
   finally:
     logger.close()
+  if code == 0 and jax.process_index() == 0:
+    for line in best.summary():
+      print(line, file=sys.stderr, flush=True)
+  return code
 
 
 def _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk) -> int:
@@ -765,6 +791,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--critic-dropout", action=argparse.BooleanOptionalAction, default=None,
                       help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
   parser.add_argument("--n-step", type=int, help="n of the n-step returns (1 = one-step targets, the paper's)")
+  parser.add_argument("--start-speed-max", type=float, metavar="V",
+                      help="training resets draw their speed from [0, V] m/s (0 = standing starts)")
+  parser.add_argument("--brake-prob", type=float, metavar="P",
+                      help="probability per env and step that exploration brakes by a uniform amount")
+  parser.add_argument("--grad-clip", type=float, metavar="G", help="clip each network's gradient to global norm G (0 = off)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
   parser.add_argument("--num-envs", type=int)
@@ -782,7 +813,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
-_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "track", "steps", "num_envs",
+_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
+              "brake_prob", "grad_clip", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

@@ -121,6 +121,19 @@ def test_same_seed_same_trajectory_other_seed_differs(oval):
     assert len(np.unique(np.round(qa))) > BATCH // 2, "random_start: the batch's keys must start apart"
 
 
+def test_start_speed_range_draws_each_reset_speed_inside_it():
+    env = make_env("tiny", sensors=("physical",), random_start=True, start_speed=3.0, start_speed_max=12.0)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64))
+    qvel = np.asarray(state.pipeline_state.data.qvel)
+    speed = np.linalg.norm(qvel[:, :2], axis=-1)
+    assert speed.min() >= 3.0 - 1e-4 and speed.max() <= 12.0 + 1e-4, (speed.min(), speed.max())
+    assert speed.max() - speed.min() > 6.0, f"64 resets should spread over [3, 12] m/s, got {speed}"
+    np.testing.assert_allclose(np.asarray(state.obs["physical"][:, 0]), speed, atol=1e-3)  # the car-frame speed
+    fixed = jax.jit(jax.vmap(make_env("tiny", sensors=("physical",), start_speed=3.0).reset))(keys(0))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(fixed.pipeline_state.data.qvel)[:, :2], axis=-1), 3.0,
+                               rtol=1e-5)
+
+
 def test_brax_episode_and_auto_reset_wrappers(oval):
     state = oval.reset(keys(21))
     first_qpos = np.asarray(state.pipeline_state.data.qpos)
@@ -271,7 +284,8 @@ def test_to_mujoco_gives_the_full_scene_at_the_state(tiny, tiny_reset_state):
 
 def test_bad_options_and_sensor_sets_raise():
     for kwargs in (dict(sensors=()), dict(sensors=("sonar",)), dict(sensors=("laser", "laser")),
-                   dict(bogus_option=1), dict(substeps=0), dict(max_steps=0), dict(lidar_range=-1.0), dict(image_size=3)):
+                   dict(bogus_option=1), dict(substeps=0), dict(max_steps=0), dict(lidar_range=-1.0), dict(image_size=3),
+                   dict(start_speed=5.0, start_speed_max=4.0), dict(start_speed_max=81.0)):
         with pytest.raises(EnvConfigError):
             make_env("tiny", **kwargs)
 

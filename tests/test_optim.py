@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.optim: Adam vs optax.adam, Polyak exactness."""
+"""Tests for mjx_racer.optim: Adam vs optax.adam, clipping vs optax, Polyak exactness."""
 
 import jax
 import jax.numpy as jnp
@@ -64,3 +64,15 @@ def test_adam_validation():
     optim.adam(0.0)
   with pytest.raises(ValueError, match="b1"):
     optim.adam(1e-3, b1=1.0)
+
+
+@pytest.mark.parametrize("max_norm", [0.5, 3.0, 100.0])
+def test_clip_by_global_norm_matches_optax(max_norm):
+  g = {"a": jnp.array([2.0, -3.0, 0.5]), "b": {"c": jnp.arange(4.0).reshape(2, 2)}}  # norm about 5.2
+  want, _ = optax.clip_by_global_norm(max_norm).update(g, optax.EmptyState())
+  got = optim.clip_by_global_norm(g, max_norm)
+  for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+    np.testing.assert_allclose(a, b, rtol=1e-6)
+  norm = float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(got))))
+  assert norm == pytest.approx(min(max_norm, float(optax.global_norm(g))), rel=1e-6)
+  assert optim.clip_by_global_norm(g, 0.0) is g  # 0 = off

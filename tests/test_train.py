@@ -91,13 +91,15 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
   assert _strip(_rows(part)) == _strip(_rows(full))
 
 
-def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path):
+def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, capsys):
   from mjx_racer.policy import load_policy
   run_dir, _ = _train(tmp_path, "best", record=config_lib.run_record(SHORT, TRACK, "smoke"))
   evals = [(float(r["eval_return"]), int(r["env_steps"])) for r in _rows(run_dir) if r["eval_return"] != ""]
   assert len(evals) == 2
   best = load_policy(run_dir, which="best")
   assert (best.evaluation["eval_return"], best.evaluation["env_steps"]) == pytest.approx(max(evals))
+  said = capsys.readouterr().err.strip().splitlines()[-1]  # the run's last line names its best evaluation
+  assert said.startswith("best evaluation of seed 0:") and f"score {max(evals)[0]:,.0f} at {max(evals)[1]:,}" in said
   trainer = train.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
   stacked = jax.tree_util.tree_map(lambda x: x[None], best.train_state)
   again = jax.device_get(trainer.evaluate(stacked))
@@ -146,12 +148,30 @@ def test_seeds_get_different_keys_params_and_masks():
   assert not np.array_equal(carry.key[0], carry.key[1])
 
 
+def test_brake_exploration_replaces_the_accelerator_at_its_rate():
+  config = dataclasses.replace(SHORT, num_envs=4000, brake_prob=0.25)
+  draws = train.make_draws(config, jnp.zeros((4000, 2)), 1000, jax.random.PRNGKey(3))
+  brake = np.asarray(draws.brake)
+  assert abs(brake.mean() - 0.25) < 0.03, brake.mean()
+  policy = jnp.full((4000, 2), 0.9)
+  action = np.asarray(train.exploration_action(policy, draws, jnp.asarray(True)))
+  np.testing.assert_array_equal(action[brake, 1], np.asarray(draws.brake_level)[brake])
+  assert action[brake, 1].max() <= 0.0 and action[brake, 1].min() >= -1.0 and action[brake, 1].std() > 0.2
+  np.testing.assert_allclose(action[~brake], np.clip(0.9 + np.asarray(draws.noise)[~brake], -1, 1))
+  warmup = np.asarray(train.exploration_action(policy, draws, jnp.asarray(False)))
+  np.testing.assert_array_equal(warmup, np.asarray(draws.uniform))  # warm-up ignores brakes and policy
+  off = train.make_draws(SHORT, jnp.zeros((SHORT.num_envs, 2)), 1000, jax.random.PRNGKey(3))
+  assert not np.asarray(off.brake).any()  # brake_prob 0 (the default) never brakes
+
+
 @pytest.mark.parametrize("overrides, field", [
     (dict(steps=0), "steps"), (dict(num_envs=0), "num_envs"), (dict(batch_size=100_000), "batch_size"),
     (dict(algo="ppo"), "algo"), (dict(dropout="block"), "dropout"), (dict(dropout_probs=(0.5, 0.5)), "dropout_probs"),
     (dict(sensors="physical,sonar"), "sensor"), (dict(updates_per_step=0), "updates_per_step"),
     (dict(aux_weight=0.5, dropout="none"), "aux_weight"), (dict(warmup_steps=10**9), "warmup_steps"),
-    (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step")])
+    (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step"),
+    (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
+    (dict(grad_clip=-1.0), "grad_clip")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
     config_lib.resolve("smoke", **overrides)
@@ -181,6 +201,7 @@ def test_presets_validate_and_record_round_trips():
     (["--config", "smoke", "--num-envs", "0"], "num_envs"),
     (["--config", "smoke", "--sensors", "physical,sonar"], "sonar"),
     (["--config", "smoke", "--n-step", "0"], "n_step"),
+    (["--config", "smoke", "--brake-prob", "1.5"], "brake_prob"),
     (["--resume", "/nonexistent/run"], "config.json")])
 def test_cli_errors_exit_2_with_one_line(tmp_path, argv, needle):
   cmd = [sys.executable, "-m", "mjx_racer.cli", "train", "--out", str(tmp_path / "r")] + argv

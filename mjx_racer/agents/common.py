@@ -3,6 +3,7 @@ helpers, Ornstein-Uhlenbeck exploration noise and the meta-controller baseline.
 """
 
 import dataclasses
+import math
 from typing import Callable
 
 import jax
@@ -56,6 +57,8 @@ class AgentConfig:
   """Added to the sigmoid diagonal of NAF's L so that P = L L^T is positive definite."""
   head_init_scale: float = 3e-3
   """Output layers start in U(-scale, scale)."""
+  grad_clip: float = 0.0
+  """Each network's gradients are clipped to this global L2 norm before Adam; 0 = off."""
   preact_reg: float = 1e-3
   """Weight of mean ||z||^2 on the policy's pre-tanh output z in the actor (NAF: mu) loss.
   Adam moves a saturated tanh policy nowhere (its gradient vanishes); the penalty pulls it
@@ -85,6 +88,8 @@ class AgentConfig:
       raise ValueError(f"critic_dropout must be True or False, got {self.critic_dropout!r}")
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
+    if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
+      raise ValueError(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
     if not self.preact_reg >= 0:
       raise ValueError(f"preact_reg must be >= 0, got {self.preact_reg}")
     if self.aux_weight > 0 and self.dropout != "sensor":
@@ -173,9 +178,10 @@ def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
                     target_bn_state=bn_state, step=jnp.zeros((), jnp.int32))
 
 
-def adam_step(params: Params, grads: Params, opt_state, lr: float):
-  """One Adam step; returns (new params, new optimizer state)."""
-  updates, opt_state = optim.adam(lr).update(grads, opt_state)
+def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0):
+  """One Adam step on grads clipped to global norm `clip` (0 = no clipping); returns (new params,
+  new optimizer state)."""
+  updates, opt_state = optim.adam(lr).update(optim.clip_by_global_norm(grads, clip), opt_state)
   return optim.apply_updates(params, updates), opt_state
 
 
