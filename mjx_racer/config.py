@@ -188,8 +188,9 @@ unbiased exploration noise keep the throttle off its +1 bound. Two exploration a
 policy learn to brake before corners: training episodes start at a random point AND a random
 speed in [0, 20] m/s (so the car meets every corner fast, not only after a standing start), and
 10% of steps brake by a uniform amount (additive noise never brakes a saturated throttle).
-3-step returns, gamma 0.97 and tau 0.01 let the critic's value reach the next corner within the
-run's 10k updates (with gamma 0.99 and tau 0.005 its Q was still rising linearly at the end)."""
+3-step returns, gamma 0.97 and tau 0.01 move values back faster in the run's 10k updates (with
+gamma 0.99 and tau 0.005 its Q was still rising linearly at the end); the critic still diverges
+late in the run (README)."""
 
 CPU_NAF = dataclasses.replace(
     CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)

@@ -23,8 +23,8 @@ from mjx_racer.checkpoint import write_atomic
 
 COLUMNS = ("seed", "env_steps", "wall_time_s", "steps_per_s", "episodes", "episode_return", "episode_laps",
            "episode_progress", "reward_mean", "noise_scale", "critic_loss", "actor_loss", "aux_loss", "q_mean",
-           "target_q_mean", "critic_grad_norm", "actor_grad_norm", "eval_return", "eval_laps", "eval_lap_time", "eval_progress", "eval_steps",
-           "nonfinite_steps")
+           "target_q_mean", "critic_grad_norm", "actor_grad_norm", "eval_return", "eval_laps", "eval_lap_time",
+           "eval_progress", "eval_steps", "nonfinite_steps")
 """metrics.csv columns. episode_* are means over envs of each env's last completed episode;
 losses and the gradient norms (before any clipping; NAF: critic = its V-and-L network, actor = mu)
 are means over the interval's updates; eval_* are filled on rows whose interval ran an

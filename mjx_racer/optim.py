@@ -86,12 +86,13 @@ def global_norm(tree: Params) -> jax.Array:
   return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree_util.tree_leaves(tree)))
 
 
-def clip_by_global_norm(grads: Params, max_norm: float) -> Params:
+def clip_by_global_norm(grads: Params, max_norm: float, norm: jax.Array | None = None) -> Params:
   """grads scaled by min(1, max_norm / ||grads||) (the global L2 norm over every leaf, as
-  optax.clip_by_global_norm); max_norm <= 0 returns grads unchanged."""
+  optax.clip_by_global_norm); max_norm <= 0 returns grads unchanged. `norm`: global_norm(grads)
+  when the caller already has it."""
   if max_norm <= 0:
     return grads
-  norm = global_norm(grads)
+  norm = global_norm(grads) if norm is None else norm
   scale = jnp.where(norm < max_norm, 1.0, max_norm / jnp.maximum(norm, 1e-30))
   return jax.tree_util.tree_map(lambda g: (g * scale).astype(g.dtype), grads)
 

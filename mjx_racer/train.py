@@ -277,9 +277,13 @@ def make_draws(config, ou: jax.Array, t, key: PRNGKey) -> StepDraws:
   scale = agents.noise_scale(t * n, config.noise_start, config.noise_end, config.noise_decay_steps)
   mean = jnp.array([0.0, config.ou_mean_accel], jnp.float32)
   ou, noise = agents.ou_step(ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
+  if config.brake_prob > 0:
+    brake = jax.random.bernoulli(key_brake, config.brake_prob, (n,))
+    brake_level = jax.random.uniform(key_level, (n,), minval=-1.0, maxval=0.0)
+  else:  # static: brake exploration off costs no draws
+    brake, brake_level = jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32)
   return StepDraws(ou=ou, noise=noise, uniform=jax.random.uniform(key_random, (n, 2), minval=-1.0, maxval=1.0),
-                   brake=jax.random.bernoulli(key_brake, config.brake_prob, (n,)),
-                   brake_level=jax.random.uniform(key_level, (n,), minval=-1.0, maxval=0.0),
+                   brake=brake, brake_level=brake_level,
                    reset_keys=jax.random.split(key_reset, n), masks=_acting_masks(config, key_mask, n))
 
 
@@ -635,11 +639,10 @@ class _BestKeeper:
       self.best[k] = dict(env_steps=int(env_steps), **{n: float(np.asarray(v)[k]) for n, v in result.items()})
     _write(self.path, self.tree, dict(self.meta, best=self.best), "best checkpoint")
 
-
   def summary(self) -> list:
     """One line per evaluated seed: its best evaluation and where it is kept."""
     return [f"best evaluation of seed {k}: {b['eval_laps']:.0f} laps, lap time {b['eval_lap_time']:.1f} s, "
-            f"{b['eval_progress']:.0f} m, score {b['eval_return']:,.0f} at {b['env_steps']:,} env steps "
+            f"{b['eval_progress']:,.0f} m, score {b['eval_return']:,.0f} at {b['env_steps']:,} env steps "
             f"-> {self.path} (--checkpoint best)" for k, b in enumerate(self.best) if b is not None]
 
 
@@ -792,7 +795,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
   parser.add_argument("--n-step", type=int, help="n of the n-step returns (1 = one-step targets, the paper's)")
   parser.add_argument("--start-speed-max", type=float, metavar="V",
-                      help="training resets draw their speed from [0, V] m/s (0 = standing starts)")
+                      help="training resets draw their speed from [start_speed, V] m/s (0 = off: every reset at start_speed)")
   parser.add_argument("--brake-prob", type=float, metavar="P",
                       help="probability per env and step that exploration brakes by a uniform amount")
   parser.add_argument("--grad-clip", type=float, metavar="G", help="clip each network's gradient to global norm G (0 = off)")

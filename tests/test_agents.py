@@ -320,3 +320,18 @@ def test_preact_penalty_pulls_a_saturated_policy_back(algo):
     grads[reg] = np.asarray(jax.grad(fn)(state.params)[name]["head"]["b"])
   assert np.abs(grads[0.0]).max() < 1e-4, grads[0.0]
   assert np.all(grads[1e-3] > 1e-3), grads[1e-3]  # gradient descent lowers the bias toward 0
+
+
+def test_adam_step_clips_and_returns_the_unclipped_norm():
+  from mjx_racer import optim
+  params, grads = {"w": jnp.zeros(4)}, {"w": jnp.array([3.0, 4.0, 0.0, 0.0])}  # norm 5
+  state = optim.adam(0.1).init(params)
+  clipped, _, norm = common.adam_step(params, grads, state, 0.1, clip=1.0)
+  assert float(norm) == pytest.approx(5.0)
+  want, _ = optim.adam(0.1).update({"w": grads["w"] / 5.0}, state)
+  np.testing.assert_allclose(clipped["w"], want["w"], rtol=1e-6)
+  # Adam's first step is sign-like, so compare the moments: clipping must change what Adam saw
+  _, s_clip, _ = common.adam_step(params, grads, state, 0.1, clip=1.0)
+  _, s_free, _ = common.adam_step(params, grads, state, 0.1)
+  np.testing.assert_allclose(s_clip.mu["w"], 0.1 * grads["w"] / 5.0, rtol=1e-6)
+  np.testing.assert_allclose(s_free.mu["w"], 0.1 * grads["w"], rtol=1e-6)

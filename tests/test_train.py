@@ -60,6 +60,8 @@ def test_smoke_preset_learns_better_than_random(tmp_path):
   assert int(rows[-1]["env_steps"]) == config_lib.SMOKE.steps
   losses = [float(r[k]) for r in rows[1:] for k in ("critic_loss", "actor_loss", "q_mean")]
   assert np.all(np.isfinite(losses))
+  norms = [float(r[k]) for r in rows[1:] for k in ("critic_grad_norm", "actor_grad_norm")]
+  assert np.all(np.isfinite(norms)) and min(norms) > 0, norms
   trained = float(rows[-1]["eval_return"])
   random = max(_random_eval_return(config_lib.SMOKE, s) for s in range(3))
   assert trained > random + 100.0, (trained, random)

@@ -180,9 +180,10 @@ def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
 
 def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0):
   """One Adam step on grads clipped to global norm `clip` (0 = no clipping); returns (new params,
-  new optimizer state)."""
-  updates, opt_state = optim.adam(lr).update(optim.clip_by_global_norm(grads, clip), opt_state)
-  return optim.apply_updates(params, updates), opt_state
+  new optimizer state, the gradient's global norm before clipping)."""
+  norm = optim.global_norm(grads)
+  updates, opt_state = optim.adam(lr).update(optim.clip_by_global_norm(grads, clip, norm), opt_state)
+  return optim.apply_updates(params, updates), opt_state, norm
 
 
 def update_targets(state: TrainState, tau: float) -> TrainState:

@@ -17,7 +17,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from mjx_racer import optim, sensor_dropout
+from mjx_racer import sensor_dropout
 from mjx_racer.agents import common
 from mjx_racer.replay import Transition
 from mjx_racer.types import Metrics, PRNGKey
@@ -81,20 +81,19 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
     (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         state.params["critic"], state, batch, mask, key_critic)
-    c_params, c_opt = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
+    c_params, c_opt, c_norm = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
                                        config.critic_lr, config.grad_clip)
     state = dataclasses.replace(state, params=dict(state.params, critic=c_params),
                                 opt_state=dict(state.opt_state, critic=c_opt),
                                 bn_state=dict(state.bn_state, critic=c_bn))
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
         state.params, state, batch, mask, key_actor)
-    a_params, a_opt = common.adam_step(state.params["actor"], a_grads["actor"],
+    a_params, a_opt, a_norm = common.adam_step(state.params["actor"], a_grads["actor"],
                                        state.opt_state["actor"], config.actor_lr, config.grad_clip)
     state = dataclasses.replace(state, params=dict(state.params, actor=a_params),
                                 opt_state=dict(state.opt_state, actor=a_opt),
                                 bn_state=dict(state.bn_state, actor=a_bn), step=state.step + 1)
-    metrics = dict(critic_loss=c_loss, **c_metrics, **a_metrics, critic_grad_norm=optim.global_norm(c_grads),
-                   actor_grad_norm=optim.global_norm(a_grads["actor"]))
+    metrics = dict(critic_loss=c_loss, **c_metrics, **a_metrics, critic_grad_norm=c_norm, actor_grad_norm=a_norm)
     return common.update_targets(state, config.tau), metrics
 
   def act_batch(state: common.TrainState, obs, mask):

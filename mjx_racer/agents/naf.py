@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import optim, sensor_dropout
+from mjx_racer import sensor_dropout
 from mjx_racer.agents import common
 from mjx_racer.replay import Transition
 from mjx_racer.types import PRNGKey
@@ -108,14 +108,13 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
     (_, (new_bn, metrics)), grads = jax.value_and_grad(loss, has_aux=True)(
         state.params, state, batch, mask, key_mu, key_value)
-    params, opt_state = {}, {}
+    params, opt_state, norms = {}, {}, {}
     for name in nets:
-      params[name], opt_state[name] = common.adam_step(
+      params[name], opt_state[name], norms[name] = common.adam_step(
           state.params[name], grads[name], state.opt_state[name], lrs[name], config.grad_clip)
     state = dataclasses.replace(state, params=params, opt_state=opt_state, bn_state=new_bn,
                                 step=state.step + 1)
-    metrics = dict(metrics, critic_grad_norm=optim.global_norm(grads["value"]),
-                   actor_grad_norm=optim.global_norm(grads["mu"]))
+    metrics = dict(metrics, critic_grad_norm=norms["value"], actor_grad_norm=norms["mu"])
     return common.update_targets(state, config.tau), metrics
 
   def act_batch(state: common.TrainState, obs, mask):
