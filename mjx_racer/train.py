@@ -799,6 +799,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--brake-prob", type=float, metavar="P",
                       help="probability per env and step that exploration brakes by a uniform amount")
   parser.add_argument("--grad-clip", type=float, metavar="G", help="clip each network's gradient to global norm G (0 = off)")
+  parser.add_argument("--twin-critic", action=argparse.BooleanOptionalAction, default=None,
+                      help="DDPG, beyond the paper: TD3's clipped double Q (two critics, the smaller target)")
+  parser.add_argument("--target-noise", type=float, metavar="SIGMA",
+                      help="DDPG, beyond the paper: TD3's target policy smoothing noise std (0 = off)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
   parser.add_argument("--num-envs", type=int)
@@ -817,7 +821,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
-              "brake_prob", "grad_clip", "track", "steps", "num_envs",
+              "brake_prob", "grad_clip", "twin_critic", "target_noise", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

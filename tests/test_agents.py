@@ -241,7 +241,9 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(algo="sac"), "algo"), (dict(dropout="block"), "dropout"), (dict(tau=2.0), "tau"),
     (dict(aux_weight=0.1), "aux_weight"), (dict(dropout="sensor", dropout_probs=(0.5, 0.5)), "entries"),
     (dict(actor_lr=0.0), "actor_lr"), (dict(standard_dropout_rate=1.0), "standard_dropout_rate"),
-    (dict(critic_dropout=1), "critic_dropout"),
+    (dict(critic_dropout=1), "critic_dropout"), (dict(twin_critic=1), "twin_critic"),
+    (dict(target_noise=-0.1), "target_noise"), (dict(target_noise_clip=0.0), "target_noise_clip"),
+    (dict(algo="naf", twin_critic=True), "DDPG options"), (dict(algo="naf", target_noise=0.2), "DDPG options"),
 ])
 def test_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):
@@ -335,3 +337,56 @@ def test_adam_step_clips_and_returns_the_unclipped_norm():
   _, s_free, _ = common.adam_step(params, grads, state, 0.1)
   np.testing.assert_allclose(s_clip.mu["w"], 0.1 * grads["w"] / 5.0, rtol=1e-6)
   np.testing.assert_allclose(s_free.mu["w"], 0.1 * grads["w"], rtol=1e-6)
+
+
+TD3 = dict(algo="ddpg", hidden=16, head_init_scale=1.0, reward_scale=0.5)
+
+
+def _slice_critic(state, k):
+  """A single-critic TrainState holding twin critic k (online and target)."""
+  pick = lambda tree: jax.tree_util.tree_map(lambda x: x[k], tree)
+  sub = lambda d: dict(d, critic=pick(d["critic"]))
+  return dataclasses.replace(state, params=sub(state.params), target_params=sub(state.target_params),
+                             bn_state=sub(state.bn_state), target_bn_state=sub(state.target_bn_state),
+                             opt_state=dict(state.opt_state, critic=None))
+
+
+def test_twin_critic_target_is_the_smaller_target_q():
+  # physical only: no batch norm, so train-mode values equal the eval-mode q_value.
+  twin = agents.make_agent(agents.AgentConfig(twin_critic=True, **TD3), ("physical",))
+  single = agents.make_agent(agents.AgentConfig(**TD3), ("physical",))
+  state = jax.jit(twin.init)(jax.random.key(3))  # targets = online networks at init
+  batch, mask = _batch(4, batch=16, sensors=("physical",)), np.ones((16, 1), bool)
+  next_q = []
+  for k in range(2):
+    sk = _slice_critic(state, k)
+    next_a = single.act_batch(sk, batch.next_obs, mask)
+    next_q.append(np.asarray(single.q_value(sk, batch.next_obs, next_a, mask)))
+  assert np.abs(next_q[0] - next_q[1]).max() > 1e-2  # the twins are different networks
+  loss, (_, metrics) = jax.jit(twin.loss_fns["critic"])(state.params["critic"], state, batch, mask, None)
+  expected = 0.5 * batch.reward + batch.discount * np.minimum(next_q[0], next_q[1])
+  np.testing.assert_allclose(metrics["target_q_mean"], expected.mean(), rtol=1e-5)
+  q = [np.asarray(single.q_value(_slice_critic(state, k), batch.obs, batch.action, mask)) for k in range(2)]
+  np.testing.assert_allclose(metrics["q_mean"], q[0].mean(), rtol=1e-5)  # the first critic is reported
+  mse = [np.mean(np.square(q[k] - expected)) for k in range(2)]
+  np.testing.assert_allclose(loss, np.mean(mse), rtol=1e-4)
+  new, _ = jax.jit(twin.update)(state, batch, jax.random.key(0))
+  for k in range(2):  # both critics learn
+    moved = [float(jnp.abs(a[k] - b[k]).max()) for a, b in zip(jax.tree_util.tree_leaves(new.params["critic"]),
+                                                               jax.tree_util.tree_leaves(state.params["critic"]))]
+    assert max(moved) > 0
+
+
+def test_target_policy_smoothing_adds_clipped_noise():
+  batch, mask = _batch(5, batch=16), np.ones((16, 2), bool)
+
+  def target_q(key, **kwargs):
+    agent = agents.make_agent(agents.AgentConfig(**TD3, **kwargs), ("physical", "laser"))
+    state = jax.jit(agent.init)(jax.random.key(3))
+    loss = jax.jit(agent.loss_fns["critic"])
+    return float(loss(state.params["critic"], state, batch, mask, None, key)[1][1]["target_q_mean"])
+
+  plain = target_q(None)
+  a, b = target_q(jax.random.key(1), target_noise=0.3), target_q(jax.random.key(2), target_noise=0.3)
+  assert a != b and a != plain
+  np.testing.assert_allclose(target_q(jax.random.key(1), target_noise=0.3, target_noise_clip=1e-7), plain, rtol=1e-5)

@@ -199,11 +199,22 @@ def test_presets_validate_and_record_round_trips():
   assert config_lib.from_record(record)[0].agent.critic_dropout is True
 
 
+def test_cli_td3_flags_reach_the_config(tmp_path):
+  from mjx_racer import cli
+  args = cli.build_parser().parse_args(["train", "--config", "smoke", "--twin-critic", "--target-noise", "0.2",
+                                        "--out", str(tmp_path / "r")])
+  config = train._resolve_args(args)[0]
+  assert config.agent.twin_critic is True and config.agent.target_noise == 0.2
+  args = cli.build_parser().parse_args(["train", "--config", "smoke", "--out", str(tmp_path / "r")])
+  assert train._resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--config", "smoke", "--num-envs", "0"], "num_envs"),
     (["--config", "smoke", "--sensors", "physical,sonar"], "sonar"),
     (["--config", "smoke", "--n-step", "0"], "n_step"),
     (["--config", "smoke", "--brake-prob", "1.5"], "brake_prob"),
+    (["--config", "smoke", "--algo", "naf", "--twin-critic"], "DDPG options"),
     (["--resume", "/nonexistent/run"], "config.json")])
 def test_cli_errors_exit_2_with_one_line(tmp_path, argv, needle):
   cmd = [sys.executable, "-m", "mjx_racer.cli", "train", "--out", str(tmp_path / "r")] + argv

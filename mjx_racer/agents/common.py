@@ -59,6 +59,16 @@ class AgentConfig:
   """Output layers start in U(-scale, scale)."""
   grad_clip: float = 0.0
   """Each network's gradients are clipped to this global L2 norm before Adam; 0 = off."""
+  twin_critic: bool = False
+  """DDPG only, beyond the paper: clipped double Q (TD3, Fujimoto et al. 2018). Two critics with
+  their own parameters learn the same target, the smaller of their two target values; the actor
+  and the auxiliary loss use the first. Off = the paper's single critic."""
+  target_noise: float = 0.0
+  """DDPG only, beyond the paper: target policy smoothing (TD3). Gaussian noise of this std,
+  clipped to +-target_noise_clip, is added to the target action mu~(s') in the critic's target
+  (then clipped to [-1, 1]); 0 = off."""
+  target_noise_clip: float = 0.5
+  """Bound of the target-smoothing noise (TD3's c)."""
   preact_reg: float = 1e-3
   """Weight of mean ||z||^2 on the policy's pre-tanh output z in the actor (NAF: mu) loss.
   Adam moves a saturated tanh policy nowhere (its gradient vanishes); the penalty pulls it
@@ -90,6 +100,15 @@ class AgentConfig:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
     if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
       raise ValueError(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
+    if not isinstance(self.twin_critic, bool):
+      raise ValueError(f"twin_critic must be True or False, got {self.twin_critic!r}")
+    if not (math.isfinite(self.target_noise) and self.target_noise >= 0):
+      raise ValueError(f"target_noise must be a finite number >= 0, got {self.target_noise}")
+    if not (math.isfinite(self.target_noise_clip) and self.target_noise_clip > 0):
+      raise ValueError(f"target_noise_clip must be a finite number > 0, got {self.target_noise_clip}")
+    if self.algo == "naf" and (self.twin_critic or self.target_noise > 0):
+      raise ValueError("twin_critic and target_noise are DDPG options (TD3's critic); NAF has no "
+                       f"separate critic, got twin_critic={self.twin_critic}, target_noise={self.target_noise}")
     if not self.preact_reg >= 0:
       raise ValueError(f"preact_reg must be >= 0, got {self.preact_reg}")
     if self.aux_weight > 0 and self.dropout != "sensor":
@@ -154,6 +173,13 @@ class Agent:
   feature_widths: tuple
 
 
+@dataclasses.dataclass(frozen=True)
+class NetInit:
+  """Anything init_train_state can initialise: init(key) -> (params, bn_state)."""
+
+  init: Callable
+
+
 def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0):
   """A networks.Network with the config's sizes, BN momentum and dropout rate."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
@@ -166,7 +192,7 @@ def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
 
   Args:
     key: PRNG key.
-    nets: {name: networks.Network}.
+    nets: {name: networks.Network or NetInit} (only `.init` is used).
     lrs: {name: learning rate}.
   """
   keys = dict(zip(nets, jax.random.split(key, len(nets))))

@@ -10,6 +10,12 @@ the same c_i only when critic_dropout, else with every sensor on):
   2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux + preact_reg * mean ||z_i||^2
      (z the pre-tanh output), with the updated critic and stop-gradient on its parameters;
   3. targets: Polyak with tau.
+
+Beyond the paper, two options of TD3 (Fujimoto et al. 2018) change step 1: `twin_critic`
+learns two critics on the same target y_i = ... + discount_i min_k Q~_k(s'_i, a'_i) (the actor
+and the auxiliary loss use the first; the twins' parameters are stacked on a leading axis of 2),
+and `target_noise` smooths the target action a'_i = clip(mu~(s'_i) + clip(eps, -c, c), -1, 1),
+eps ~ N(0, target_noise^2).
 """
 
 import dataclasses
@@ -27,7 +33,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a DDPG agent (config must be validated)."""
   actor = common.make_net(config, sensors, common.ACTION_SIZE)
   critic = common.make_net(config, sensors, 1, extra_size=common.ACTION_SIZE)
-  nets, lrs = {"actor": actor, "critic": critic}, {"actor": config.actor_lr, "critic": config.critic_lr}
+  twin = config.twin_critic
+  critic_init = (lambda key: jax.vmap(critic.init)(jax.random.split(key, 2))) if twin else critic.init
+  nets = {"actor": actor, "critic": common.NetInit(critic_init)}
+  lrs = {"actor": config.actor_lr, "critic": config.critic_lr}
   num_sensors = len(actor.sensors)
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
 
@@ -39,15 +48,34 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     out, new_bn = critic.apply(params, bn, obs, mask, train, extra=action, dropout_key=key)
     return out[:, 0], new_bn
 
-  def critic_loss(critic_params, state, batch: Transition, mask, key):
+  def first(tree):
+    """The first critic's parameters or statistics (the only one without twin_critic)."""
+    return jax.tree_util.tree_map(lambda x: x[0], tree) if twin else tree
+
+  def q_all(params, bn, obs, action, mask, train, key=None):
+    """(K, B) values of all K critics (K = 2 with twin_critic, else 1) and their new BN state."""
+    if not twin:
+      q, new_bn = q_fn(params, bn, obs, action, mask, train, key)
+      return q[None], new_bn
+    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key))(params, bn)
+
+  def target_action(tp, tb, obs, mask, smooth_key):
+    """mu~(s'), plus TD3's clipped Gaussian noise when target_noise > 0."""
+    action, _ = policy(tp["actor"], tb["actor"], obs, mask, False)
+    if config.target_noise <= 0:
+      return action
+    eps = config.target_noise * jax.random.normal(smooth_key, action.shape, action.dtype)
+    return jnp.clip(action + jnp.clip(eps, -config.target_noise_clip, config.target_noise_clip), -1.0, 1.0)
+
+  def critic_loss(critic_params, state, batch: Transition, mask, key, smooth_key=None):
     tp, tb = state.target_params, state.target_bn_state
-    next_a, _ = policy(tp["actor"], tb["actor"], batch.next_obs, mask, False)
+    next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
     c_mask, key = common.critic_inputs(config, mask, key)
-    next_q, _ = q_fn(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, False)
+    next_q = jnp.min(q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, False)[0], axis=0)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
-    q, new_bn = q_fn(critic_params, state.bn_state["critic"], batch.obs, batch.action, c_mask, True, key)
-    loss = common.weighted_mean(jnp.square(q - y), batch.weight)
-    return loss, (new_bn, dict(q_mean=common.weighted_mean(q, batch.weight),
+    q, new_bn = q_all(critic_params, state.bn_state["critic"], batch.obs, batch.action, c_mask, True, key)
+    loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)
+    return loss, (new_bn, dict(q_mean=common.weighted_mean(q[0], batch.weight),
                                target_q_mean=common.weighted_mean(y, batch.weight)))
 
   def aux_term(actions, state, batch: Transition):
@@ -56,9 +84,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
     sub = jax.vmap(lambda m: jnp.tanh(actor.trunk(tp["actor"], actor.fuse(feats, m))[0]))(
         common.all_config_masks(num_sensors, b))  # (N, B, A)
-    cfeats, _ = critic.extract(tp["critic"], tb["critic"], batch.obs, False)
+    q_params = first(tp["critic"])
+    cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
     fused = critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors))
-    q = jax.vmap(lambda a: critic.trunk(tp["critic"], fused, a)[0][:, 0])(sub)  # (N, B)
+    q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
     target, best = common.best_config_targets(sub, q, batch.weight, probs)
     return common.aux_loss(actions, target, batch.weight, config.aux_weight), best
 
@@ -66,8 +95,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     """Loss of the actor; the critic's parameters are behind stop_gradient."""
     pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
     actions = jnp.tanh(pre)
-    critic_params = jax.lax.stop_gradient(params["critic"])
-    q, _ = q_fn(critic_params, state.bn_state["critic"], batch.obs, actions,
+    critic_params = jax.lax.stop_gradient(first(params["critic"]))
+    q, _ = q_fn(critic_params, first(state.bn_state["critic"]), batch.obs, actions,
                 common.critic_inputs(config, mask, None)[0], True)
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (aux_term(actions, state, batch) if config.aux_weight > 0
@@ -77,10 +106,13 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def update(state: common.TrainState, batch: Transition, key: PRNGKey):
     key_mask, key_drop = jax.random.split(key)
+    key_smooth = None
+    if config.target_noise > 0:  # static: the paper's configuration draws no smoothing noise
+      key_drop, key_smooth = jax.random.split(key_drop)
     key_critic, key_actor = common.dropout_keys(key_drop, config, 2)
     mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
     (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.params["critic"], state, batch, mask, key_critic)
+        state.params["critic"], state, batch, mask, key_critic, key_smooth)
     c_params, c_opt, c_norm = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
                                        config.critic_lr, config.grad_clip)
     state = dataclasses.replace(state, params=dict(state.params, critic=c_params),
@@ -100,7 +132,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return policy(state.params["actor"], state.bn_state["actor"], obs, mask, False)[0]
 
   def q_value(state: common.TrainState, obs, action, mask):
-    return q_fn(state.params["critic"], state.bn_state["critic"], obs, action, mask, False)[0]
+    return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, mask, False)[0]
 
   def policy_features(state: common.TrainState, obs, mask):
     feats, _ = actor.extract(state.params["actor"], state.bn_state["actor"], obs, False)
