@@ -2,9 +2,12 @@
 
 Both learners run on the same environment with flat `physical`+`laser`
 observations, the same number of environments, minibatch size and gradient
-updates per vectorized environment step, on one device; steps/s excludes
-compilation (brax: its own `training/sps` of the epochs after the first). Our
-training step is then split: the env step and the update, each timed alone.
+updates per vectorized environment step; steps/s excludes compilation (brax: its
+own `training/sps` of the epochs after the first). Each runs on one device and,
+where there are two, on two: our asynchronous loop (act on one, learn on the
+other) and brax SAC split over both. The goal row compares the faster of each.
+Our one-device training step is then split: the env step and the update, each
+timed alone.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, step
     rates = []
     sac.train(environment=env, num_timesteps=steps, episode_length=max_steps, num_envs=num_envs,
               num_eval_envs=num_envs, batch_size=batch_size, grad_updates_per_step=updates, num_evals=4,
-              min_replay_size=batch_size * 4, max_replay_size=50_000, max_devices_per_host=1,
+              min_replay_size=batch_size * 4, max_replay_size=50_000, max_devices_per_host=devices,
               progress_fn=lambda step, m: rates.append(m["training/sps"]) if "training/sps" in m else None)
     return max(rates[1:] or rates)
 
@@ -111,16 +114,32 @@ def learn_rows(args):
     bytes_per = train_lib.replay_bytes_per_transition(("physical", "laser", "camera"))
     rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}", "all sensors; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
+    two = jax.local_device_count() >= 2
     ours = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
                                 updates_per_step=updates, steps=steps, hidden=256)
     rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}",
-                 f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}"))
+                 f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device"))
+    ours_async = 0.0
+    if two:
+        ours_async = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
+                                          updates_per_step=updates, steps=steps, hidden=256, asynchronous=True)
+        rows.append(("train_env_steps_per_s_async", ours_async, None, "{:,.0f}",
+                     "the same, --asynchronous: acting on one device while learning on another"))
     parts = step_breakdown(train_lib.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
                                                        hidden=256), repeats=args.repeats)
     rows.append(("train_step_ms", 1e3 * num_envs / ours, None, "{:.2f}", f"one training step of {num_envs} envs"))
     rows.append(("train_env_step_ms", parts["env"], None, "{:.2f}", f"of which: {num_envs} env steps alone"))
     rows.append(("train_update_ms", parts["update"], None, "{:.2f}", f"of which: one update (batch {batch}) alone"))
-    sac_rate = brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000)
-    rows.append(("brax_sac_env_steps_per_s", sac_rate, None, "{:,.0f}", "brax defaults (2x256), same env, envs, batch, U"))
-    rows.append(("train_speedup_vs_brax_sac", ours / sac_rate, lambda v: v >= 1.5, "{:.2f}x", "goal >= 1.5x"))
+    sac = [brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000)]
+    rows.append(("brax_sac_env_steps_per_s", sac[0], None, "{:,.0f}",
+                 "brax defaults (2x256), same env, envs, batch, U, one device"))
+    if two:
+        sac.append(brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=2))
+        rows.append(("brax_sac_env_steps_per_s_2dev", sac[1], None, "{:,.0f}",
+                     "the same on 2 devices (envs and minibatch split, gradients averaged)"))
+    rows.append(("train_speedup_vs_brax_sac_sync", ours / max(sac), None, "{:.2f}x",
+                 "one-device loop / brax SAC's faster row"))
+    which = "asynchronous" if ours_async > ours else "one-device"
+    rows.append(("train_speedup_vs_brax_sac", max(ours, ours_async) / max(sac), lambda v: v >= 1.5, "{:.2f}x",
+                 f"our faster loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
     return rows

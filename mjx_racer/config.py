@@ -57,6 +57,12 @@ class TrainConfig:
   """S: seed k uses jax.random.fold_in(PRNGKey(S), k)."""
   chunk_steps: int = 100
   """Vectorized steps per jitted lax.scan chunk (Python runs only between chunks)."""
+  asynchronous: bool = False
+  """Beyond the paper: act and learn at the same time on two devices (train.py, "Asynchronous").
+  The actor steps a chunk with the parameters the learner had at the chunk's start, while the
+  learner makes the chunk's updates on the replay holding every earlier chunk; so the acting
+  policy is one chunk (chunk_steps updates) older than in the synchronous loop. Needs 2 local
+  devices (on a CPU, mjx-racer makes one per core) and one process."""
   log_every: int = 8_000
   """Env steps between metrics rows (rounded to chunk boundaries)."""
   eval_every: int = 40_000
@@ -115,6 +121,7 @@ class TrainConfig:
     _check(0 <= self.ou_theta <= 1, "ou_theta", "in [0, 1]", self.ou_theta)
     _check(-1 <= self.ou_mean_accel <= 1, "ou_mean_accel", "in [-1, 1]", self.ou_mean_accel)
     _check(0 <= self.brake_prob <= 1, "brake_prob", "in [0, 1]", self.brake_prob)
+    _check(isinstance(self.asynchronous, bool), "asynchronous", "True or False", self.asynchronous)
     try:
       env_lib.EnvConfig(**env_options(self)).validate()
     except ValueError as e:

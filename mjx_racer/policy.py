@@ -57,8 +57,8 @@ def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
   Args:
     run_dir: a folder written by `mjx-racer train` (config.json, checkpoint.npz, best.npz).
     seed: index in [0, K) of the run's seeds.
-    which: "last" (where training stopped) or "best" (the seed's highest evaluation return
-      during training; Policy.evaluation says which evaluation that was).
+    which: "last" (where training stopped) or "best" (the seed's best evaluation during training:
+      most laps, then highest return; Policy.evaluation says which evaluation that was).
   Returns:
     Policy. Raises ValueError for a missing / damaged checkpoint or a bad seed index.
   """

@@ -136,7 +136,8 @@ class Trainer:
     chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
     evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps}: (K,).
     agent, env, eval_env: the built objects.
-    layout: the device mesh and where each Carry leaf lies on it.
+    layout: the device mesh and where each Carry leaf lies on it (asynchronous: the learner's device).
+    pipeline: the asynchronous run's pieces (config.asynchronous), else None.
   """
 
   init: Callable
@@ -146,6 +147,7 @@ class Trainer:
   env: object
   eval_env: object
   layout: "Layout"
+  pipeline: "Pipeline | None" = None
 
 
 def seed_keys(config: config_lib.TrainConfig) -> jax.Array:
@@ -310,22 +312,20 @@ def _all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
 
 
-def make_env_step(config, agent, env, num_shards: int) -> Callable:
-  """The per-device part of a train step, run inside shard_map on a device's N/D envs and replay slice.
-
-  (Carry, StepDraws, t, sample keys (U, 2)) -> (Carry, minibatch shares (U, B/D, ...), per-env
-  (reward, done, non-finite) (N/D,)); the Carry's train_state is read, not changed.
-  """
-  def env_step(carry: Carry, draws: StepDraws, t, sample_keys):
+def make_transition(config, agent, env) -> Callable:
+  """One vectorized step of the envs alone: (Carry, StepDraws, t) -> (Carry with every env field
+  advanced (the buffer untouched), the step's replay.StepData, per-env (reward, done, non-finite)).
+  The Carry's train_state is read (the acting policy), not changed."""
+  def transition(carry: Carry, draws: StepDraws, t):
     policy = agent.act_batch(carry.train_state, carry.env_state.obs, carry.mask)
     action = exploration_action(policy, draws, t * config.num_envs >= config.warmup_steps)
     state = jax.vmap(env.step)(carry.env_state, action)
     bad = _nonfinite_step(state)
     done = (state.done > 0) | bad
     reward = jnp.where(bad, 0.0, state.reward)
-    buffer = replay.insert(carry.buffer, replay.StepData(
+    data = replay.StepData(
         obs=carry.env_state.obs, action=action, reward=reward, done=state.info["termination"] > 0,
-        truncation=state.info["truncation"] > 0, is_first=carry.is_first, discard=bad))
+        truncation=state.info["truncation"] > 0, is_first=carry.is_first, discard=bad)
     ret = carry.episode_return + reward
 
     def reset_done(s):
@@ -333,16 +333,36 @@ def make_env_step(config, agent, env, num_shards: int) -> Callable:
 
     env_state = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, state)
     carry = dataclasses.replace(
-        carry, buffer=buffer, env_state=env_state, ou=agents.ou_reset(draws.ou, done),
+        carry, env_state=env_state, ou=agents.ou_reset(draws.ou, done),
         mask=jnp.where(done[:, None], draws.masks, carry.mask), is_first=done,
         episode_return=jnp.where(done, 0.0, ret), last_return=jnp.where(done, ret, carry.last_return),
         last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
         last_progress=jnp.where(done, state.metrics["progress"], carry.last_progress),
         episodes=carry.episodes + done.astype(jnp.int32))
-    shard = jax.lax.axis_index(AXIS)
-    batches = jax.vmap(lambda k: replay.stratified_sample(buffer, k, config.agent.batch_size, config.agent.gamma,
-                                                          shard, num_shards, config.agent.n_step))(sample_keys)
-    return carry, batches, (reward, done, bad)
+    return carry, data, (reward, done, bad)
+
+  return transition
+
+
+def _sample_batches(config, buffer: replay.ReplayBuffer, sample_keys: jax.Array, shard, num_shards: int):
+  """U minibatch shares (U, B/D, ...) of device `shard` of D (replay.stratified_sample), one per key."""
+  return jax.vmap(lambda k: replay.stratified_sample(buffer, k, config.agent.batch_size, config.agent.gamma,
+                                                     shard, num_shards, config.agent.n_step))(sample_keys)
+
+
+def make_env_step(config, agent, env, num_shards: int) -> Callable:
+  """The per-device part of a train step, run inside shard_map on a device's N/D envs and replay slice.
+
+  (Carry, StepDraws, t, sample keys (U, 2)) -> (Carry, minibatch shares (U, B/D, ...), per-env
+  (reward, done, non-finite) (N/D,)); the Carry's train_state is read, not changed.
+  """
+  transition = make_transition(config, agent, env)
+
+  def env_step(carry: Carry, draws: StepDraws, t, sample_keys):
+    carry, data, out = transition(carry, draws, t)
+    carry = dataclasses.replace(carry, buffer=replay.insert(carry.buffer, data))
+    batches = _sample_batches(config, carry.buffer, sample_keys, jax.lax.axis_index(AXIS), num_shards)
+    return carry, batches, out
 
   return env_step
 
@@ -389,17 +409,43 @@ def make_train_step(config, agent, env, layout: Layout) -> Callable:
     train_state, metrics = _updates(config, agent, carry.train_state, batches, update_keys, learning)
     carry = jax.lax.with_sharding_constraint(dataclasses.replace(carry, train_state=train_state, key=key),
                                              carry_shardings)
-    metrics.update(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(reward),
-                   nonfinite_steps=jnp.sum(bad).astype(jnp.float32), learn_steps=learning.astype(jnp.float32))
+    metrics.update(_step_env_metrics(reward, done, bad), learn_steps=learning.astype(jnp.float32))
     return carry, metrics
 
   return train_step
+
+
+def _step_env_metrics(reward: jax.Array, done: jax.Array, bad: jax.Array) -> dict:
+  """The env side of a step's metrics: episodes ended, mean reward, non-finite steps."""
+  return dict(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(reward),
+              nonfinite_steps=jnp.sum(bad).astype(jnp.float32))
 
 
 def _finished_mean(x: jax.Array, episodes: jax.Array) -> jax.Array:
   """Mean over envs that completed at least one episode (NaN when none has)."""
   ok = episodes > 0
   return jnp.where(jnp.any(ok), jnp.sum(jnp.where(ok, x, 0.0)) / jnp.maximum(jnp.sum(ok), 1), jnp.nan)
+
+
+def _env_summary(config, carry: Carry, metrics: dict, chunk) -> dict:
+  """The env side of a chunk summary, from the per-step _step_env_metrics (chunk_steps,) and the carry."""
+  end = (chunk + 1) * config.chunk_steps * config.num_envs
+  return dict(
+      episodes=jnp.sum(metrics["episodes"]), reward_mean=jnp.mean(metrics["reward_mean"]),
+      nonfinite_steps=jnp.sum(metrics["nonfinite_steps"]),
+      episode_return=_finished_mean(carry.last_return, carry.episodes),
+      episode_laps=_finished_mean(carry.last_laps, carry.episodes),
+      episode_progress=_finished_mean(carry.last_progress, carry.episodes),
+      noise_scale=agents.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps))
+
+
+def _update_summary(train_state: TrainState, metrics: dict, learn: jax.Array) -> dict:
+  """The learner side of a chunk summary: update metrics averaged over the steps that learned
+  (learn (chunk_steps,) of 0/1), their count, and whether the parameters are all finite."""
+  learned = jnp.maximum(jnp.sum(learn), 1.0)
+  summary = {k: jnp.sum(v * learn) / learned for k, v in metrics.items()}
+  summary.update(learn_steps=jnp.sum(learn), train_state_finite=_all_finite(train_state).astype(jnp.float32))
+  return summary
 
 
 def make_train_chunk(config, agent, env, layout: Layout) -> Callable:
@@ -410,20 +456,127 @@ def make_train_chunk(config, agent, env, layout: Layout) -> Callable:
     ts = chunk * config.chunk_steps + jnp.arange(config.chunk_steps)
     carry, metrics = jax.lax.scan(train_step, carry, ts)
     learn = metrics.pop("learn_steps")
-    learned = jnp.maximum(jnp.sum(learn), 1.0)
-    summary = {k: jnp.sum(v * learn) / learned for k, v in metrics.items()}
-    end = (chunk + 1) * config.chunk_steps * config.num_envs
-    summary.update(
-        episodes=jnp.sum(metrics["episodes"]), reward_mean=jnp.mean(metrics["reward_mean"]),
-        nonfinite_steps=jnp.sum(metrics["nonfinite_steps"]), learn_steps=jnp.sum(learn),
-        train_state_finite=_all_finite(carry.train_state).astype(jnp.float32),
-        episode_return=_finished_mean(carry.last_return, carry.episodes),
-        episode_laps=_finished_mean(carry.last_laps, carry.episodes),
-        episode_progress=_finished_mean(carry.last_progress, carry.episodes),
-        noise_scale=agents.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps))
-    return carry, summary
+    env_metrics = {k: metrics.pop(k) for k in ("episodes", "reward_mean", "nonfinite_steps")}
+    return carry, {**_update_summary(carry.train_state, metrics, learn),
+                   **_env_summary(config, carry, env_metrics, chunk)}
 
   return train_chunk
+
+
+# --- asynchronous acting and learning (config.asynchronous) ---------------------------
+_ACTOR_FIELDS = ("env_state", "ou", "mask", "is_first", "episode_return", "last_return", "last_laps",
+                 "last_progress", "episodes")
+
+
+def actor_part(carry: Carry) -> Carry:
+  """The actor's Carry: everything but the replay buffer (its train_state is the acting copy)."""
+  return dataclasses.replace(carry, buffer=None)
+
+
+def learner_part(carry: Carry) -> Carry:
+  """The learner's Carry: train_state, buffer and key (the env fields are None)."""
+  return dataclasses.replace(carry, **{name: None for name in _ACTOR_FIELDS})
+
+
+def join_parts(actor: Carry, learner: Carry) -> Carry:
+  """The whole Carry (what a checkpoint holds): the learner's train_state and buffer, the actor's
+  env fields and key."""
+  return dataclasses.replace(actor, train_state=learner.train_state, buffer=learner.buffer)
+
+
+def make_act_chunk(config, agent, env) -> Callable:
+  """Actor Carry -> (actor Carry, the chunk's StepData (chunk_steps, N, ...), env summary) for one seed;
+  chunk_steps env steps acting with the carry's (fixed) train_state, keys split from carry.key."""
+  transition = make_transition(config, agent, env)
+
+  def act_step(carry: Carry, t_key):
+    t, key = t_key
+    carry, data, (reward, done, bad) = transition(carry, make_draws(config, carry.ou, t, key), t)
+    return carry, (data, _step_env_metrics(reward, done, bad))
+
+  def act_chunk(carry: Carry, chunk):
+    ts = chunk * config.chunk_steps + jnp.arange(config.chunk_steps)
+    carry, (data, metrics) = jax.lax.scan(act_step, carry, (ts, jax.random.split(carry.key, config.chunk_steps)))
+    return carry, data, _env_summary(config, carry, metrics, chunk)
+
+  return act_chunk
+
+
+def make_learn_chunk(config, agent) -> Callable:
+  """Learner Carry -> (learner Carry, update summary) for one seed: chunk_steps x U updates on
+  minibatches from the carry's buffer, keys split from carry.key. A step learns after warm-up and
+  from the second chunk on (the first one's replay is still empty)."""
+  u = config.updates_per_step
+
+  def learn_step(carry: Carry, t_key):
+    t, key = t_key
+    keys = jax.vmap(jax.random.split)(jax.random.split(key, u))  # (U, 2, 2)
+    batches = _sample_batches(config, carry.buffer, keys[:, 0], 0, 1)
+    learning = (t * config.num_envs >= config.warmup_steps) & (t >= config.chunk_steps)
+    train_state, metrics = _updates(config, agent, carry.train_state, batches, keys[:, 1], learning)
+    return dataclasses.replace(carry, train_state=train_state), dict(metrics, learn_steps=learning.astype(jnp.float32))
+
+  def learn_chunk(carry: Carry, chunk):
+    ts = chunk * config.chunk_steps + jnp.arange(config.chunk_steps)
+    carry, metrics = jax.lax.scan(learn_step, carry, (ts, jax.random.split(carry.key, config.chunk_steps)))
+    learn = metrics.pop("learn_steps")
+    return carry, _update_summary(carry.train_state, metrics, learn)
+
+  return learn_chunk
+
+
+def _insert_chunk(carry_data: tuple) -> Carry:
+  """(learner Carry, StepData (chunk_steps, N, ...)) -> learner Carry with the steps in its buffer."""
+  carry, data = carry_data
+  buffer, _ = jax.lax.scan(lambda b, d: (replay.insert(b, d), None), carry.buffer, data)
+  return dataclasses.replace(carry, buffer=buffer)
+
+
+def _split_chunk_keys(key: PRNGKey) -> jax.Array:
+  """(3, 2): the carry's next key, the actor's key and the learner's key for one chunk."""
+  return jax.random.split(key, 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pipeline:
+  """The jitted pieces of an asynchronous run (over the seed axis K), and where they run.
+
+  Attributes:
+    act_chunk: actor Carry -> (actor Carry, StepData, env summary); on actor_device.
+    learn_chunk: (learner Carry, chunk) -> (learner Carry, update summary); on the learner device.
+    insert_chunk: ((learner Carry, StepData),) -> learner Carry.
+    split_keys: keys (K, 2) -> (K, 3, 2), see _split_chunk_keys.
+    actor_device, learner_device: two different local devices.
+  """
+
+  act_chunk: Callable
+  learn_chunk: Callable
+  insert_chunk: Callable
+  split_keys: Callable
+  actor_device: object
+  learner_device: object
+
+
+def async_devices(config) -> tuple:
+  """(actor device, learner device) of an asynchronous run; ValueError when there are not two."""
+  if jax.process_count() > 1:
+    raise ValueError("asynchronous runs in one process (it has an actor and a learner device); "
+                     f"this is process {jax.process_index()} of {jax.process_count()}")
+  local = jax.local_devices()
+  if len(local) < 2:
+    raise ValueError(f"asynchronous needs 2 local devices (an actor and a learner), found {len(local)}; on a CPU "
+                     "set XLA_FLAGS=--xla_force_host_platform_device_count=2 before JAX starts (mjx-racer does)")
+  return local[0], local[1]
+
+
+def _make_pipeline(config, agent, env, devices: tuple) -> Pipeline:
+  actor_device, learner_device = devices
+  seeds = config.seeds
+  return Pipeline(
+      act_chunk=jax.jit(_over_seeds(make_act_chunk(config, agent, env), seeds, extra_args=1), donate_argnums=0),
+      learn_chunk=jax.jit(_over_seeds(make_learn_chunk(config, agent), seeds, extra_args=1), donate_argnums=0),
+      insert_chunk=jax.jit(_over_seeds(_insert_chunk, seeds), donate_argnums=0),
+      split_keys=jax.jit(jax.vmap(_split_chunk_keys)), actor_device=actor_device, learner_device=learner_device)
 
 
 def make_evaluate(config, agent, eval_env) -> Callable:
@@ -473,9 +626,15 @@ def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int |
     config: validated TrainConfig.
     track_json: the track's JSON dict as a string (json.dumps(..., sort_keys=True)).
     devices: D devices of the mesh (make_mesh; None = all); ValueError when N or B cannot be split.
+      An asynchronous config takes none (it uses async_devices).
   """
   host_only = dict(steps=0, log_every=0, eval_every=0, checkpoint_every=0)
   config = dataclasses.replace(config, **host_only)
+  if config.asynchronous:
+    if devices is not None:
+      raise ValueError(f"--devices does not apply to an asynchronous run (it acts on one device and learns on "
+                       f"another), got --devices {devices}")
+    return _make_trainer(config, track_json, Mesh(np.array([async_devices(config)[1]]), (AXIS,)))
   return _make_trainer(config, track_json, make_mesh(config, devices))
 
 
@@ -492,10 +651,11 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   chunk = _over_seeds(make_train_chunk(config, agent, env, layout), config.seeds, extra_args=1)
   evaluate = _over_seeds(make_evaluate(config, agent, eval_env), config.seeds)
   carry, replicated = layout.shardings(), NamedSharding(mesh, P())
+  pipeline = _make_pipeline(config, agent, env, async_devices(config)) if config.asynchronous else None
   return Trainer(init=jax.jit(init, out_shardings=carry),
                  chunk=jax.jit(chunk, donate_argnums=0, out_shardings=(carry, replicated)),
                  evaluate=jax.jit(evaluate, out_shardings=replicated), agent=agent, env=env, eval_env=eval_env,
-                 layout=layout)
+                 layout=layout, pipeline=pipeline)
 
 
 # --- host side: the loop between chunks, checkpoints, CLI ------------------------------
@@ -603,7 +763,8 @@ def _write(path: str, tree, meta: dict, what: str) -> None:
 
 
 class _BestKeeper:
-  """Host only: RUN/best.npz holds, per seed, the train state of its highest evaluation return so far.
+  """Host only: RUN/best.npz holds, per seed, the train state of its best evaluation so far: the most
+  laps, and among equal laps the highest return (a slow lap beats a fast crash).
 
   The last checkpoint is where training stopped; this one is the policy that drove best in the
   deterministic evaluation episode (`load_policy(RUN, which="best")`). Its manifest lists, per
@@ -620,8 +781,10 @@ class _BestKeeper:
         self.best = saved["best"]
 
   def add(self, result: dict, train_state, env_steps: int) -> None:
+    laps = np.asarray(result.get("eval_laps", np.zeros_like(result["eval_return"])), np.float64)
     scores = np.asarray(result["eval_return"], np.float64)
-    better = np.array([b is None or s > b["eval_return"] for s, b in zip(scores, self.best)])
+    better = np.array([b is None or (l, s) > (b.get("eval_laps", 0.0), b["eval_return"])
+                       for l, s, b in zip(laps, scores, self.best)])
     if jax.process_count() > 1:  # process 0's file decides; the others join the gather
       better = np.asarray(multihost_utils.broadcast_one_to_all(better))
     if not better.any():
@@ -734,6 +897,8 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
     logger = Logger(run_dir, config.seeds, total * per_chunk, state=log_state, start_time=t0)
     mesh = trainer.layout.mesh
     where = f"{mesh.size} device(s)" + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
+    if trainer.pipeline is not None:
+      where = f"{trainer.pipeline.actor_device} acting and {trainer.pipeline.learner_device} learning (asynchronous)"
     print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
           f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs on {where}, "
           f"{total * per_chunk} steps -> {run_dir}", file=sys.stderr, flush=True)
@@ -752,34 +917,104 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
 
 def _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk) -> int:
   """The chunks of `run` from `start`: train, check, log, evaluate, checkpoint."""
-  total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
-  rate_t, rate_steps = time.time(), start * per_chunk
+  if trainer.pipeline is not None:
+    return _loop_async(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk)
   with _SigintFlag() as sigint:
-    for c in range(start, total):
+    host = _HostSteps(config, start, logger, meta, best, ckpt_path, saved, on_chunk, sigint)
+    for c in range(start, host.total):
       carry, summary = trainer.chunk(carry, np.int32(c))
-      summary = jax.device_get(summary)
-      before, after, last = c * per_chunk, (c + 1) * per_chunk, c + 1 == total
-      _check_finite(summary, before, after, saved)
-      logger.add_chunk(summary)
-      if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
-        result = jax.device_get(trainer.evaluate(carry.train_state))
-        logger.add_eval(result)
-        best.add(result, carry.train_state, after)
-      if config_lib.crossed(config.log_every, before, after) or last:
-        logger.write_rows(after)
-      now = time.time()
-      logger.progress(after, (after - rate_steps) * config.seeds / max(now - rate_t, 1e-9),
-                      summary["episode_return"], summary["episode_laps"])
-      rate_t, rate_steps = now, after
-      if on_chunk is not None:
-        on_chunk(c + 1)
-      stop = _any_process(sigint.raised)
-      if config_lib.crossed(config.checkpoint_every, before, after) or last or stop:
-        _save(ckpt_path, carry, dict(meta, chunks_done=c + 1, env_steps=after, logger=logger.state()))
-        saved = f"the last good checkpoint ({ckpt_path}, {after} env steps) is kept"
+      stop = host.after_chunk(c, jax.device_get(summary), trainer, lambda: carry.train_state)
+      if host.checkpoint_due(c, stop):
+        host.save(c, carry)
       if stop:
         return INTERRUPTED
   return 0
+
+
+def _loop_async(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, on_chunk) -> int:
+  """`_loop` of an asynchronous run. Chunk c dispatches, without waiting, the actor's chunk on its
+  device (acting with the train state the learner had after chunk c - 1) and the learner's on its
+  own (first inserting the steps the actor made in chunk c - 1, then updating); the two run at the
+  same time. A checkpoint first inserts the chunk's steps, so that it holds a plain Carry and a
+  resumed run continues bit for bit."""
+  pipe = trainer.pipeline
+  actor, learner, pending = start_async(pipe, carry)
+  with _SigintFlag() as sigint:
+    host = _HostSteps(config, start, logger, meta, best, ckpt_path, saved, on_chunk, sigint)
+    for c in range(start, host.total):
+      actor, learner, pending, env_summary, update_summary = async_chunk(pipe, actor, learner, pending, c)
+      summary = {**jax.device_get(env_summary), **jax.device_get(update_summary)}
+      stop = host.after_chunk(c, summary, trainer, lambda: learner.train_state)
+      if host.checkpoint_due(c, stop):
+        learner, pending = pipe.insert_chunk((learner, pending)), None
+        host.save(c, join_parts(actor, learner))
+      if stop:
+        return INTERRUPTED
+  return 0
+
+
+def start_async(pipe: Pipeline, carry: Carry) -> tuple:
+  """(actor Carry on the actor's device, learner Carry, no pending steps) of a whole Carry."""
+  return jax.device_put(actor_part(carry), pipe.actor_device), learner_part(carry), None
+
+
+def async_chunk(pipe: Pipeline, actor: Carry, learner: Carry, pending, c: int) -> tuple:
+  """Dispatches chunk c of an asynchronous run without waiting for it (host code).
+
+  Returns (actor, learner, pending steps, env summary, update summary): the actor has stepped
+  the chunk acting with the train state it was given; the learner has inserted `pending` (the
+  actor's previous chunk; None = nothing) and made the chunk's updates; the actor now holds the
+  learner's new train state for the next chunk, and `pending` is this chunk's steps.
+  """
+  # Every key is sliced before the actor's chunk is queued: an op on the actor's device would wait for it.
+  keys = pipe.split_keys(actor.key)
+  next_key, act_key, learn_key = keys[:, 0], keys[:, 1], jax.device_put(keys[:, 2], pipe.learner_device)
+  actor, data, env_summary = pipe.act_chunk(dataclasses.replace(actor, key=act_key), np.int32(c))
+  if pending is not None:
+    learner = pipe.insert_chunk((learner, pending))
+  learner, update_summary = pipe.learn_chunk(dataclasses.replace(learner, key=learn_key), np.int32(c))
+  actor = dataclasses.replace(actor, key=next_key, train_state=jax.device_put(learner.train_state, pipe.actor_device))
+  return actor, learner, jax.device_put(data, pipe.learner_device), env_summary, update_summary
+
+
+class _HostSteps:
+  """Host only: what `_loop` does between chunks (checks, logs, evaluations, checkpoints)."""
+
+  def __init__(self, config, start, logger, meta, best, ckpt_path, saved, on_chunk, sigint):
+    self.config, self.logger, self.meta, self.best = config, logger, meta, best
+    self.ckpt_path, self.saved, self.on_chunk, self.sigint = ckpt_path, saved, on_chunk, sigint
+    self.total, self.per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
+    self.rate_t, self.rate_steps = time.time(), start * self.per_chunk
+
+  def after_chunk(self, c: int, summary: dict, trainer: Trainer, train_state: Callable) -> bool:
+    """Checks, logs and evaluates chunk c (train_state() = the state to evaluate); True = stop now."""
+    config, logger = self.config, self.logger
+    before, after, last = c * self.per_chunk, (c + 1) * self.per_chunk, c + 1 == self.total
+    _check_finite(summary, before, after, self.saved)
+    logger.add_chunk(summary)
+    if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
+      state = train_state()
+      result = jax.device_get(trainer.evaluate(state))
+      logger.add_eval(result)
+      self.best.add(result, state, after)
+    if config_lib.crossed(config.log_every, before, after) or last:
+      logger.write_rows(after)
+    now = time.time()
+    logger.progress(after, (after - self.rate_steps) * config.seeds / max(now - self.rate_t, 1e-9),
+                    summary["episode_return"], summary["episode_laps"])
+    self.rate_t, self.rate_steps = now, after
+    if self.on_chunk is not None:
+      self.on_chunk(c + 1)
+    return _any_process(self.sigint.raised)
+
+  def checkpoint_due(self, c: int, stop: bool) -> bool:
+    before, after = c * self.per_chunk, (c + 1) * self.per_chunk
+    return config_lib.crossed(self.config.checkpoint_every, before, after) or c + 1 == self.total or stop
+
+  def save(self, c: int, carry: Carry) -> None:
+    after = (c + 1) * self.per_chunk
+    _save(self.ckpt_path, carry, dict(self.meta, chunks_done=c + 1, env_steps=after, logger=self.logger.state()))
+    self.saved = f"the last good checkpoint ({self.ckpt_path}, {after} env steps) is kept"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -803,6 +1038,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="DDPG, beyond the paper: TD3's clipped double Q (two critics, the smaller target)")
   parser.add_argument("--target-noise", type=float, metavar="SIGMA",
                       help="DDPG, beyond the paper: TD3's target policy smoothing noise std (0 = off)")
+  parser.add_argument("--asynchronous", action=argparse.BooleanOptionalAction, default=None,
+                      help="beyond the paper: act and learn at the same time on two devices (the acting "
+                           "policy is one chunk older)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
   parser.add_argument("--num-envs", type=int)
@@ -821,7 +1059,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
-              "brake_prob", "grad_clip", "twin_critic", "target_noise", "track", "steps", "num_envs",
+              "brake_prob", "grad_clip", "twin_critic", "target_noise", "asynchronous", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 
@@ -931,13 +1169,13 @@ def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
 
 
 def throughput_config(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-                      algo: str = "ddpg", hidden: int = 200) -> config_lib.TrainConfig:
+                      algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False) -> config_lib.TrainConfig:
   """The config `throughput` times: learning from the first vectorized step, Sensor Dropout, no aux loss."""
   return config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
                             batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
                             steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
                             buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
-                            dropout="sensor", aux_weight=0.0, hidden=hidden)
+                            dropout="sensor", aux_weight=0.0, hidden=hidden, asynchronous=asynchronous)
 
 
 def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
@@ -948,12 +1186,23 @@ def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
 
 
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-               algo: str = "ddpg", hidden: int = 200, devices: int = 1) -> float:
+               algo: str = "ddpg", hidden: int = 200, devices: int = 1, asynchronous: bool = False) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
-  on `devices` devices."""
-  config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden)
-  trainer, carry = warm_trainer(config, devices)
+  on `devices` devices, or acting and learning at the same time on two (asynchronous)."""
+  config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden,
+                             asynchronous)
   chunks = max(1, config_lib.num_chunks(config) - 1)
+  if asynchronous:
+    trainer = make_trainer(config, json.dumps(load_track(config.track).to_json(), sort_keys=True))
+    state = start_async(trainer.pipeline, trainer.init(seed_keys(config)))
+    state = jax.block_until_ready(async_chunk(trainer.pipeline, *state, 0)[:3])  # compiles every piece
+    state = jax.block_until_ready(async_chunk(trainer.pipeline, *state, 1)[:3])  # now with pending steps
+    t = time.perf_counter()
+    for c in range(2, chunks + 2):
+      state = async_chunk(trainer.pipeline, *state, c)[:3]
+    jax.block_until_ready(state)
+    return chunks * config_lib.chunk_env_steps(config) / (time.perf_counter() - t)
+  trainer, carry = warm_trainer(config, devices)
   t = time.perf_counter()
   for c in range(1, chunks + 1):
     carry, _ = trainer.chunk(carry, jnp.int32(c))

@@ -122,3 +122,20 @@ def test_unknown_track_name(capsys):
     assert cli.main(["track", "show", "no_such_track"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "no_such_track" in err and "tiny" in err, err
+
+
+def test_asynchronous_training_is_recognised_before_jax_starts(tmp_path):
+  """`train` that runs asynchronously gets one XLA host device per core (cli._one_device_per_core)."""
+  run = tmp_path / "run"
+  run.mkdir()
+  (run / "config.json").write_text(json.dumps({"asynchronous": True}))
+  (tmp_path / "sync").mkdir()
+  (tmp_path / "sync" / "config.json").write_text(json.dumps({"asynchronous": False}))
+  assert cli._asynchronous_training(["train", "--config", "smoke", "--asynchronous"])
+  assert cli._asynchronous_training(["train", "--resume", str(run)])
+  assert cli._asynchronous_training(["train", f"--resume={run}", "--steps", "10"])
+  assert not cli._asynchronous_training(["train", "--resume", str(tmp_path / "sync")])
+  assert not cli._asynchronous_training(["train", "--resume", str(tmp_path / "missing")])
+  assert not cli._asynchronous_training(["train", "--config", "smoke"])
+  assert not cli._asynchronous_training(["train", "--asynchronous", "--no-asynchronous"])
+  assert not cli._asynchronous_training(["eval", "--asynchronous"])

@@ -74,7 +74,8 @@ print(json.dumps(dict(
 
 def _env(devices: int = 1, **extra) -> dict:
   env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROC", "JAX_PROCESS"))}
-  env.update(MUJOCO_GL="egl", XLA_FLAGS=TWO_DEVICES if devices == 2 else "", **extra)
+  env.update(MUJOCO_GL="egl", XLA_FLAGS=TWO_DEVICES if devices == 2 else "")
+  env.update(extra)
   return env
 
 
@@ -117,6 +118,9 @@ def _assert_same_run(rows, ref, exact: bool = False):
       np.testing.assert_allclose(float(rows[2][key]), float(want), rtol=RTOL, atol=1e-7, err_msg=key)
 
 
+ASYNC_STEPS = ["--steps", 4 * CHUNK]  # learning from env step 2000 (in chunk 3), as in the synchronous run
+
+
 def _free_port() -> int:
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
@@ -137,7 +141,11 @@ def runs(tmp_path_factory):
                    JAX_NUM_PROCESSES="2", JAX_PROCESS_ID="0"),
       proc1=_start(root, "proc1", SMOKE + steps + ["--out", root / "proc1", "--coordinator", address,
                                                    "--num-processes", 2, "--process-id", 1],
-                   CTRL_C_AFTER_CHUNK="3"))
+                   CTRL_C_AFTER_CHUNK="3"),
+      async_full=_start(root, "async_full", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"],
+                        devices=2),
+      async_part=_start(root, "async_part", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_part"],
+                        devices=2, CTRL_C_AFTER_CHUNK="3"))
   yield root, procs
   for proc in procs.values():
     if proc.poll() is None:
@@ -191,7 +199,36 @@ def test_two_processes_train_together_and_only_process_0_writes(runs):
   _assert_same_run(_rows(root / "proc0"), _rows(root / "one"))
 
 
+def test_asynchronous_run_learns_and_resumes_bit_for_bit(runs):
+  """--asynchronous acts on cpu:0 and learns on cpu:1; a run stopped by Ctrl-C after chunk 3 (its
+  checkpoint flushes the chunk's steps into the replay) and resumed gives the uninterrupted run's rows."""
+  root, procs = runs
+  code, out = _finish(procs["async_part"])
+  assert code == 130 and "acting and" in out and "learning (asynchronous)" in out, out[-3000:]
+  assert len(_rows(root / "async_part")) == 3
+  code, out = _finish(_start(root, "async_resumed", ["--resume", root / "async_part"] + ASYNC_STEPS, devices=2))
+  assert code == 0, out[-3000:]
+  code, out = _finish(procs["async_full"])
+  assert code == 0, out[-3000:]
+  full = _rows(root / "async_full")
+  assert _rows(root / "async_part") == full
+  losses = [float(r["critic_loss"]) for r in full]
+  assert np.isnan(losses[:2]).all() and np.isfinite(losses[2:]).all() and min(losses[2:]) > 0, losses
+  assert json.load(open(root / "async_full" / "config.json"))["asynchronous"] is True
+
+
+def test_asynchronous_needs_two_devices(tmp_path):
+  proc = subprocess.run([sys.executable, "-m", "mjx_racer.cli", "train", "--config", "smoke", "--asynchronous",
+                         "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=120,
+                        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=1"))
+  lines = [l for l in proc.stderr.splitlines() if l.strip() and "warp" not in l]
+  assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+  assert "asynchronous needs 2 local devices (an actor and a learner), found 1" in lines[0]
+  assert not (tmp_path / "run").exists()
+
+
 BAD_SETTINGS = [
+    (["--asynchronous", "--devices", "2"], "--devices does not apply to an asynchronous run"),
     (["--devices", "3"], "--devices must be between 1 and the 2 available device(s), got 3"),
     (["--devices", "0"], "--devices must be between 1 and the 2 available device(s), got 0"),
     (["--devices", "2", "--num-envs", "5"], "num_envs (5) must be divisible by the device count 2"),

@@ -132,6 +132,19 @@ def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
   assert [b["eval_return"] for b in saved["best"]] == [6.0, 3.0]
 
 
+def test_best_keeper_ranks_laps_before_return(tmp_path):
+  meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
+  keeper = train._BestKeeper(str(tmp_path), meta, 1, resume=False)
+  add = lambda ret, laps, w, steps: keeper.add({"eval_return": np.array([ret]), "eval_laps": np.array([laps])},
+                                               {"w": np.array([[w]], np.float32)}, steps)
+  add(9_000.0, 0.0, 1, 100)
+  add(8_000.0, 1.0, 2, 200)  # a lap with a lower return wins
+  add(9_500.0, 0.0, 3, 300)  # a higher return without a lap does not
+  add(8_500.0, 1.0, 4, 400)  # the same laps and a higher return does
+  tree, saved = train.checkpoint.load(os.path.join(tmp_path, "best.npz"), {"w": np.zeros((1, 1), np.float32)})
+  assert float(tree["w"][0, 0]) == 4 and saved["best"][0]["env_steps"] == 400
+
+
 def test_resume_refuses_a_checkpoint_of_another_sensor_set(tmp_path):
   run_dir, _ = _train(tmp_path, "run")
   other = dataclasses.replace(SHORT, sensors=("physical",))
