@@ -55,8 +55,10 @@ def _patch_device_put_replicated() -> None:
     jax.device_put_replicated = device_put_replicated
 
 
-def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, steps: int, max_steps: int) -> float:
-    """Environment steps/s of brax.training.agents.sac.train (best epoch after the first)."""
+def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, steps: int, max_steps: int,
+                  devices: int = 1) -> float:
+    """Environment steps/s of brax.training.agents.sac.train on `devices` local devices (best epoch after
+    the first). On D devices brax splits the envs and each minibatch over them and averages the gradients."""
     from brax.training.agents.sac import train as sac
 
     from mjx_racer.env import make_env

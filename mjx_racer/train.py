@@ -525,9 +525,8 @@ def make_learn_chunk(config, agent) -> Callable:
   return learn_chunk
 
 
-def _insert_chunk(carry_data: tuple) -> Carry:
+def _insert_chunk(carry: Carry, data: replay.StepData) -> Carry:
   """(learner Carry, StepData (chunk_steps, N, ...)) -> learner Carry with the steps in its buffer."""
-  carry, data = carry_data
   buffer, _ = jax.lax.scan(lambda b, d: (replay.insert(b, d), None), carry.buffer, data)
   return dataclasses.replace(carry, buffer=buffer)
 
@@ -544,7 +543,7 @@ class Pipeline:
   Attributes:
     act_chunk: actor Carry -> (actor Carry, StepData, env summary); on actor_device.
     learn_chunk: (learner Carry, chunk) -> (learner Carry, update summary); on the learner device.
-    insert_chunk: ((learner Carry, StepData),) -> learner Carry.
+    insert_chunk: (learner Carry, StepData) -> learner Carry.
     split_keys: keys (K, 2) -> (K, 3, 2), see _split_chunk_keys.
     actor_device, learner_device: two different local devices.
   """
@@ -575,7 +574,7 @@ def _make_pipeline(config, agent, env, devices: tuple) -> Pipeline:
   return Pipeline(
       act_chunk=jax.jit(_over_seeds(make_act_chunk(config, agent, env), seeds, extra_args=1), donate_argnums=0),
       learn_chunk=jax.jit(_over_seeds(make_learn_chunk(config, agent), seeds, extra_args=1), donate_argnums=0),
-      insert_chunk=jax.jit(_over_seeds(_insert_chunk, seeds), donate_argnums=0),
+      insert_chunk=jax.jit(_over_seeds(_insert_chunk, seeds, mapped_args=1), donate_argnums=0),
       split_keys=jax.jit(jax.vmap(_split_chunk_keys)), actor_device=actor_device, learner_device=learner_device)
 
 
@@ -603,14 +602,17 @@ def make_evaluate(config, agent, eval_env) -> Callable:
   return evaluate
 
 
-def _over_seeds(fn: Callable, seeds: int, extra_args: int = 0) -> Callable:
-  """vmap over the leading seed axis of the first argument; with K = 1 the axis is squeezed
-  instead, so the lax.cond's inside stay real branches (vmap turns them into selects)."""
+def _over_seeds(fn: Callable, seeds: int, extra_args: int = 0, mapped_args: int = 0) -> Callable:
+  """vmap over the leading seed axis of the first argument (and of the `mapped_args` after it; the
+  `extra_args` after those are shared); with K = 1 the axis is squeezed instead, so the lax.cond's
+  inside stay real branches (vmap turns them into selects)."""
+  lead = 1 + mapped_args
   if seeds > 1:
-    return jax.vmap(fn, in_axes=(0,) + (None,) * extra_args)
+    return jax.vmap(fn, in_axes=(0,) * lead + (None,) * extra_args)
 
-  def single(tree, *args):
-    out = fn(jax.tree_util.tree_map(lambda x: x[0], tree), *args)
+  def single(*args):
+    squeezed = [jax.tree_util.tree_map(lambda x: x[0], a) for a in args[:lead]]
+    out = fn(*squeezed, *args[lead:])
     return jax.tree_util.tree_map(lambda x: x[None], out)
 
   return single
@@ -946,7 +948,7 @@ def _loop_async(config, trainer, carry, start, logger, meta, best, ckpt_path, sa
       summary = {**jax.device_get(env_summary), **jax.device_get(update_summary)}
       stop = host.after_chunk(c, summary, trainer, lambda: learner.train_state)
       if host.checkpoint_due(c, stop):
-        learner, pending = pipe.insert_chunk((learner, pending)), None
+        learner, pending = pipe.insert_chunk(learner, pending), None
         host.save(c, join_parts(actor, learner))
       if stop:
         return INTERRUPTED
@@ -971,7 +973,7 @@ def async_chunk(pipe: Pipeline, actor: Carry, learner: Carry, pending, c: int) -
   next_key, act_key, learn_key = keys[:, 0], keys[:, 1], jax.device_put(keys[:, 2], pipe.learner_device)
   actor, data, env_summary = pipe.act_chunk(dataclasses.replace(actor, key=act_key), np.int32(c))
   if pending is not None:
-    learner = pipe.insert_chunk((learner, pending))
+    learner = pipe.insert_chunk(learner, pending)
   learner, update_summary = pipe.learn_chunk(dataclasses.replace(learner, key=learn_key), np.int32(c))
   actor = dataclasses.replace(actor, key=next_key, train_state=jax.device_put(learner.train_state, pipe.actor_device))
   return actor, learner, jax.device_put(data, pipe.learner_device), env_summary, update_summary
