@@ -184,7 +184,8 @@ CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
     start_speed_max=20.0,
     agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.01,
-                      gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2),
+                      gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2,
+                      target_batch_stats=True),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
     chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=32_000,
     noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1)
@@ -196,15 +197,18 @@ policy learn to brake before corners: training episodes start at a random point 
 speed in [0, 20] m/s (so the car meets every corner fast, not only after a standing start), and
 10% of steps brake by a uniform amount (additive noise never brakes a saturated throttle).
 3-step returns, gamma 0.97 and tau 0.01 move values back faster in the run's 10k updates (with
-gamma 0.99 and tau 0.005 its Q was still rising linearly at the end); the critic still diverges
-late in the run (README)."""
+gamma 0.99 and tau 0.005 its Q was still rising linearly at the end). The Bellman target
+normalises the next states with their own batch-norm statistics (target_batch_stats, beyond the
+paper): with the target networks' running statistics the critic diverged late in the run in most
+runs, with batch statistics it did not in two seeds (README)."""
 
 CPU_NAF = dataclasses.replace(
     CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
 """NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage
 term, so it gets the weaker pre-tanh penalty (1e-3) and throttle-biased noise (0.3); with
 cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start. It shares
-cpu-default's exploring starts, brake exploration, 3-step returns, gamma and tau."""
+cpu-default's exploring starts, brake exploration, 3-step returns, gamma, tau and target batch
+statistics."""
 
 PAPER = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,

@@ -1040,6 +1040,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="DDPG, beyond the paper: TD3's clipped double Q (two critics, the smaller target)")
   parser.add_argument("--target-noise", type=float, metavar="SIGMA",
                       help="DDPG, beyond the paper: TD3's target policy smoothing noise std (0 = off)")
+  parser.add_argument("--target-batch-stats", action=argparse.BooleanOptionalAction, default=None,
+                      help="beyond the paper: the Bellman target's networks use the next-state batch's "
+                           "batch-norm statistics, as the online critic does (default: running statistics)")
   parser.add_argument("--asynchronous", action=argparse.BooleanOptionalAction, default=None,
                       help="beyond the paper: act and learn at the same time on two devices (the acting "
                            "policy is one chunk older)")
@@ -1061,7 +1064,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
-              "brake_prob", "grad_clip", "twin_critic", "target_noise", "asynchronous", "track", "steps", "num_envs",
+              "brake_prob", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

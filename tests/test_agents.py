@@ -242,6 +242,7 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(aux_weight=0.1), "aux_weight"), (dict(dropout="sensor", dropout_probs=(0.5, 0.5)), "entries"),
     (dict(actor_lr=0.0), "actor_lr"), (dict(standard_dropout_rate=1.0), "standard_dropout_rate"),
     (dict(critic_dropout=1), "critic_dropout"), (dict(twin_critic=1), "twin_critic"),
+    (dict(target_batch_stats=1), "target_batch_stats"),
     (dict(target_noise=-0.1), "target_noise"), (dict(target_noise_clip=0.0), "target_noise_clip"),
     (dict(algo="naf", twin_critic=True), "DDPG options"), (dict(algo="naf", target_noise=0.2), "DDPG options"),
 ])
@@ -390,3 +391,25 @@ def test_target_policy_smoothing_adds_clipped_noise():
   a, b = target_q(jax.random.key(1), target_noise=0.3), target_q(jax.random.key(2), target_noise=0.3)
   assert a != b and a != plain
   np.testing.assert_allclose(target_q(jax.random.key(1), target_noise=0.3, target_noise_clip=1e-7), plain, rtol=1e-5)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_target_batch_stats_ignore_the_running_statistics(algo):
+  """With target_batch_stats the Bellman target normalises the next-state batch with its own batch
+  statistics: the target networks' running statistics do not change it (they do without)."""
+  batch, mask = _batch(6, batch=16), np.ones((16, 2), bool)
+
+  def target_q(batch_stats, shift):
+    agent = agents.make_agent(agents.AgentConfig(algo=algo, hidden=16, head_init_scale=1.0,
+                                                 target_batch_stats=batch_stats), ("physical", "laser"))
+    state = jax.jit(agent.init)(jax.random.key(3))
+    moved = jax.tree_util.tree_map(lambda x: x + shift, state.target_bn_state)  # other running mean / var
+    state = dataclasses.replace(state, target_bn_state=moved)
+    name = "critic" if algo == "ddpg" else "loss"
+    fn = agent.loss_fns[name]
+    params = state.params["critic"] if algo == "ddpg" else state.params
+    args = (None,) if algo == "ddpg" else (None, None)
+    return float(jax.jit(fn)(params, state, batch, mask, *args)[1][1]["target_q_mean"])
+
+  assert target_q(True, 0.0) == pytest.approx(target_q(True, 0.5), rel=1e-6)
+  assert target_q(False, 0.0) != pytest.approx(target_q(False, 0.5), rel=1e-3)

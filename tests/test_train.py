@@ -212,12 +212,13 @@ def test_presets_validate_and_record_round_trips():
   assert config_lib.from_record(record)[0].agent.critic_dropout is True
 
 
-def test_cli_td3_flags_reach_the_config(tmp_path):
+def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   from mjx_racer import cli
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--twin-critic", "--target-noise", "0.2",
-                                        "--out", str(tmp_path / "r")])
+                                        "--target-batch-stats", "--asynchronous", "--out", str(tmp_path / "r")])
   config = train._resolve_args(args)[0]
   assert config.agent.twin_critic is True and config.agent.target_noise == 0.2
+  assert config.agent.target_batch_stats is True and config.asynchronous is True
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--out", str(tmp_path / "r")])
   assert train._resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
 

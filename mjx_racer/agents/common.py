@@ -69,6 +69,11 @@ class AgentConfig:
   (then clipped to [-1, 1]); 0 = off."""
   target_noise_clip: float = 0.5
   """Bound of the target-smoothing noise (TD3's c)."""
+  target_batch_stats: bool = False
+  """Beyond the paper: the networks of the Bellman target (DDPG: target actor and critic; NAF: target
+  V) normalise the next-state minibatch with its own batch-norm statistics, as the online critic
+  does with its minibatch, instead of their running averages. Q(s, a) and its target y then use
+  the same normalisation. False = running statistics (the paper's networks in eval mode)."""
   preact_reg: float = 1e-3
   """Weight of mean ||z||^2 on the policy's pre-tanh output z in the actor (NAF: mu) loss.
   Adam moves a saturated tanh policy nowhere (its gradient vanishes); the penalty pulls it
@@ -100,6 +105,8 @@ class AgentConfig:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
     if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
       raise ValueError(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
+    if not isinstance(self.target_batch_stats, bool):
+      raise ValueError(f"target_batch_stats must be True or False, got {self.target_batch_stats!r}")
     if not isinstance(self.twin_critic, bool):
       raise ValueError(f"twin_critic must be True or False, got {self.twin_critic!r}")
     if not (math.isfinite(self.target_noise) and self.target_noise >= 0):

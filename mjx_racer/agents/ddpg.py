@@ -61,7 +61,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def target_action(tp, tb, obs, mask, smooth_key):
     """mu~(s'), plus TD3's clipped Gaussian noise when target_noise > 0."""
-    action, _ = policy(tp["actor"], tb["actor"], obs, mask, False)
+    action, _ = policy(tp["actor"], tb["actor"], obs, mask, config.target_batch_stats)
     if config.target_noise <= 0:
       return action
     eps = config.target_noise * jax.random.normal(smooth_key, action.shape, action.dtype)
@@ -71,7 +71,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     tp, tb = state.target_params, state.target_bn_state
     next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
     c_mask, key = common.critic_inputs(config, mask, key)
-    next_q = jnp.min(q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, False)[0], axis=0)
+    next_q = jnp.min(q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask,
+                           config.target_batch_stats)[0], axis=0)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
     q, new_bn = q_all(critic_params, state.bn_state["critic"], batch.obs, batch.action, c_mask, True, key)
     loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)

@@ -86,7 +86,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def loss(params, state, batch: Transition, mask, key_mu, key_value):
     tp, tb, bn = state.target_params, state.target_bn_state, state.bn_state
     v_mask, key_value = common.critic_inputs(config, mask, key_value)
-    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, False)
+    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, config.target_batch_stats)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_v)
     mu_pre, mu_bn = mu_net.apply(params["mu"], bn["mu"], batch.obs, mask, True, dropout_key=key_mu)
     mu = jnp.tanh(mu_pre)
