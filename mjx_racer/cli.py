@@ -103,32 +103,29 @@ def _one_device_per_core() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
-def _asynchronous_training(argv) -> bool:
-    """`train` argv that runs asynchronously (--asynchronous, an asynchronous preset, or --resume of an
-    asynchronous run): it needs a second device, which on a CPU must exist before JAX starts."""
-    if argv[:1] != ["train"] or "--no-asynchronous" in argv:
+def _asynchronous_training(args) -> bool:
+    """Parsed `train` args that run asynchronously (--asynchronous, an asynchronous preset, or --resume of
+    an asynchronous run): it needs a second device, which on a CPU must exist before JAX starts."""
+    if args.command != "train" or args.asynchronous is False:
         return False
-    if "--asynchronous" in argv:
+    if args.asynchronous:
         return True
-    from mjx_racer import config as config_lib  # no JAX backend is started by importing it
-    value = lambda flag: next((a.split("=", 1)[1] if "=" in a else (argv[i + 1] if i + 1 < len(argv) else None)
-                               for i, a in enumerate(argv) if a == flag or a.startswith(flag + "=")), None)
-    resume = value("--resume")
-    if resume:
+    from mjx_racer import config as config_lib  # parsing and importing start no JAX backend
+    if args.resume:
         try:
-            with open(os.path.join(resume, "config.json")) as f:
+            with open(os.path.join(args.resume, "config.json")) as f:
                 return json.load(f).get("asynchronous") is True
         except (OSError, ValueError, AttributeError):
             return False  # `train` says what is wrong with the folder
-    preset = config_lib.PRESETS.get(value("--config") or "cpu-default")
+    preset = config_lib.PRESETS.get(args.config)
     return bool(preset is not None and preset.asynchronous)
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["bench"] or _asynchronous_training(argv):
-        _one_device_per_core()
     args = build_parser().parse_args(argv)
+    if args.command == "bench" or _asynchronous_training(args):
+        _one_device_per_core()
     try:
         return int(args.func(args) or 0)
     except ValueError as e:  # TrackError, EnvConfigError, config errors: one line, status 2

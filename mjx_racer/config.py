@@ -200,7 +200,7 @@ speed in [0, 20] m/s (so the car meets every corner fast, not only after a stand
 gamma 0.99 and tau 0.005 its Q was still rising linearly at the end). The Bellman target
 normalises the next states with their own batch-norm statistics (target_batch_stats, beyond the
 paper): with the target networks' running statistics the critic diverged late in the run in most
-runs, with batch statistics it did not in two seeds (README)."""
+runs, with batch statistics it did not in any of five (README)."""
 
 CPU_NAF = dataclasses.replace(
     CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)

@@ -468,9 +468,15 @@ _ACTOR_FIELDS = ("env_state", "ou", "mask", "is_first", "episode_return", "last_
                  "last_progress", "episodes")
 
 
+def acting_state(train_state: TrainState) -> TrainState:
+  """What acting reads of a train state (agent.act_batch: params and batch-norm statistics): the
+  optimizer state and the targets are left behind, so that each chunk copies a quarter as much."""
+  return dataclasses.replace(train_state, target_params=None, opt_state=None, target_bn_state=None)
+
+
 def actor_part(carry: Carry) -> Carry:
-  """The actor's Carry: everything but the replay buffer (its train_state is the acting copy)."""
-  return dataclasses.replace(carry, buffer=None)
+  """The actor's Carry: everything but the replay buffer, with the acting_state of the train state."""
+  return dataclasses.replace(carry, buffer=None, train_state=acting_state(carry.train_state))
 
 
 def learner_part(carry: Carry) -> Carry:
@@ -975,7 +981,8 @@ def async_chunk(pipe: Pipeline, actor: Carry, learner: Carry, pending, c: int) -
   if pending is not None:
     learner = pipe.insert_chunk(learner, pending)
   learner, update_summary = pipe.learn_chunk(dataclasses.replace(learner, key=learn_key), np.int32(c))
-  actor = dataclasses.replace(actor, key=next_key, train_state=jax.device_put(learner.train_state, pipe.actor_device))
+  actor = dataclasses.replace(actor, key=next_key,
+                              train_state=jax.device_put(acting_state(learner.train_state), pipe.actor_device))
   return actor, learner, jax.device_put(data, pipe.learner_device), env_summary, update_summary
 
 
