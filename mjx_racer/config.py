@@ -85,6 +85,10 @@ class TrainConfig:
   brake_prob: float = 0.0
   """Probability per env and step (after warm-up) that exploration replaces the accelerator by
   a uniform brake in [-1, 0]; 0 = off. Additive noise on a throttle saturated at +1 never brakes."""
+  brake_anneal: bool = False
+  """Beyond the paper: the brake probability decays with the exploration-noise scale, to
+  brake_prob * noise_scale(t) / noise_start at env step t, so that late in the run the car drives
+  at the speeds of its own (deterministic) policy; False = brake_prob throughout."""
 
   def validate(self) -> "TrainConfig":
     """Raises ValueError naming the bad field and what is allowed; returns self."""
@@ -121,6 +125,9 @@ class TrainConfig:
     _check(0 <= self.ou_theta <= 1, "ou_theta", "in [0, 1]", self.ou_theta)
     _check(-1 <= self.ou_mean_accel <= 1, "ou_mean_accel", "in [-1, 1]", self.ou_mean_accel)
     _check(0 <= self.brake_prob <= 1, "brake_prob", "in [0, 1]", self.brake_prob)
+    _check(isinstance(self.brake_anneal, bool), "brake_anneal", "True or False", self.brake_anneal)
+    _check(not self.brake_anneal or self.noise_start > 0, "brake_anneal",
+           "False when noise_start is 0 (it scales brake_prob by noise_scale / noise_start)", self.brake_anneal)
     _check(isinstance(self.asynchronous, bool), "asynchronous", "True or False", self.asynchronous)
     try:
       env_lib.EnvConfig(**env_options(self)).validate()
@@ -260,9 +267,19 @@ def _sensor_tuple(sensors) -> tuple:
 
 
 # --- JSON round trip ---------------------------------------------------------------
+_OMITTED_AT_DEFAULT = ("brake_anneal",)
+"""TrainConfig fields added after runs were recorded: to_dict leaves them out while they hold their
+default, so the config.json, the configuration hash (resume) and the experiments' cached runs of
+earlier runs stay valid (from_dict fills the default back in)."""
+
+
 def to_dict(config: TrainConfig) -> dict:
   """Plain JSON-able dict (agent nested, tuples as lists); `track` is the track reference string."""
-  return json.loads(json.dumps(dataclasses.asdict(config)))
+  data = json.loads(json.dumps(dataclasses.asdict(config)))
+  for name in _OMITTED_AT_DEFAULT:
+    if getattr(config, name) == getattr(TrainConfig, name):
+      del data[name]
+  return data
 
 
 def run_record(config: TrainConfig, track_json: dict, preset: str) -> dict:

@@ -18,7 +18,8 @@ Outline (K seeds are vmapped; one seed shown; D devices on a 1-D mesh, axis "dev
 Exploration: OU noise per env (theta, sigma, long-run accelerator mean
 `ou_mean_accel`), scaled by a linear decay from noise_start to noise_end; on top, with
 probability `brake_prob` per env and step, the accelerator is replaced by a uniform brake in
-[-1, 0] (a saturated throttle is never lifted into braking by additive noise).
+[-1, 0] (a saturated throttle is never lifted into braking by additive noise); with
+`brake_anneal` that probability decays with the noise scale.
 Sensor Dropout while acting: one dropping configuration per env per EPISODE,
 drawn from P at every reset (the updates draw their own per-sample masks).
 Keys: seed k starts from fold_in(PRNGKey(S), k); the carry's key is split at each
@@ -202,7 +203,8 @@ class StepDraws:
     ou: (N, 2) Ornstein-Uhlenbeck state after this step's increment.
     noise: (N, 2) exploration noise (OU state times the decayed scale).
     uniform: (N, 2) warm-up actions, uniform in [-1, 1].
-    brake: (N,) bool, exploration brakes this env this step (probability config.brake_prob).
+    brake: (N,) bool, exploration brakes this env this step (probability config.brake_prob, times
+      noise_scale / noise_start with config.brake_anneal).
     brake_level: (N,) accelerator value of such a step, uniform in [-1, 0].
     reset_keys: (N, 2) key of each env's reset should this step end its episode.
     masks: (N, M) bool acting dropping configuration of the episode such a reset starts.
@@ -280,7 +282,8 @@ def make_draws(config, ou: jax.Array, t, key: PRNGKey) -> StepDraws:
   mean = jnp.array([0.0, config.ou_mean_accel], jnp.float32)
   ou, noise = agents.ou_step(ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
   if config.brake_prob > 0:
-    brake = jax.random.bernoulli(key_brake, config.brake_prob, (n,))
+    rate = config.brake_prob * (scale / config.noise_start if config.brake_anneal else 1.0)
+    brake = jax.random.bernoulli(key_brake, rate, (n,))
     brake_level = jax.random.uniform(key_level, (n,), minval=-1.0, maxval=0.0)
   else:  # static: brake exploration off costs no draws
     brake, brake_level = jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32)
@@ -1042,6 +1045,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="training resets draw their speed from [start_speed, V] m/s (0 = off: every reset at start_speed)")
   parser.add_argument("--brake-prob", type=float, metavar="P",
                       help="probability per env and step that exploration brakes by a uniform amount")
+  parser.add_argument("--brake-anneal", action=argparse.BooleanOptionalAction, default=None,
+                      help="beyond the paper: the brake probability decays with the exploration-noise scale")
   parser.add_argument("--grad-clip", type=float, metavar="G", help="clip each network's gradient to global norm G (0 = off)")
   parser.add_argument("--twin-critic", action=argparse.BooleanOptionalAction, default=None,
                       help="DDPG, beyond the paper: TD3's clipped double Q (two critics, the smaller target)")
@@ -1071,7 +1076,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
-              "brake_prob", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "track", "steps", "num_envs",
+              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

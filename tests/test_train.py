@@ -179,7 +179,28 @@ def test_brake_exploration_replaces_the_accelerator_at_its_rate():
   assert not np.asarray(off.brake).any()  # brake_prob 0 (the default) never brakes
 
 
+def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
+  config = dataclasses.replace(SHORT, num_envs=8000, brake_prob=0.4, brake_anneal=True, noise_start=0.8,
+                               noise_end=0.0, noise_decay_steps=8000 * 100)
+  zeros = jnp.zeros((8000, 2))
+  for t, rate in ((0, 0.4), (50, 0.2), (100, 0.0), (150, 0.0)):  # scale 0.8, 0.4, 0, 0 (after the decay)
+    brake = np.asarray(train.make_draws(config, zeros, t, jax.random.PRNGKey(t)).brake)
+    assert abs(brake.mean() - rate) < 0.02, (t, brake.mean())
+  constant = dataclasses.replace(config, brake_anneal=False)
+  assert abs(np.asarray(train.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
+
+
+def test_brake_anneal_is_recorded_only_when_on():
+  record = config_lib.to_dict(config_lib.CPU_DEFAULT)
+  assert "brake_anneal" not in record  # so runs recorded before the field keep their config hash
+  assert config_lib.from_dict(record) == config_lib.CPU_DEFAULT
+  on = dataclasses.replace(config_lib.CPU_DEFAULT, brake_anneal=True)
+  assert config_lib.to_dict(on)["brake_anneal"] is True and config_lib.from_dict(config_lib.to_dict(on)) == on
+  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.CPU_DEFAULT, TRACK)
+
+
 @pytest.mark.parametrize("overrides, field", [
+    (dict(brake_anneal=1), "brake_anneal"), (dict(brake_anneal=True, noise_start=0.0), "brake_anneal"),
     (dict(steps=0), "steps"), (dict(num_envs=0), "num_envs"), (dict(batch_size=100_000), "batch_size"),
     (dict(algo="ppo"), "algo"), (dict(dropout="block"), "dropout"), (dict(dropout_probs=(0.5, 0.5)), "dropout_probs"),
     (dict(sensors="physical,sonar"), "sensor"), (dict(updates_per_step=0), "updates_per_step"),
@@ -215,10 +236,11 @@ def test_presets_validate_and_record_round_trips():
 def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   from mjx_racer import cli
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--twin-critic", "--target-noise", "0.2",
-                                        "--target-batch-stats", "--asynchronous", "--out", str(tmp_path / "r")])
+                                        "--target-batch-stats", "--asynchronous", "--brake-anneal",
+                                        "--out", str(tmp_path / "r")])
   config = train._resolve_args(args)[0]
   assert config.agent.twin_critic is True and config.agent.target_noise == 0.2
-  assert config.agent.target_batch_stats is True and config.asynchronous is True
+  assert config.agent.target_batch_stats is True and config.asynchronous is True and config.brake_anneal is True
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--out", str(tmp_path / "r")])
   assert train._resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
 
