@@ -6,9 +6,10 @@ Every figure is measured in this process, now, on this machine:
 - camera frames/s and lidar scans/s on their own; the lidar's share of a step;
 - a plain Python loop over native MuJoCo on the same scene (mj_step substeps +
   19 mj_ray + mujoco.Renderer 64x64 per control step), as a user would write it;
-- physics alone: MJX (with the tire forces of mjx_racer.tires) vs mujoco.rollout
+- physics alone: the env's MJX step (mjx_racer.physics, with the tire forces of
+  mjx_racer.tires) vs mujoco.rollout
   on 2 threads stepping the same MjModel (native C cannot call our tire model, so
-  rollout runs without it: a lower bound on the native cost);
+  rollout runs without it: a lower bound on the native cost), timed in turns;
 - compile time of jitted reset plus step (compilation cache off).
 """
 
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjx_racer import tires
+from mjx_racer import physics as physics_lib, tires
 
 
 def add_arguments(p) -> None:
@@ -113,6 +114,7 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2, mesh=None):
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     mx = mjx.put_model(m, impl="jax")
+    step = physics_lib.make_step(m, mx)  # the env's physics step
     dx = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_envs,) + x.shape), mjx.put_data(m, d, impl="jax"))
     ctrl = np.tile(np.array([0.0, 0.0, 0.8, 0.8, 0, 0, 0, 0]), (n_envs, 1))
     dx = dx.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
@@ -121,7 +123,7 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2, mesh=None):
 
     def physics(dx):
         def substep(d, _):
-            return jax.vmap(lambda x: mjx.step(mx, x.replace(qfrc_applied=tire_forces(x.qpos, x.qvel))))(d), None
+            return jax.vmap(lambda x: step(x.replace(qfrc_applied=tire_forces(x.qpos, x.qvel))))(d), None
 
         return jax.lax.scan(substep, dx, None, length=n_steps)[0]
 
@@ -131,20 +133,24 @@ def _physics_rates(env, n_envs, n_steps, repeats, threads=2, mesh=None):
         spec = P(mesh.axis_names[0])
         physics = jax.shard_map(physics, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
         dx = jax.device_put(dx, jax.sharding.NamedSharding(mesh, spec))
-    mjx_rate = n_envs * n_steps / _timed(jax.jit(physics), dx, repeats=repeats)
+    physics = jax.jit(physics)
+    jax.block_until_ready(physics(dx))  # compile and warm up
     state = np.zeros(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
     mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     init = np.tile(state, (n_envs, 1))
     controls = np.repeat(ctrl[:, None, :], n_steps * 10, axis=1)  # straight ahead: a stable 20 s
     datas = [mujoco.MjData(m) for _ in range(threads)]
+    best_mjx = best_native = math.inf
     with mj_rollout.Rollout(nthread=threads) as r:
         r.rollout([m] * n_envs, datas, init, controls)
-        best = math.inf
-        for _ in range(repeats):
+        for _ in range(repeats):  # interleaved, so that a slow spell of the machine hits both sides
+            t = time.perf_counter()
+            jax.block_until_ready(physics(dx))
+            best_mjx = min(best_mjx, time.perf_counter() - t)
             t = time.perf_counter()
             r.rollout([m] * n_envs, datas, init, controls)
-            best = min(best, time.perf_counter() - t)
-    return mjx_rate, n_envs * n_steps * 10 / best
+            best_native = min(best_native, time.perf_counter() - t)
+    return n_envs * n_steps / best_mjx, n_envs * n_steps * 10 / best_native
 
 
 def _native_loop_rate(env, n_steps, repeats=3):

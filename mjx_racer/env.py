@@ -3,7 +3,8 @@
     state = env.reset(key)           # brax State; obs is a dict keyed by sensor
     state = env.step(state, action)  # action [steer, accel] in [-1, 1]^2
 
-Each control step runs `substeps` MJX physics steps (env.dt = substeps * timestep)
+Each control step runs `substeps` MJX physics steps (env.dt = substeps * timestep;
+mjx_racer.physics: MJX's pipeline without the stages the car never uses)
 of a planar car pushed by the tire forces of mjx_racer.tires, then the selected sensors from the new pose, the reward of the paper's
 supplementary (Lau's TORCS reward with the side-drift penalty) and the
 termination tests. Everything the episode needs lives in `pipeline_state` (a
@@ -23,7 +24,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from mjx_racer import raycast, scene as scene_lib, tires
+from mjx_racer import physics, raycast, scene as scene_lib, tires
 from mjx_racer.track import Track, load_track, make_projector, wrap_angle
 
 SENSORS = ("physical", "laser", "camera")
@@ -134,11 +135,13 @@ class RacerEnv(Env):
         self.scene = scene_lib.build_scene(self.track, config.timestep)
         # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
         self._model = mjx.put_model(self.scene.physics, device=jax.local_devices()[0], impl="jax")
+        self._physics_step = physics.make_step(self.scene.physics, self._model)
         self._project = make_projector(self.track)
         self._ids = _model_ids(self.scene.physics)
         self._tire_forces = tires.make_tire_forces(self.scene.physics)
         self._lidar = raycast.make_lidar(self.scene, 19, config.lidar_range) if "laser" in self.sensors else None
-        self._camera = (raycast.make_camera(self.scene, config.image_size, config.image_size)
+        self._camera = (raycast.make_camera(self.scene, np.asarray(self._ids["cam_pos"]), np.asarray(self._ids["cam_rot"]),
+                                            config.image_size, config.image_size)
                         if "camera" in self.sensors else None)
 
     # --- brax Env interface -------------------------------------------------
@@ -250,7 +253,7 @@ class RacerEnv(Env):
 
         def physics_substep(d, _):
             d = d.replace(qfrc_applied=self._tire_forces(d.qpos, d.qvel))
-            return mjx.step(self._model, d), None
+            return self._physics_step(d), None
 
         data, _ = jax.lax.scan(physics_substep, data, None, length=self.config.substeps)
         return data
@@ -264,9 +267,7 @@ class RacerEnv(Env):
             origin = position + rot @ self._ids["lidar_pos"]
             laser = self._lidar(origin, site_rot, s, jnp.arctan2(site_rot[1, 0], site_rot[0, 0]))
         if self._camera is not None:
-            cam_rot = rot @ self._ids["cam_rot"]
-            origin = position + rot @ self._ids["cam_pos"]
-            frame = self._camera(origin, cam_rot, s, jnp.arctan2(-cam_rot[1, 2], -cam_rot[0, 2]))
+            frame = self._camera(qpos[:2], qpos[2], s)
         return laser, frame
 
     def _advance(self, rs: RacerState, data, s, laser, frame, bad, speed) -> RacerState:

@@ -9,11 +9,14 @@ with them in closed form; no per-geom loop, no BVH.
 
 - Lidar: rays in the `lidar` site's x-y plane, intersected exactly with the
   vertical wall faces (the same faces mujoco.mj_ray hits on the full scene).
-- Camera: a pinhole with MuJoCo's conventions (looks along -z, y up). Walls are
-  vertical, so a 1-D table of inverse wall depth over the horizontal image
-  coordinate u = lateral/forward, cast once per frame, gives every pixel's wall
-  hit by linear interpolation (exact along a planar wall); the ground is the
-  plane z=0 with the texture looked up at the hit point; everything else is sky.
+- Camera: a pinhole with MuJoCo's conventions (looks along -z, y up), rigidly
+  mounted on the planar chassis. Walls are vertical, so a 1-D table of inverse
+  wall depth over the horizontal image coordinate u = lateral/forward, cast once
+  per frame, gives every pixel's wall hit by linear interpolation (exact along a
+  planar wall); the ground is the plane z=0 with the texture looked up at the hit
+  point; everything else is sky. The chassis only moves in x, y and yaw, so each
+  pixel's u, its wall-height bounds and its ground hit in the body frame are
+  static, prepared in NumPy once.
 """
 
 from __future__ import annotations
@@ -171,53 +174,72 @@ def make_lidar(scene: scene_lib.Scene, n_beams: int = 19, max_range: float = 100
     return lidar
 
 
-def make_camera(scene: scene_lib.Scene, width: int = 64, height: int = 64, fovy: float = scene_lib.CAMERA_FOVY,
-                view_range: float = 150.0, n_bins: int = 96) -> Callable:
-    """Returns camera(origin (3,), rot (3,3) camera-to-world, s, yaw) -> image (H, W, 3) uint8."""
+def make_camera(scene: scene_lib.Scene, mount_pos, mount_rot, width: int = 64, height: int = 64,
+                fovy: float = scene_lib.CAMERA_FOVY, view_range: float = 150.0, n_bins: int = 96) -> Callable:
+    """Returns camera(xy (2,), yaw, s) -> image (H, W, 3) uint8 for a pinhole camera rigidly mounted
+    on the planar chassis (body frame at height CHASSIS_Z0, pose xy and yaw).
+
+    mount_pos (3,) and mount_rot (3, 3) are the camera's position and camera-to-body rotation in
+    the chassis frame. The chassis only translates in x-y and turns about z, so every pixel ray's
+    geometry relative to the camera's heading (its u coordinate, its inverse forward length, its
+    ground hit in the body frame) is static and prepared here; a frame then costs one wall table,
+    two lookups and one texture gather per pixel.
+    """
+    mount_pos, mount_rot = np.asarray(mount_pos, np.float64), np.asarray(mount_rot, np.float64)
     tan_y = math.tan(math.radians(fovy) / 2)
     tan_x = tan_y * width / height
     xs = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * tan_x
     ys = (1.0 - 2.0 * (np.arange(height) + 0.5) / height) * tan_y
-    xs_j, ys_j = jnp.asarray(xs, jnp.float32), jnp.asarray(ys, jnp.float32)
     u_max = tan_x / max(math.cos(math.radians(30.0)) - tan_y * math.sin(math.radians(30.0)), 0.2)
     bins = np.linspace(-u_max, u_max, n_bins)
-    bins_j = jnp.asarray(bins, jnp.float32)
-    walls_j = _padded_walls(scene.walls)
-    half_fov = math.atan(u_max) + math.radians(2.0)
-    culling = build_culling(scene.track, scene.walls, half_fov, view_range, 3.0)
-    g = scene.ground
-    labels = jnp.asarray(g.labels.reshape(-1))
-    palette = jnp.asarray(scene_lib.PALETTE)
-    sky, wall = jnp.asarray(scene_lib.SKY_RGB), jnp.asarray(scene_lib.WALL_RGB)
-    rows, cols = g.labels.shape
+    # static pixel rays in the body frame, (H, W) per component, and the camera's heading in it
+    d = [mount_rot[k, 0] * xs[None, :] + mount_rot[k, 1] * ys[:, None] - mount_rot[k, 2] for k in range(3)]
+    heading = math.atan2(-mount_rot[1, 2], -mount_rot[0, 2])
+    fwd_b, lat_b = np.array([math.cos(heading), math.sin(heading)]), np.array([-math.sin(heading), math.cos(heading)])
+    f = d[0] * fwd_b[0] + d[1] * fwd_b[1]
+    ahead = f > 1e-6
+    inv_f = 1.0 / np.where(ahead, f, 1.0)
+    x = np.clip(((d[0] * lat_b[0] + d[1] * lat_b[1]) * inv_f - bins[0]) / (bins[1] - bins[0]), 0.0, n_bins - 1.001)
+    i0 = x.astype(np.int32)
+    # a wall at inverse depth q > 0 is hit at height z = oz + c / q: 0 <= z <= WALL_HEIGHT <=> the two lines below
+    oz = scene_lib.CHASSIS_Z0 + mount_pos[2]
+    c = d[2] * inv_f
     wall_h = scene_lib.WALL_HEIGHT
+    # ground hit (plane z = 0) in the body frame, relative to the camera, in texels
+    g = scene.ground
+    down = d[2] < 0
+    tg = -oz / np.where(down, d[2], -1.0)
+    gp = np.stack([tg * d[0], tg * d[1]], -1) / g.texel
+    rows, cols = g.labels.shape
+    sky_id, wall_id = len(scene_lib.PALETTE), len(scene_lib.PALETTE) + 1
+    colours = jnp.asarray(np.concatenate([scene_lib.PALETTE, scene_lib.SKY_RGB[None], scene_lib.WALL_RGB[None]]), jnp.uint8)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    i0_j, frac_j, c_j, gp_j = jnp.asarray(i0), f32(x - i0), f32(c), f32(gp)
+    ahead_j, down_j = jnp.asarray(ahead), jnp.asarray(down)
+    bins_j, walls_j = f32(bins), _padded_walls(scene.walls)
+    labels = jnp.asarray(g.labels.reshape(-1))
+    lo = f32(g.lo)
+    culling = build_culling(scene.track, scene.walls, math.atan(u_max) + math.radians(2.0), view_range, 3.0)
 
-    def camera(origin, rot, s, yaw):
-        fwd = jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
-        lat = jnp.array([-fwd[1], fwd[0]])
-        segs = _candidates(culling, walls_j, s, yaw)
-        inv = _wall_inverse_depth(origin[:2], fwd, lat, segs, bins_j)
+    def camera(xy, yaw, s):
+        cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+        origin = xy + jnp.stack([cy * mount_pos[0] - sy * mount_pos[1], sy * mount_pos[0] + cy * mount_pos[1]])
+        cam_yaw = yaw + heading
+        fwd = jnp.stack([jnp.cos(cam_yaw), jnp.sin(cam_yaw)])
+        lat = jnp.stack([-fwd[1], fwd[0]])
+        segs = _candidates(culling, walls_j, s, cam_yaw)
+        inv = _wall_inverse_depth(origin, fwd, lat, segs, bins_j)
         inv = jnp.where(inv >= 1.0 / view_range, inv, 0.0)  # (n_bins,) inverse wall depth
-        # pixel rays in world coordinates (H, W) per component
-        d = [rot[k, 0] * xs_j[None, :] + rot[k, 1] * ys_j[:, None] - rot[k, 2] for k in range(3)]
-        f = d[0] * fwd[0] + d[1] * fwd[1]
-        inv_f = 1.0 / jnp.where(f > 1e-6, f, 1.0)
-        u = (d[0] * lat[0] + d[1] * lat[1]) * inv_f
-        x = jnp.clip((u - bins[0]) / (bins[1] - bins[0]), 0.0, n_bins - 1.001)
-        i0 = x.astype(jnp.int32)
-        q = inv[i0] + (x - i0) * (inv[i0 + 1] - inv[i0])
-        zw = origin[2] + d[2] * inv_f / jnp.where(q > 0, q, 1.0)
-        hit_wall = (f > 1e-6) & (q > 0) & (zw >= 0.0) & (zw <= wall_h)
-        tg = -origin[2] / jnp.where(d[2] < 0, d[2], -1.0)
-        gx = (origin[0] + tg * d[0] - g.lo[0]) / g.texel
-        gy = (origin[1] + tg * d[1] - g.lo[1]) / g.texel
-        on_ground = (d[2] < 0) & (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
+        q = inv[i0_j] + frac_j * (inv[i0_j + 1] - inv[i0_j])
+        hit_wall = ahead_j & (q > 0) & (oz * q + c_j >= 0) & ((wall_h - oz) * q - c_j >= 0)
+        a = (origin - lo) / g.texel
+        gx = a[0] + cy * gp_j[..., 0] - sy * gp_j[..., 1]
+        gy = a[1] + sy * gp_j[..., 0] + cy * gp_j[..., 1]
+        on_ground = down_j & (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
         cidx = jnp.clip(gx.astype(jnp.int32), 0, cols - 1)
         ridx = jnp.clip(rows - 1 - gy.astype(jnp.int32), 0, rows - 1)
-        lab = labels[ridx * cols + cidx]
-        ground_rgb = palette[lab]  # (H, W, 3)
-        rgb = jnp.where(on_ground[..., None], ground_rgb, sky)
-        return jnp.where(hit_wall[..., None], wall, rgb).astype(jnp.uint8)
+        label = jnp.where(on_ground, labels[ridx * cols + cidx].astype(jnp.int32), sky_id)
+        return colours[jnp.where(hit_wall, wall_id, label)]
 
     camera.culling = culling
     return camera
