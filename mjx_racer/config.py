@@ -39,6 +39,11 @@ class TrainConfig:
   [start_speed, start_speed_max] m/s (EnvConfig.start_speed_max); 0 = off."""
   eval_max_steps: int = 2500
   """Control-step limit of the deterministic evaluation episode (fixed start, speed 0)."""
+  eval_episodes: int = 1
+  """Beyond the paper: deterministic episodes per evaluation, all at speed 0: the first from the
+  track's start, the others from random centerline points (seeded, the same at every evaluation).
+  The eval_* metrics are their means (eval_lap_time: over the episodes that lapped) and pick
+  best.npz; 1 = the fixed-start episode alone."""
   agent: AgentConfig = AgentConfig(algo="ddpg", dropout="sensor")
   """Agent hyper-parameters; `agent.batch_size` is the minibatch size of every update."""
   num_envs: int = 16
@@ -99,7 +104,7 @@ class TrainConfig:
       raise ValueError(f"sensors: {e}") from None
     if sensors != tuple(self.sensors):
       raise ValueError(f"sensors must be in canonical order {sensors}, got {tuple(self.sensors)}")
-    for name in ("max_steps", "eval_max_steps", "num_envs", "steps", "updates_per_step", "buffer_capacity",
+    for name in ("max_steps", "eval_max_steps", "eval_episodes", "num_envs", "steps", "updates_per_step", "buffer_capacity",
                  "seeds", "chunk_steps", "log_every", "noise_decay_steps"):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 1, name, "an int >= 1", value)
@@ -152,9 +157,9 @@ def env_options(config: TrainConfig) -> dict:
               start_speed_max=config.start_speed_max)
 
 
-def eval_env_options(config: TrainConfig) -> dict:
-  """EnvConfig fields of the evaluation env: fixed start at points[0], speed 0."""
-  return dict(max_steps=config.eval_max_steps, random_start=False, start_speed=0.0)
+def eval_env_options(config: TrainConfig, random_start: bool = False) -> dict:
+  """EnvConfig fields of the evaluation env: speed 0, fixed start at points[0] (or random_start)."""
+  return dict(max_steps=config.eval_max_steps, random_start=random_start, start_speed=0.0)
 
 
 def chunk_env_steps(config: TrainConfig) -> int:
@@ -194,28 +199,36 @@ CPU_DEFAULT = TrainConfig(
                       gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2,
                       target_batch_stats=True),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
-    chunk_steps=100, log_every=8_000, eval_every=32_000, checkpoint_every=32_000,
-    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1)
+    chunk_steps=100, log_every=8_000, eval_every=16_000, eval_episodes=8, checkpoint_every=32_000,
+    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1,
+    brake_anneal=True)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
 Sensor Dropout masks the actor only (critic_dropout=False); the pre-tanh penalty of 1e-2 and
 unbiased exploration noise keep the throttle off its +1 bound. Two exploration aids let the
 policy learn to brake before corners: training episodes start at a random point AND a random
 speed in [0, 20] m/s (so the car meets every corner fast, not only after a standing start), and
-10% of steps brake by a uniform amount (additive noise never brakes a saturated throttle).
+10% of steps brake by a uniform amount (additive noise never brakes a saturated throttle), a
+fraction that decays with the noise scale (brake_anneal, beyond the paper: 10% -> 0.8%) so that
+late in the run the car drives at its own policy's speeds.
 3-step returns, gamma 0.97 and tau 0.01 move values back faster in the run's 10k updates (with
 gamma 0.99 and tau 0.005 its Q was still rising linearly at the end). The Bellman target
 normalises the next states with their own batch-norm statistics (target_batch_stats, beyond the
 paper): with the target networks' running statistics the critic diverged late in the run in most
-runs, with batch statistics it did not in any of five (README)."""
+runs, with batch statistics it did not in any of five (README). Each evaluation drives 8
+deterministic episodes (the track's start and 7 random starts) every 16k env steps, and best.npz
+is the one with the most laps on average: on the same 3 seed-runs (without brake_anneal) this picked
+checkpoints that lapped from 7 of 24 held-out random starts, against 1 of 24 with one fixed-start
+episode every 32k; with both, 20 of 24 (README)."""
 
 CPU_NAF = dataclasses.replace(
-    CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
+    CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3,
+    brake_anneal=False)
 """NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage
 term, so it gets the weaker pre-tanh penalty (1e-3) and throttle-biased noise (0.3); with
 cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start. It shares
-cpu-default's exploring starts, brake exploration, 3-step returns, gamma, tau and target batch
-statistics."""
+cpu-default's exploring starts, brake exploration, 3-step returns, gamma, tau, target batch
+statistics and 8-episode evaluations; brake annealing, measured for DDPG only, is off."""
 
 PAPER = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,
@@ -267,7 +280,7 @@ def _sensor_tuple(sensors) -> tuple:
 
 
 # --- JSON round trip ---------------------------------------------------------------
-_OMITTED_AT_DEFAULT = ("brake_anneal",)
+_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes")
 """TrainConfig fields added after runs were recorded: to_dict leaves them out while they hold their
 default, so the config.json, the configuration hash (resume) and the experiments' cached runs of
 earlier runs stay valid (from_dict fills the default back in)."""

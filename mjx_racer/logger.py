@@ -94,7 +94,7 @@ class Logger:
   def add_eval(self, result: dict) -> None:
     """Records an evaluation ({name: (K,) array}) for the next row and prints it."""
     self.acc["eval"] = {k: [float(x) for x in np.asarray(v)] for k, v in result.items()}
-    parts = [f"seed {k}: return {result['eval_return'][k]:.1f} laps {int(result['eval_laps'][k])} "
+    parts = [f"seed {k}: return {result['eval_return'][k]:.1f} laps {float(result['eval_laps'][k]):g} "
              f"lap_time {result['eval_lap_time'][k]:.1f}s progress {result['eval_progress'][k]:.0f}m"
              for k in range(self.seeds)]
     print("\r\033[K[eval] " + " | ".join(parts), file=sys.stderr, flush=True)

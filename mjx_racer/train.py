@@ -13,7 +13,7 @@ Outline (K seeds are vmapped; one seed shown; D devices on a 1-D mesh, axis "dev
           auto-reset of finished envs (fresh random-start state, new mask, OU zeroed)
           its B/D share of each of the U minibatches (replay.stratified_sample)
         U x update_step: agent.update on the whole minibatch       (after warmup)
-    evaluate(train_state)                         # jit: one deterministic episode, all sensors on
+    evaluate(train_state)                         # jit: deterministic episode(s), all sensors on
 
 Exploration: OU noise per env (theta, sigma, long-run accelerator mean
 `ou_mean_accel`), scaled by a linear decay from noise_start to noise_end; on top, with
@@ -587,11 +587,15 @@ def _make_pipeline(config, agent, env, devices: tuple) -> Pipeline:
       split_keys=jax.jit(jax.vmap(_split_chunk_keys)), actor_device=actor_device, learner_device=learner_device)
 
 
-def make_evaluate(config, agent, eval_env) -> Callable:
-  """TrainState -> eval metrics of one deterministic episode (fixed start, no noise, all sensors)."""
+def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
+  """TrainState -> eval metrics of config.eval_episodes deterministic episodes (no noise, all sensors):
+  the first from the fixed start of eval_env, the others from random starts of random_env (PRNGKey(1))."""
   full = jnp.ones((len(config.sensors),), bool)
+  extra = config.eval_episodes - 1
+  if extra and random_env is None:
+    raise ValueError("eval_episodes > 1 needs random_env, an eval env with random starts")
 
-  def evaluate(train_state: TrainState):
+  def episode(train_state: TrainState, start: State) -> dict:
     def eval_step(carry, _):
       state, alive, ret, first_lap = carry
       nxt = eval_env.step(state, agent.act(train_state, state.obs, full))
@@ -602,12 +606,32 @@ def make_evaluate(config, agent, eval_env) -> Callable:
       return (state, alive & (nxt.done == 0), ret, first_lap), alive.astype(jnp.float32)
 
     zero = jnp.zeros((), jnp.float32)
-    init = (eval_env.reset(jax.random.PRNGKey(0)), jnp.ones((), bool), zero, zero)
+    init = (start, jnp.ones((), bool), zero, zero)
     (state, _, ret, first_lap), alive = jax.lax.scan(eval_step, init, None, length=config.eval_max_steps)
     return dict(eval_return=ret, eval_laps=state.pipeline_state.laps.astype(jnp.float32),
                 eval_lap_time=first_lap, eval_progress=state.pipeline_state.progress,
                 eval_steps=jnp.sum(alive))
 
+  def starts() -> State:
+    fixed = jax.tree_util.tree_map(lambda x: x[None], eval_env.reset(jax.random.PRNGKey(0)))
+    if not extra:
+      return fixed
+    random = jax.vmap(random_env.reset)(jax.random.split(jax.random.PRNGKey(1), extra))
+    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), fixed, random)
+
+  def episodes(train_state: TrainState) -> dict:
+    return jax.vmap(episode, in_axes=(None, 0))(train_state, starts())
+
+  def evaluate(train_state: TrainState) -> dict:
+    if not extra:
+      return episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
+    out = episodes(train_state)
+    result = {k: jnp.mean(v) for k, v in out.items()}
+    lapped = jnp.sum(out["eval_lap_time"] > 0)
+    result["eval_lap_time"] = jnp.sum(out["eval_lap_time"]) / jnp.maximum(lapped, 1)
+    return result
+
+  evaluate.starts, evaluate.episodes = starts, episodes  # leading axis eval_episodes (tests)
   return evaluate
 
 
@@ -654,13 +678,15 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   track = load_track(json.loads(track_json))
   env = make_env(track, config.sensors, **config_lib.env_options(config))
   eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
+  random_env = (make_env(track, config.sensors, **config_lib.eval_env_options(config, random_start=True))
+                if config.eval_episodes > 1 else None)
   agent = agents.make_agent(config.agent, config.sensors)
   init_one = make_init(config, agent, env)
   template = jax.eval_shape(init_one, jax.ShapeDtypeStruct((2,), jnp.uint32))
   layout = Layout(mesh=mesh, specs=jax.tree_util.tree_map_with_path(_leaf_spec, template))
   init = _over_seeds(init_one, config.seeds)
   chunk = _over_seeds(make_train_chunk(config, agent, env, layout), config.seeds, extra_args=1)
-  evaluate = _over_seeds(make_evaluate(config, agent, eval_env), config.seeds)
+  evaluate = _over_seeds(make_evaluate(config, agent, eval_env, random_env), config.seeds)
   carry, replicated = layout.shardings(), NamedSharding(mesh, P())
   pipeline = _make_pipeline(config, agent, env, async_devices(config)) if config.asynchronous else None
   return Trainer(init=jax.jit(init, out_shardings=carry),
@@ -778,8 +804,8 @@ class _BestKeeper:
   laps, and among equal laps the highest return (a slow lap beats a fast crash).
 
   The last checkpoint is where training stopped; this one is the policy that drove best in the
-  deterministic evaluation episode (`load_policy(RUN, which="best")`). Its manifest lists, per
-  seed, the evaluation it won with. Every process calls `add` alike (the gather is a collective);
+  deterministic evaluation (eval_episodes episodes, ranked by their means; `load_policy(RUN,
+  which="best")`). Its manifest lists, per seed, the evaluation it won with. Every process calls `add` alike (the gather is a collective);
   process 0 writes.
   """
 
@@ -815,7 +841,7 @@ class _BestKeeper:
 
   def summary(self) -> list:
     """One line per evaluated seed: its best evaluation and where it is kept."""
-    return [f"best evaluation of seed {k}: {b['eval_laps']:.0f} laps, lap time {b['eval_lap_time']:.1f} s, "
+    return [f"best evaluation of seed {k}: {b['eval_laps']:g} laps, lap time {b['eval_lap_time']:.1f} s, "
             f"{b['eval_progress']:,.0f} m, score {b['eval_return']:,.0f} at {b['env_steps']:,} env steps "
             f"-> {self.path} (--checkpoint best)" for k, b in enumerate(self.best) if b is not None]
 
@@ -1058,6 +1084,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--asynchronous", action=argparse.BooleanOptionalAction, default=None,
                       help="beyond the paper: act and learn at the same time on two devices (the acting "
                            "policy is one chunk older)")
+  parser.add_argument("--eval-episodes", type=int, metavar="E",
+                      help="beyond the paper: deterministic episodes per evaluation (the fixed start, then random "
+                           "starts); their means pick best.npz (default: the preset's)")
+  parser.add_argument("--eval-every", type=int, metavar="N", help="env steps between evaluations (0 = never)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
   parser.add_argument("--num-envs", type=int)
@@ -1076,7 +1106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
-              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "track", "steps", "num_envs",
+              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "eval_episodes", "eval_every", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

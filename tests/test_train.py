@@ -190,13 +190,36 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
   assert abs(np.asarray(train.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
 
 
-def test_brake_anneal_is_recorded_only_when_on():
-  record = config_lib.to_dict(config_lib.CPU_DEFAULT)
-  assert "brake_anneal" not in record  # so runs recorded before the field keep their config hash
-  assert config_lib.from_dict(record) == config_lib.CPU_DEFAULT
-  on = dataclasses.replace(config_lib.CPU_DEFAULT, brake_anneal=True)
-  assert config_lib.to_dict(on)["brake_anneal"] is True and config_lib.from_dict(config_lib.to_dict(on)) == on
-  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.CPU_DEFAULT, TRACK)
+@pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8)])
+def test_later_fields_are_recorded_only_when_set(field, value):
+  record = config_lib.to_dict(config_lib.SMOKE)
+  assert field not in record  # so runs recorded before the field keep their config hash
+  assert config_lib.from_dict(record) == config_lib.SMOKE
+  on = dataclasses.replace(config_lib.SMOKE, **{field: value})
+  assert config_lib.to_dict(on)[field] == value and config_lib.from_dict(config_lib.to_dict(on)) == on
+  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.SMOKE, TRACK)
+
+
+def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
+  from mjx_racer import agents
+  from mjx_racer.env import make_env
+  config = dataclasses.replace(SHORT, eval_episodes=3)
+  trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  random_env = make_env(load_track(TRACK), config.sensors, **config_lib.eval_env_options(config, random_start=True))
+  evaluate = train.make_evaluate(config, trainer.agent, trainer.eval_env, random_env)
+  starts = jax.jit(evaluate.starts)()
+  xy, speed = np.asarray(starts.pipeline_state.data.qpos[:, :2]), np.asarray(starts.pipeline_state.data.qvel[:, :2])
+  fixed = np.asarray(trainer.eval_env.reset(jax.random.PRNGKey(0)).pipeline_state.data.qpos[:2])
+  np.testing.assert_array_equal(xy[0], fixed)
+  assert np.linalg.norm(xy[1] - xy[0]) > 1.0 and np.linalg.norm(xy[2] - xy[1]) > 1.0 and np.all(speed == 0)
+  train_state = jax.tree_util.tree_map(lambda x: x[0], trainer.init(jax.random.split(jax.random.PRNGKey(0), 1)).train_state)
+  per_episode = jax.device_get(jax.jit(evaluate.episodes)(train_state))
+  summary = jax.device_get(jax.jit(evaluate)(train_state))
+  assert per_episode["eval_progress"].shape == (3,)
+  for name in ("eval_return", "eval_laps", "eval_progress", "eval_steps"):
+    np.testing.assert_allclose(summary[name], np.mean(per_episode[name]), rtol=1e-5, err_msg=name)
+  with pytest.raises(ValueError, match="random_env"):
+    train.make_evaluate(config, trainer.agent, trainer.eval_env)
 
 
 @pytest.mark.parametrize("overrides, field", [
@@ -207,7 +230,7 @@ def test_brake_anneal_is_recorded_only_when_on():
     (dict(aux_weight=0.5, dropout="none"), "aux_weight"), (dict(warmup_steps=10**9), "warmup_steps"),
     (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step"),
     (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
-    (dict(grad_clip=-1.0), "grad_clip")])
+    (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
     config_lib.resolve("smoke", **overrides)
@@ -237,8 +260,9 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   from mjx_racer import cli
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--twin-critic", "--target-noise", "0.2",
                                         "--target-batch-stats", "--asynchronous", "--brake-anneal",
-                                        "--out", str(tmp_path / "r")])
+                                        "--eval-episodes", "4", "--eval-every", "800", "--out", str(tmp_path / "r")])
   config = train._resolve_args(args)[0]
+  assert config.eval_episodes == 4 and config.eval_every == 800
   assert config.agent.twin_critic is True and config.agent.target_noise == 0.2
   assert config.agent.target_batch_stats is True and config.asynchronous is True and config.brake_anneal is True
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--out", str(tmp_path / "r")])
