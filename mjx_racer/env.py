@@ -259,10 +259,10 @@ class RacerEnv(Env):
         return data
 
     def _sense(self, qpos, s):
-        rot = _yaw_to_mat(qpos[2])
-        position = jnp.stack([qpos[0], qpos[1], jnp.float32(scene_lib.CHASSIS_Z0)])
         laser = frame = None
         if self._lidar is not None:
+            rot = _yaw_to_mat(qpos[2])
+            position = jnp.stack([qpos[0], qpos[1], jnp.float32(scene_lib.CHASSIS_Z0)])
             site_rot = rot @ self._ids["lidar_rot"]
             origin = position + rot @ self._ids["lidar_pos"]
             laser = self._lidar(origin, site_rot, s, jnp.arctan2(site_rot[1, 0], site_rot[0, 0]))

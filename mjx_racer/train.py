@@ -805,8 +805,8 @@ class _BestKeeper:
 
   The last checkpoint is where training stopped; this one is the policy that drove best in the
   deterministic evaluation (eval_episodes episodes, ranked by their means; `load_policy(RUN,
-  which="best")`). Its manifest lists, per seed, the evaluation it won with. Every process calls `add` alike (the gather is a collective);
-  process 0 writes.
+  which="best")`). Its manifest lists, per seed, the evaluation it won with. Every process calls
+  `add` alike (the gather is a collective); process 0 writes.
   """
 
   def __init__(self, run_dir: str, meta: dict, seeds: int, resume: bool):

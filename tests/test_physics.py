@@ -46,13 +46,10 @@ def test_lean_step_equals_mjx_step_on_the_car():
     ('<mujoco><option integrator="implicitfast"/><worldbody><geom type="plane" size="1 1 .1"/><body>'
      '<freejoint/><geom size=".1"/></body></worldbody></mujoco>', "contacts"),
     ('<mujoco><option integrator="implicitfast"><flag contact="disable" constraint="disable"/></option>'
-     '<worldbody><body><joint type="hinge"/><geom size=".1"/><site name="s"/></body></worldbody>'
-     '<sensor><jointpos joint="unnamed"/></sensor></mujoco>', None),
+     '<worldbody><body><joint name="j" type="hinge"/><geom size=".1"/></body></worldbody>'
+     '<sensor><jointpos joint="j"/></sensor></mujoco>', "sensors"),
 ])
 def test_lean_step_refuses_models_that_need_a_skipped_stage(xml, reason):
-    if reason is None:  # a sensor: build it with a named joint
-        xml = xml.replace('type="hinge"', 'name="j" type="hinge"').replace('joint="unnamed"', 'joint="j"')
-        reason = "sensors"
     m = mujoco.MjModel.from_xml_string(xml)
     with pytest.raises(ValueError, match=reason):
         physics.make_step(m, mjx.put_model(m, impl="jax"))

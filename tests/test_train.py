@@ -201,7 +201,6 @@ def test_later_fields_are_recorded_only_when_set(field, value):
 
 
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
-  from mjx_racer import agents
   from mjx_racer.env import make_env
   config = dataclasses.replace(SHORT, eval_episodes=3)
   trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
