@@ -19,8 +19,11 @@ setup: $(STAMP)
 train: $(STAMP)
 	$(BIN)/mjx-racer train --config cpu-default --out runs/default
 
+# Two pytest-xdist workers, one test file at a time each: the suite is mostly XLA compilation,
+# which runs on one core per program. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 bench: $(STAMP)
 	$(BIN)/mjx-racer bench --json results/bench.json

@@ -13,6 +13,12 @@ import dataclasses
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen mujoco.Renderer, before mujoco is imported
+# XLA's older CPU fusion emitters compile a training chunk in about 60% of the time of the
+# default ones, at about the same run time (see the README's "Tests"); the suite is mostly
+# compilation. Set before JAX starts; subprocesses of the tests inherit it.
+FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -23,6 +29,16 @@ import pytest  # noqa: E402
 BATCH = 16  # one batch size for every compiled step, so nothing compiles twice
 OVAL_EPISODE = 3
 TINY_OPTIONS = dict(max_steps=500, stall_steps=20)  # not the defaults: the termination tests see them
+
+
+# The slowest modules first, so that pytest-xdist (`make test` runs 2 workers, one file per
+# worker at a time) starts them at once and the short modules fill in around them.
+SLOW_FIRST = ("test_experiments.py", "test_devices.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = lambda item: next((i for i, name in enumerate(SLOW_FIRST) if item.path.name == name), len(SLOW_FIRST))
+    items.sort(key=rank)  # stable: the order inside each module is kept
 
 
 @dataclasses.dataclass

@@ -4,9 +4,10 @@ XLA_FLAGS must be set before JAX starts, so every run here is a subprocess: the 
 is split into 2 host devices (--xla_force_host_platform_device_count=2), or two
 processes of one device each meet through jax.distributed on localhost. The
 training runs start together when the first test needs them and run in parallel.
-Each is the smoke preset (tiny track, physical + laser) with a metrics row per
-chunk of 800 env steps: chunks 1-2 are warm-up (random actions, no update), chunk
-3 makes 100 gradient updates (U = 2 from env step 2000).
+Each is the smoke preset on the tiny track with the physical sensor alone (the
+cheapest program to compile) and a metrics row per chunk of 800 env steps: chunks
+1-2 are warm-up (random actions, no update), chunk 3 makes 100 gradient updates
+(U = 2 from env step 2000).
 
 What "the same run" means here:
 - warm-up rows are identical on any device count: env i gets the same random
@@ -50,7 +51,7 @@ if stop:
   train.run = lambda *a, **kw: run(*a, on_chunk=lambda c: c == stop and signal.raise_signal(signal.SIGINT), **kw)
 sys.exit(cli.main(["train"] + sys.argv[1:]))
 """
-SMOKE = ["--config", "smoke", "--track", "tiny", "--sensors", "physical,laser"]
+SMOKE = ["--config", "smoke", "--track", "tiny", "--sensors", "physical"]
 
 LAYOUT = r"""
 import dataclasses, json, re
@@ -74,7 +75,8 @@ print(json.dumps(dict(
 
 def _env(devices: int = 1, **extra) -> dict:
   env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROC", "JAX_PROCESS"))}
-  env.update(MUJOCO_GL="egl", XLA_FLAGS=TWO_DEVICES if devices == 2 else "")
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]  # conftest's
+  env.update(MUJOCO_GL="egl", XLA_FLAGS=" ".join(flags + ([TWO_DEVICES] if devices == 2 else [])))
   env.update(extra)
   return env
 
