@@ -587,6 +587,15 @@ def _make_pipeline(config, agent, env, devices: tuple) -> Pipeline:
       split_keys=jax.jit(jax.vmap(_split_chunk_keys)), actor_device=actor_device, learner_device=learner_device)
 
 
+def episode_means(out: dict) -> dict:
+  """The eval_* metrics of several episodes ({name: (E,)}): their means, except eval_lap_time, the
+  mean over the episodes that lapped (0 when none did)."""
+  result = {k: jnp.mean(v) for k, v in out.items()}
+  lapped = jnp.sum(out["eval_lap_time"] > 0)
+  result["eval_lap_time"] = jnp.sum(out["eval_lap_time"]) / jnp.maximum(lapped, 1)
+  return result
+
+
 def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   """TrainState -> eval metrics of config.eval_episodes deterministic episodes (no noise, all sensors):
   the first from the fixed start of eval_env, the others from random starts of random_env (PRNGKey(1))."""
@@ -625,11 +634,7 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   def evaluate(train_state: TrainState) -> dict:
     if not extra:
       return episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
-    out = episodes(train_state)
-    result = {k: jnp.mean(v) for k, v in out.items()}
-    lapped = jnp.sum(out["eval_lap_time"] > 0)
-    result["eval_lap_time"] = jnp.sum(out["eval_lap_time"]) / jnp.maximum(lapped, 1)
-    return result
+    return episode_means(episodes(train_state))
 
   evaluate.starts, evaluate.episodes = starts, episodes  # leading axis eval_episodes (tests)
   return evaluate

@@ -215,10 +215,21 @@ def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics()
   per_episode = jax.device_get(jax.jit(evaluate.episodes)(train_state))
   summary = jax.device_get(jax.jit(evaluate)(train_state))
   assert per_episode["eval_progress"].shape == (3,)
+  assert np.ptp(per_episode["eval_return"]) > 0  # the episodes differ, so the mean is not any one of them
   for name in ("eval_return", "eval_laps", "eval_progress", "eval_steps"):
     np.testing.assert_allclose(summary[name], np.mean(per_episode[name]), rtol=1e-5, err_msg=name)
   with pytest.raises(ValueError, match="random_env"):
     train.make_evaluate(config, trainer.agent, trainer.eval_env)
+
+
+def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
+  out = dict(eval_return=jnp.array([1.0, 2.0, 6.0]), eval_laps=jnp.array([1.0, 0.0, 1.0]),
+             eval_lap_time=jnp.array([150.0, 0.0, 170.0]))
+  means = jax.device_get(train.episode_means(out))
+  assert means["eval_return"] == 3.0 and means["eval_laps"] == pytest.approx(2 / 3)
+  assert means["eval_lap_time"] == 160.0
+  none = dict(out, eval_lap_time=jnp.zeros(3))
+  assert float(train.episode_means(none)["eval_lap_time"]) == 0.0
 
 
 @pytest.mark.parametrize("overrides, field", [
