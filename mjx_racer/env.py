@@ -170,8 +170,10 @@ class RacerEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         key_start, = jax.random.split(rng, 1)
         qpos, qvel = self._start_state(key_start)
+        # No mjx.forward: a physics step recomputes every derived field from qpos and qvel, and
+        # nothing reads them in between (to_mujoco runs mj_forward). Leaving it out keeps an
+        # autoreset branch's tracing and compilation small.
         data = mjx.make_data(self._model).replace(qpos=qpos, qvel=qvel)
-        data = mjx.forward(self._model, data)
         s, lateral, tangent, index = self._project(qpos[:2])
         laser, frame = self._sense(qpos, s)
         zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)

@@ -40,6 +40,27 @@ def test_lean_step_equals_mjx_step_on_the_car():
                                    rtol=1e-5, atol=1e-5, err_msg=field)
 
 
+def test_lean_step_reads_only_the_state_not_the_derived_fields():
+    """env.reset leaves out mjx.forward: a step must not read fields the previous forward pass left.
+    From mjx.make_data's zeros or from mj_forward's values, the same step gives the same state."""
+    m = scene_lib.build_scene(load_track("tiny")).physics
+    lay = tires.car_layout(m)
+    d = mujoco.MjData(m)
+    d.qpos[lay.chassis_qpos] = [3.0, -2.0, 0.7]
+    d.qvel[lay.chassis_dofs] = [12.0, 3.0, 0.4]
+    d.ctrl[:] = [0.3, 0.3, 0.6, 0.6, 0.2, 0.2, 0.2, 0.2]
+    mujoco.mj_forward(m, d)
+    mx = mjx.put_model(m, impl="jax")
+    forces, lean = tires.make_tire_forces(m), physics.make_step(m, mx)
+    step = jax.jit(lambda x: lean(x.replace(qfrc_applied=forces(x.qpos, x.qvel))))
+    forwarded = mjx.put_data(m, d, impl="jax")
+    bare = mjx.make_data(mx).replace(qpos=forwarded.qpos, qvel=forwarded.qvel, ctrl=forwarded.ctrl)
+    assert float(jnp.max(jnp.abs(forwarded.xpos - bare.xpos))) > 1.0  # the derived fields differ
+    for field in ("qpos", "qvel", "act", "time"):
+        np.testing.assert_array_equal(np.asarray(getattr(step(bare), field)),
+                                      np.asarray(getattr(step(forwarded), field)), err_msg=field)
+
+
 @pytest.mark.parametrize("xml, reason", [
     ('<mujoco><worldbody><geom type="plane" size="1 1 .1"/><body><freejoint/><geom size=".1"/></body>'
      '</worldbody></mujoco>', "integrator"),
