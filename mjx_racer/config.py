@@ -284,6 +284,8 @@ _OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes")
 """TrainConfig fields added after runs were recorded: to_dict leaves them out while they hold their
 default, so the config.json, the configuration hash (resume) and the experiments' cached runs of
 earlier runs stay valid (from_dict fills the default back in)."""
+_AGENT_OMITTED_AT_DEFAULT = ("lr_decay_updates",)
+"""The same for AgentConfig fields (under the record's `agent`)."""
 
 
 def to_dict(config: TrainConfig) -> dict:
@@ -292,6 +294,9 @@ def to_dict(config: TrainConfig) -> dict:
   for name in _OMITTED_AT_DEFAULT:
     if getattr(config, name) == getattr(TrainConfig, name):
       del data[name]
+  for name in _AGENT_OMITTED_AT_DEFAULT:
+    if getattr(config.agent, name) == getattr(AgentConfig, name):
+      del data["agent"][name]
   return data
 
 

@@ -1071,6 +1071,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--aux-weight", type=float, help="lambda of the auxiliary loss (needs --dropout sensor)")
   parser.add_argument("--critic-dropout", action=argparse.BooleanOptionalAction, default=None,
                       help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
+  parser.add_argument("--lr-decay-updates", type=int, metavar="N",
+                      help="beyond the paper: every learning rate falls linearly to 0 over N updates (0 = constant)")
   parser.add_argument("--n-step", type=int, help="n of the n-step returns (1 = one-step targets, the paper's)")
   parser.add_argument("--start-speed-max", type=float, metavar="V",
                       help="training resets draw their speed from [start_speed, V] m/s (0 = off: every reset at start_speed)")
@@ -1110,7 +1112,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
-_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "n_step", "start_speed_max",
+_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "lr_decay_updates", "n_step", "start_speed_max",
               "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "eval_episodes", "eval_every", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 

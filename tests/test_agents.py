@@ -340,6 +340,34 @@ def test_adam_step_clips_and_returns_the_unclipped_norm():
   np.testing.assert_allclose(s_free.mu["w"], 0.1 * grads["w"], rtol=1e-6)
 
 
+def test_adam_step_decays_the_rate_linearly_to_zero():
+  """lr_decay_updates=4: updates 1..6 are Adam's scaled by 1, 3/4, 1/2, 1/4, 0, 0."""
+  from mjx_racer import optim
+  params, state = {"w": jnp.ones(3)}, optim.adam(0.1).init({"w": jnp.ones(3)})
+  free_params, free_state = params, state
+  for t, scale in enumerate((1.0, 0.75, 0.5, 0.25, 0.0, 0.0)):
+    grads = {"w": jnp.array([1.0, -2.0, 0.5]) * (t + 1)}
+    new, state, _ = common.adam_step(params, grads, state, 0.1, decay_updates=4)
+    want, free_state = optim.adam(0.1).update(grads, free_state)
+    np.testing.assert_allclose(new["w"] - params["w"], scale * want["w"], rtol=1e-5, atol=1e-7, err_msg=str(t))
+    params = new
+  assert int(state.count) == 6
+
+
+def test_lr_decay_reaches_every_network_update():
+  """With lr_decay_updates=1 the second update moves no parameter of either algorithm's networks."""
+  for algo in ("ddpg", "naf"):
+    agent = agents.make_agent(agents.AgentConfig(algo=algo, hidden=8, lr_decay_updates=1), ("physical",))
+    update, batch = jax.jit(agent.update), _batch(1, 8, ("physical",))
+    state = agent.init(jax.random.PRNGKey(0))
+    first, _ = update(state, batch, jax.random.PRNGKey(2))
+    second, _ = update(first, batch, jax.random.PRNGKey(3))
+    moved = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))), first.params, state.params)
+    assert max(jax.tree_util.tree_leaves(moved)) > 0, algo
+    still = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))), second.params, first.params)
+    assert max(jax.tree_util.tree_leaves(still)) == 0.0, algo
+
+
 TD3 = dict(algo="ddpg", hidden=16, head_init_scale=1.0, reward_scale=0.5)
 
 

@@ -200,6 +200,15 @@ def test_later_fields_are_recorded_only_when_set(field, value):
   assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.SMOKE, TRACK)
 
 
+def test_later_agent_fields_are_recorded_only_when_set():
+  record = config_lib.to_dict(config_lib.SMOKE)
+  assert "lr_decay_updates" not in record["agent"] and config_lib.from_dict(record) == config_lib.SMOKE
+  on = config_lib.resolve("smoke", lr_decay_updates=500)
+  assert config_lib.to_dict(on)["agent"]["lr_decay_updates"] == 500
+  assert config_lib.from_dict(config_lib.to_dict(on)) == on
+  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.SMOKE, TRACK)
+
+
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
   from mjx_racer.env import make_env
   config = dataclasses.replace(SHORT, eval_episodes=3)
@@ -240,7 +249,8 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
     (dict(aux_weight=0.5, dropout="none"), "aux_weight"), (dict(warmup_steps=10**9), "warmup_steps"),
     (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step"),
     (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
-    (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes")])
+    (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes"),
+    (dict(lr_decay_updates=-1), "lr_decay_updates")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
     config_lib.resolve("smoke", **overrides)

@@ -32,6 +32,10 @@ class AgentConfig:
   """Adam rate of the DDPG actor / the NAF mu network."""
   critic_lr: float = 1e-3
   """Adam rate of the DDPG critic / the NAF V-and-L network."""
+  lr_decay_updates: int = 0
+  """Beyond the paper: every network's Adam rate falls linearly from its value to 0 over this many
+  updates (update t is scaled by max(0, 1 - (t - 1) / lr_decay_updates)), so that late in a run the
+  policy and the critic settle instead of drifting; 0 = constant rates (the paper's)."""
   hidden: int = 200
   """Units in each of the two fully connected relu layers."""
   batch_size: int = 16
@@ -91,6 +95,9 @@ class AgentConfig:
     for name in ("actor_lr", "critic_lr", "reward_scale", "naf_min_diag", "head_init_scale"):
       if not getattr(self, name) > 0:
         raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    if not (isinstance(self.lr_decay_updates, int) and not isinstance(self.lr_decay_updates, bool)
+            and self.lr_decay_updates >= 0):
+      raise ValueError(f"lr_decay_updates must be an int >= 0, got {self.lr_decay_updates!r}")
     if not (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and 1 <= self.n_step <= 100):
       raise ValueError(f"n_step must be an int in [1, 100], got {self.n_step!r}")
     if int(self.hidden) < 1 or int(self.batch_size) < 1:
@@ -211,11 +218,15 @@ def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
                     target_bn_state=bn_state, step=jnp.zeros((), jnp.int32))
 
 
-def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0):
-  """One Adam step on grads clipped to global norm `clip` (0 = no clipping); returns (new params,
-  new optimizer state, the gradient's global norm before clipping)."""
+def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0, decay_updates: int = 0):
+  """One Adam step on grads clipped to global norm `clip` (0 = no clipping), at rate `lr` decayed
+  linearly to 0 over `decay_updates` updates (0 = constant, AgentConfig.lr_decay_updates); returns
+  (new params, new optimizer state, the gradient's global norm before clipping)."""
   norm = optim.global_norm(grads)
   updates, opt_state = optim.adam(lr).update(optim.clip_by_global_norm(grads, clip, norm), opt_state)
+  if decay_updates:  # static: constant rates add no operation
+    scale = jnp.maximum(0.0, 1.0 - (opt_state.count - 1).astype(jnp.float32) / decay_updates)
+    updates = jax.tree_util.tree_map(lambda u: u * scale, updates)
   return optim.apply_updates(params, updates), opt_state, norm
 
 

@@ -115,14 +115,15 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         state.params["critic"], state, batch, mask, key_critic, key_smooth)
     c_params, c_opt, c_norm = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
-                                       config.critic_lr, config.grad_clip)
+                                       config.critic_lr, config.grad_clip, config.lr_decay_updates)
     state = dataclasses.replace(state, params=dict(state.params, critic=c_params),
                                 opt_state=dict(state.opt_state, critic=c_opt),
                                 bn_state=dict(state.bn_state, critic=c_bn))
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
         state.params, state, batch, mask, key_actor)
     a_params, a_opt, a_norm = common.adam_step(state.params["actor"], a_grads["actor"],
-                                       state.opt_state["actor"], config.actor_lr, config.grad_clip)
+                                       state.opt_state["actor"], config.actor_lr, config.grad_clip,
+                                       config.lr_decay_updates)
     state = dataclasses.replace(state, params=dict(state.params, actor=a_params),
                                 opt_state=dict(state.opt_state, actor=a_opt),
                                 bn_state=dict(state.bn_state, actor=a_bn), step=state.step + 1)

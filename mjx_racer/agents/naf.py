@@ -111,7 +111,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     params, opt_state, norms = {}, {}, {}
     for name in nets:
       params[name], opt_state[name], norms[name] = common.adam_step(
-          state.params[name], grads[name], state.opt_state[name], lrs[name], config.grad_clip)
+          state.params[name], grads[name], state.opt_state[name], lrs[name], config.grad_clip, config.lr_decay_updates)
     state = dataclasses.replace(state, params=params, opt_state=opt_state, bn_state=new_bn,
                                 step=state.step + 1)
     metrics = dict(metrics, critic_grad_norm=norms["value"], actor_grad_norm=norms["mu"])
