@@ -385,13 +385,14 @@ def _updates(config, agent, train_state, batches, keys, learning):
   """U updates on batches (U, B, ...) when learning (lax.cond), else the state unchanged and zero metrics."""
   update_step = make_update_step(config, agent)
 
-  def run(ts):
+  @jax.jit  # traced once: lax.cond reuses the trace that eval_shape made for the metrics' shapes
+  def run(ts, batches, keys):
     ts, metrics = jax.lax.scan(update_step, ts, (batches, keys))
     return ts, jax.tree_util.tree_map(jnp.mean, metrics)
 
-  shapes = jax.eval_shape(run, train_state)[1]
-  skip = lambda ts: (ts, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
-  return jax.lax.cond(learning, run, skip, train_state)
+  shapes = jax.eval_shape(run, train_state, batches, keys)[1]
+  skip = lambda ts, *_: (ts, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
+  return jax.lax.cond(learning, run, skip, train_state, batches, keys)
 
 
 def make_train_step(config, agent, env, layout: Layout) -> Callable:
