@@ -13,12 +13,14 @@ import dataclasses
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen mujoco.Renderer, before mujoco is imported
-# XLA's older CPU fusion emitters compile a training chunk in about 60% of the time of the
-# default ones, at about the same run time (see the README's "Tests"); the suite is mostly
-# compilation. Set before JAX starts; subprocesses of the tests inherit it.
-FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
-if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+# The suite is mostly compilation. XLA's older CPU fusion emitters compile a training chunk in
+# about 60% of the time of the default ones, and LLVM's optimization level 1 (XLA's default is 2)
+# takes another third off, both at about the same run time (see the README's Status). Set before
+# JAX starts; subprocesses of the tests inherit them.
+FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1")
+for _flag in FAST_COMPILE:
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

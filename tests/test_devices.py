@@ -239,15 +239,29 @@ BAD_SETTINGS = [
     (["--coordinator", "127.0.0.1:9", "--num-processes", "2", "--process-id", "2"], "--process-id must be in")]
 
 
+BAD_SETTINGS_SCRIPT = r"""
+import contextlib, io, json, sys
+from mjx_racer import cli
+out, settings = sys.argv[1], json.loads(sys.argv[2])
+for i, argv in enumerate(settings):
+  err = io.StringIO()
+  with contextlib.redirect_stderr(err):
+    code = cli.main(["train", "--config", "smoke", "--out", f"{out}/run{i}"] + argv)
+  print("RESULT", json.dumps([code, err.getvalue()]))
+"""
+
+
 def test_bad_device_settings_exit_2_with_one_line(tmp_path):
-  """`mjx-racer train` on 2 devices with each bad setting (all at once): status 2, one stderr line, no run folder."""
-  procs = [subprocess.Popen([sys.executable, "-m", "mjx_racer.cli", "train", "--config", "smoke",
-                             "--out", str(tmp_path / f"run{i}")] + argv, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, env=_env(devices=2))
-           for i, (argv, _) in enumerate(BAD_SETTINGS)]
-  for i, (proc, (argv, needle)) in enumerate(zip(procs, BAD_SETTINGS)):
-    stderr = proc.communicate(timeout=120)[1]
+  """`mjx-racer train` on 2 devices with each bad setting (one interpreter tries them all, one after
+  the other): status 2, one stderr line, no run folder."""
+  argvs = [argv for argv, _ in BAD_SETTINGS]
+  code, out = _finish(_start(tmp_path, "bad", [tmp_path, json.dumps(argvs)], devices=2, script=BAD_SETTINGS_SCRIPT),
+                      timeout=120)
+  assert code == 0, out[-3000:]
+  results = [json.loads(line[len("RESULT "):]) for line in out.splitlines() if line.startswith("RESULT ")]
+  assert len(results) == len(BAD_SETTINGS), out[-3000:]
+  for i, ((status, stderr), (argv, needle)) in enumerate(zip(results, BAD_SETTINGS)):
     lines = [l for l in stderr.splitlines() if l.strip() and "warp" not in l]
-    assert proc.returncode == 2, (argv, stderr)
+    assert status == 2, (argv, stderr)
     assert len(lines) == 1 and needle in lines[0], (argv, stderr)
     assert not (tmp_path / f"run{i}").exists(), argv
