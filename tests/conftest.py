@@ -14,9 +14,11 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen mujoco.Renderer, before mujoco is imported
 # The suite is mostly compilation. XLA's older CPU fusion emitters compile a training chunk in
-# about 60% of the time of the default ones, and LLVM's optimization level 1 (XLA's default is 2)
-# takes another third off, both at about the same run time (see the README's Status). Set before
-# JAX starts; subprocesses of the tests inherit them.
+# about 60% of the time of the default ones at about the same run time, and LLVM's optimization
+# level 1 (XLA's default is 3) takes another third off; its programs run slower (the camera about
+# 4x), which the suite's short runs hardly feel (see the README's Status;
+# `python -m experiments.compile_times` measures both). Set before JAX starts; subprocesses of the
+# tests inherit them.
 FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1")
 for _flag in FAST_COMPILE:
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):

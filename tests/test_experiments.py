@@ -208,3 +208,20 @@ def test_a_failed_training_run_does_not_stop_the_others(tmp_path, monkeypatch):
     assert sorted(trained) == sorted(n for n in common.run_specs(common.QUICK) if n != "ddpg-laser")
     common.ensure_runs(common.QUICK, str(tmp_path), jobs=1)  # each run is tried once per process
     assert len(trained) == len(common.run_specs(common.QUICK)) - 1
+
+
+def test_compile_times_reads_jax_compile_logs_and_names_the_runs(capsys):
+    from experiments import compile_times
+    rows = []
+    for message in ("Finished tracing train_chunk for jit in 4.37 sec",
+                    "Finished XLA compilation of jit(train_chunk) in 14.2 sec",
+                    "Finished jaxpr to MLIR module conversion jit(train_chunk) in 1.0 sec",
+                    "Finished XLA compilation of jit(add) in 0.01 sec"):
+        m = compile_times.PATTERN.search(message)
+        if m:
+            rows.append((m.group(1), m.group(2), float(m.group(3))))
+    assert rows == [("tracing", "train_chunk", 4.37), ("XLA compilation of", "train_chunk", 14.2),
+                    ("XLA compilation of", "add", 0.01)]
+    with pytest.raises(SystemExit) as stop:
+        compile_times.main(["ddpg-multi-warp"])
+    assert stop.value.code == 2 and "ddpg-multi-sd" in capsys.readouterr().err
