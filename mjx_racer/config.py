@@ -222,13 +222,14 @@ checkpoints that lapped from 7 of 24 held-out random starts, against 1 of 24 wit
 episode every 32k; with both, 20 of 24 (README)."""
 
 CPU_NAF = dataclasses.replace(
-    CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3,
-    brake_anneal=False)
+    CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
 """NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage
 term, so it gets the weaker pre-tanh penalty (1e-3) and throttle-biased noise (0.3); with
 cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start. It shares
-cpu-default's exploring starts, brake exploration, 3-step returns, gamma, tau, target batch
-statistics and 8-episode evaluations; brake annealing, measured for DDPG only, is off."""
+cpu-default's exploring starts, brake exploration with brake annealing, 3-step returns, gamma,
+tau, target batch statistics and 8-episode evaluations. Without brake annealing one run's best
+checkpoint lapped from none of 8 held-out random starts; with it, 3 seeds' best checkpoints
+lapped from 8, 8 and 8 (README)."""
 
 PAPER = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,
