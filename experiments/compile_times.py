@@ -5,7 +5,7 @@
 Trains one run of the quick profile (default `ddpg-multi-sd`: DDPG, Sensor Dropout, all three
 sensors on the tiny track) with `jax_log_compiles`, then prints, slowest first, the seconds
 each program took to trace and to compile, and the env steps per second of 64 tiny-track envs
-with the run's sensors (a lax.scan of 50 steps, best of 5 after compiling). XLA flags come
+with the run's sensors and random actions (bench.env_rate: a lax.scan of 50 steps, best of 5). XLA flags come
 from $XLA_FLAGS as usual, so the same command compares them, e.g.
 
     XLA_FLAGS=--xla_backend_optimization_level=1 JAX_COMPILATION_CACHE_DIR=$(mktemp -d) \\
@@ -21,10 +21,9 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 
 from experiments import common
-from mjx_racer import make_env, train
+from mjx_racer import bench, train
 from mjx_racer.track import load_track
 
 PATTERN = re.compile(r"Finished (tracing|XLA compilation of) (?:jit\()?(\w+)\)?.* in ([0-9.]+) sec")
@@ -39,25 +38,6 @@ class _Collect(logging.Handler):
         m = PATTERN.search(record.getMessage())
         if m and float(m.group(3)) >= 0.05:
             self.rows.append(("trace" if m.group(1) == "tracing" else "compile", m.group(2), float(m.group(3))))
-
-
-def env_steps_per_s(sensors, num_envs: int = 64, steps: int = 50) -> float:
-    env = make_env("tiny", sensors=sensors)
-    action = jnp.full((num_envs, 2), 0.3)
-
-    def rollout(state):
-        def env_step(s, _):
-            return jax.vmap(env.step)(s, action), None
-        return jax.lax.scan(env_step, state, None, length=steps)[0]
-
-    roll = jax.jit(rollout)
-    state = jax.block_until_ready(roll(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))))
-    best = float("inf")
-    for _ in range(5):
-        t = time.perf_counter()
-        state = jax.block_until_ready(roll(state))
-        best = min(best, time.perf_counter() - t)
-    return num_envs * steps / best
 
 
 def main(argv=None) -> int:
@@ -84,7 +64,8 @@ def main(argv=None) -> int:
     print(f"{args.run}: train.run took {total:.1f} s")
     for kind, name, seconds in sorted(handler.rows, key=lambda r: -r[2]):
         print(f"  {seconds:7.2f} s  {kind:7s}  {name}")
-    print(f"env steps/s, 64 tiny-track envs, {','.join(config.sensors)}: {env_steps_per_s(config.sensors):,.0f}")
+    rate, _ = bench.env_rate("tiny", config.sensors, n_envs=64, n_steps=50, repeats=5)
+    print(f"env steps/s, 64 tiny-track envs, {','.join(config.sensors)}: {rate:,.0f}")
     return 0
 
 

@@ -70,7 +70,9 @@ def _rollout_fn(env, n_envs: int, n_steps: int, mesh=None):
     return shard(reset, spec), shard(rollout, (spec, spec))
 
 
-def _env_rate(track, sensors, n_envs, n_steps, repeats, mesh=None, **options):
+def env_rate(track, sensors, n_envs, n_steps, repeats, mesh=None, **options):
+    """(env control steps/s of n_envs envs with random actions, best of `repeats` scans of n_steps
+    after compiling, the env); mesh: shard the envs over its devices."""
     import jax
     from mjx_racer.env import make_env
 
@@ -246,18 +248,18 @@ def run_bench(args) -> int:
     report("compile_reset_step_s", _compile_time(args.track), lambda v: v <= 30, "{:.1f}", "goal <= 30 s")
     jax.config.update("jax_enable_compilation_cache", True)
     n, steps, rep = args.num_envs, args.steps, args.repeats
-    rate1, env = _env_rate(args.track, all_sensors, n, steps, rep)
+    rate1, env = env_rate(args.track, all_sensors, n, steps, rep)
     report("env_steps_per_s_1dev", rate1, None, "{:,.0f}", "all sensors, one device")
     best, mesh = rate1, None
     if jax.local_device_count() > 1 and n % jax.local_device_count() == 0:
         mesh = jax.make_mesh((jax.local_device_count(),), ("env",), axis_types=(jax.sharding.AxisType.Auto,))
-        rate_n, _ = _env_rate(args.track, all_sensors, n, steps, rep, mesh=mesh)
+        rate_n, _ = env_rate(args.track, all_sensors, n, steps, rep, mesh=mesh)
         report("env_steps_per_s_all_dev", rate_n, None, "{:,.0f}", f"sharded over {mesh.size} devices")
         best = max(best, rate_n)
     report("env_steps_per_s", best, lambda v: v >= 10_000, "{:,.0f}", "best of the above; goal >= 10,000")
     for size in _sweep_sizes(args.sweep):
         on_gpu = jax.devices()[0].platform == "gpu"
-        rate, _ = _env_rate(args.track, all_sensors, size, steps, rep)
+        rate, _ = env_rate(args.track, all_sensors, size, steps, rep)
         report(f"env_steps_per_s_{size}_envs", rate, (lambda v: v >= 1_000_000) if on_gpu else None, "{:,.0f}",
                "all sensors, one device" + ("; GPU goal >= 1,000,000" if on_gpu else ""))
     sensor = _sensor_rates(env, n, steps, rep)

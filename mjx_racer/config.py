@@ -281,23 +281,20 @@ def _sensor_tuple(sensors) -> tuple:
 
 
 # --- JSON round trip ---------------------------------------------------------------
-_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes")
-"""TrainConfig fields added after runs were recorded: to_dict leaves them out while they hold their
-default, so the config.json, the configuration hash (resume) and the experiments' cached runs of
-earlier runs stay valid (from_dict fills the default back in)."""
-_AGENT_OMITTED_AT_DEFAULT = ("lr_decay_updates",)
-"""The same for AgentConfig fields (under the record's `agent`)."""
+_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "agent.lr_decay_updates")
+"""Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
+they hold their default, so the config.json, the configuration hash (resume) and the experiments'
+cached runs of earlier runs stay valid (from_dict fills the default back in)."""
 
 
 def to_dict(config: TrainConfig) -> dict:
   """Plain JSON-able dict (agent nested, tuples as lists); `track` is the track reference string."""
   data = json.loads(json.dumps(dataclasses.asdict(config)))
-  for name in _OMITTED_AT_DEFAULT:
-    if getattr(config, name) == getattr(TrainConfig, name):
-      del data[name]
-  for name in _AGENT_OMITTED_AT_DEFAULT:
-    if getattr(config.agent, name) == getattr(AgentConfig, name):
-      del data["agent"][name]
+  for path in _OMITTED_AT_DEFAULT:
+    *parent, name = path.split(".")
+    obj, record = (config.agent, data["agent"]) if parent else (config, data)
+    if getattr(obj, name) == getattr(type(obj), name):
+      del record[name]
   return data
 
 

@@ -190,22 +190,14 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
   assert abs(np.asarray(train.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
 
 
-@pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8)])
+@pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8), ("lr_decay_updates", 500)])
 def test_later_fields_are_recorded_only_when_set(field, value):
+  where = (lambda d: d["agent"]) if field in config_lib.AGENT_FIELDS else (lambda d: d)
   record = config_lib.to_dict(config_lib.SMOKE)
-  assert field not in record  # so runs recorded before the field keep their config hash
+  assert field not in where(record)  # so runs recorded before the field keep their config hash
   assert config_lib.from_dict(record) == config_lib.SMOKE
-  on = dataclasses.replace(config_lib.SMOKE, **{field: value})
-  assert config_lib.to_dict(on)[field] == value and config_lib.from_dict(config_lib.to_dict(on)) == on
-  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.SMOKE, TRACK)
-
-
-def test_later_agent_fields_are_recorded_only_when_set():
-  record = config_lib.to_dict(config_lib.SMOKE)
-  assert "lr_decay_updates" not in record["agent"] and config_lib.from_dict(record) == config_lib.SMOKE
-  on = config_lib.resolve("smoke", lr_decay_updates=500)
-  assert config_lib.to_dict(on)["agent"]["lr_decay_updates"] == 500
-  assert config_lib.from_dict(config_lib.to_dict(on)) == on
+  on = config_lib.resolve("smoke", **{field: value})
+  assert where(config_lib.to_dict(on))[field] == value and config_lib.from_dict(config_lib.to_dict(on)) == on
   assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.SMOKE, TRACK)
 
 
