@@ -1086,6 +1086,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="DDPG, beyond the paper: TD3's clipped double Q (two critics, the smaller target)")
   parser.add_argument("--target-noise", type=float, metavar="SIGMA",
                       help="DDPG, beyond the paper: TD3's target policy smoothing noise std (0 = off)")
+  parser.add_argument("--simultaneous-updates", action=argparse.BooleanOptionalAction, default=None,
+                      help="DDPG, beyond the paper: the actor's gradient from the critic before this update's "
+                           "critic step (Baselines' DDPG, brax SAC), computed alongside it (default: after it)")
   parser.add_argument("--target-batch-stats", action=argparse.BooleanOptionalAction, default=None,
                       help="beyond the paper: the Bellman target's networks use the next-state batch's "
                            "batch-norm statistics, as the online critic does (default: running statistics)")
@@ -1114,7 +1117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "lr_decay_updates", "n_step", "start_speed_max",
-              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "target_noise", "target_batch_stats", "asynchronous", "eval_episodes", "eval_every", "track", "steps", "num_envs",
+              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "simultaneous_updates", "target_noise", "target_batch_stats", "asynchronous", "eval_episodes", "eval_every", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 
@@ -1224,13 +1227,15 @@ def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
 
 
 def throughput_config(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-                      algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False) -> config_lib.TrainConfig:
+                      algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False,
+                      simultaneous_updates: bool = False) -> config_lib.TrainConfig:
   """The config `throughput` times: learning from the first vectorized step, Sensor Dropout, no aux loss."""
   return config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
                             batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
                             steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
                             buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
-                            dropout="sensor", aux_weight=0.0, hidden=hidden, asynchronous=asynchronous)
+                            dropout="sensor", aux_weight=0.0, hidden=hidden, asynchronous=asynchronous,
+                            simultaneous_updates=simultaneous_updates)
 
 
 def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
@@ -1241,11 +1246,12 @@ def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
 
 
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-               algo: str = "ddpg", hidden: int = 200, devices: int = 1, asynchronous: bool = False) -> float:
+               algo: str = "ddpg", hidden: int = 200, devices: int = 1, asynchronous: bool = False,
+               simultaneous_updates: bool = False) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
   on `devices` devices, or acting and learning at the same time on two (asynchronous)."""
   config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden,
-                             asynchronous)
+                             asynchronous, simultaneous_updates)
   chunks = max(1, config_lib.num_chunks(config) - 1)
   if asynchronous:
     trainer = make_trainer(config, json.dumps(load_track(config.track).to_json(), sort_keys=True))

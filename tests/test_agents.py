@@ -368,6 +368,25 @@ def test_lr_decay_reaches_every_network_update():
     assert max(jax.tree_util.tree_leaves(still)) == 0.0, algo
 
 
+@pytest.mark.parametrize("simultaneous", [False, True])
+def test_simultaneous_updates_take_the_actor_step_from_the_critic_before_its_step(simultaneous):
+  """Two states that differ only in the critic's Adam moments make different critic steps. With
+  simultaneous_updates the actor's step is the same from both (it reads the critic before its
+  step); without, it differs (it reads the critic after). The critic's step is the same either way."""
+  config = agents.AgentConfig(algo="ddpg", hidden=16, head_init_scale=1.0, simultaneous_updates=simultaneous)
+  agent, init, update = _compiled(config)
+  _, _, sequential = _compiled(dataclasses.replace(config, simultaneous_updates=False))
+  state, batch, key = init(jax.random.PRNGKey(0)), _batch(4), jax.random.PRNGKey(5)
+  first, _ = update(state, batch, key)
+  critic_opt = state.opt_state["critic"]
+  other = dataclasses.replace(state, opt_state=dict(state.opt_state, critic=dataclasses.replace(
+      critic_opt, mu=jax.tree_util.tree_map(lambda m: m + 0.5, critic_opt.mu))))
+  second, _ = update(other, batch, key)
+  assert not _leaves_close(first.params["critic"], second.params["critic"])  # the critic steps differ
+  assert _leaves_equal(first.params["critic"], sequential(state, batch, key)[0].params["critic"])
+  assert _leaves_equal(first.params["actor"], second.params["actor"]) == simultaneous
+
+
 TD3 = dict(algo="ddpg", hidden=16, head_init_scale=1.0, reward_scale=0.5)
 
 

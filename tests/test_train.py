@@ -190,7 +190,8 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
   assert abs(np.asarray(train.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
 
 
-@pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8), ("lr_decay_updates", 500)])
+@pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8), ("lr_decay_updates", 500),
+                                          ("simultaneous_updates", True)])
 def test_later_fields_are_recorded_only_when_set(field, value):
   where = (lambda d: d["agent"]) if field in config_lib.AGENT_FIELDS else (lambda d: d)
   record = config_lib.to_dict(config_lib.SMOKE)
@@ -242,7 +243,8 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
     (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step"),
     (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
     (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes"),
-    (dict(lr_decay_updates=-1), "lr_decay_updates")])
+    (dict(lr_decay_updates=-1), "lr_decay_updates"), (dict(simultaneous_updates=1), "simultaneous_updates"),
+    (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
     config_lib.resolve("smoke", **overrides)

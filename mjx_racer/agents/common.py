@@ -36,6 +36,11 @@ class AgentConfig:
   """Beyond the paper: every network's Adam rate falls linearly from its value to 0 over this many
   updates (update t is scaled by max(0, 1 - (t - 1) / lr_decay_updates)), so that late in a run the
   policy and the critic settle instead of drifting; 0 = constant rates (the paper's)."""
+  simultaneous_updates: bool = False
+  """DDPG only, beyond the paper: the actor's gradient comes from the critic as it was before this
+  update's critic step, as in OpenAI Baselines' DDPG and brax's SAC, instead of from the critic
+  just updated (TD3's order, the default). The two gradients then do not depend on each other,
+  so XLA can compute them at the same time."""
   hidden: int = 200
   """Units in each of the two fully connected relu layers."""
   batch_size: int = 16
@@ -114,6 +119,11 @@ class AgentConfig:
       raise ValueError(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
     if not isinstance(self.target_batch_stats, bool):
       raise ValueError(f"target_batch_stats must be True or False, got {self.target_batch_stats!r}")
+    if not isinstance(self.simultaneous_updates, bool):
+      raise ValueError(f"simultaneous_updates must be True or False, got {self.simultaneous_updates!r}")
+    if self.algo == "naf" and self.simultaneous_updates:
+      raise ValueError("simultaneous_updates is a DDPG option (the actor's and the critic's steps); NAF "
+                       "makes one step of all its networks")
     if not isinstance(self.twin_critic, bool):
       raise ValueError(f"twin_critic must be True or False, got {self.twin_critic!r}")
     if not (math.isfinite(self.target_noise) and self.target_noise >= 0):

@@ -8,7 +8,9 @@ the same c_i only when critic_dropout, else with every sensor on):
   1. critic: minimise mean_i w_i (Q(s_i, a_i) - y_i)^2,
      y_i = reward_scale r_i + discount_i Q~(s'_i, mu~(s'_i))  (targets, eval mode);
   2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux + preact_reg * mean ||z_i||^2
-     (z the pre-tanh output), with the updated critic and stop-gradient on its parameters;
+     (z the pre-tanh output), with the updated critic and stop-gradient on its parameters
+     (`simultaneous_updates`, beyond the paper: with the critic before step 1, as OpenAI
+     Baselines' DDPG and brax's SAC; the two gradients are then independent);
   3. targets: Polyak with tau.
 
 Beyond the paper, two options of TD3 (Fujimoto et al. 2018) change step 1: `twin_critic`
@@ -116,11 +118,13 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
         state.params["critic"], state, batch, mask, key_critic, key_smooth)
     c_params, c_opt, c_norm = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
                                        config.critic_lr, config.grad_clip, config.lr_decay_updates)
+    before = state
     state = dataclasses.replace(state, params=dict(state.params, critic=c_params),
                                 opt_state=dict(state.opt_state, critic=c_opt),
                                 bn_state=dict(state.bn_state, critic=c_bn))
+    seen = before if config.simultaneous_updates else state  # the critic the actor's gradient uses
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        state.params, state, batch, mask, key_actor)
+        seen.params, seen, batch, mask, key_actor)
     a_params, a_opt, a_norm = common.adam_step(state.params["actor"], a_grads["actor"],
                                        state.opt_state["actor"], config.actor_lr, config.grad_clip,
                                        config.lr_decay_updates)
