@@ -2,11 +2,10 @@
 
 Both learners run on the same environment with flat `physical`+`laser`
 observations, the same number of environments, minibatch size and gradient
-updates per vectorized environment step; steps/s excludes compilation (brax: its
-own `training/sps` of the epochs after the first). Each runs on one device and,
+updates per vectorized environment step; steps/s excludes compilation (brax: the
+best `training/sps` of its epochs after the first; ours: the best of 3 windows). Each runs on one device and,
 where there are two, on two: our asynchronous loop (act on one, learn on the
-other; with and without simultaneous actor and critic updates, which brax SAC
-makes) and brax SAC split over both. The goal row compares the fastest of each.
+other) and brax SAC split over both. The goal row compares the faster of each.
 Our one-device training step is then split: the env step and the update, each
 timed alone.
 """
@@ -122,18 +121,12 @@ def learn_rows(args):
                                 updates_per_step=updates, steps=steps, hidden=256)
     rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}",
                  f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device"))
-    loops = {"one-device": ours}
+    ours_async = 0.0
     if two:
-        for simultaneous, key, note in (
-                (False, "train_env_steps_per_s_async",
-                 "the same, --asynchronous: acting on one device while learning on another"),
-                (True, "train_env_steps_per_s_async_simultaneous",
-                 "the same, also --simultaneous-updates (actor and critic gradients from one state, as brax SAC)")):
-            rate = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
-                                        updates_per_step=updates, steps=steps, hidden=256, asynchronous=True,
-                                        simultaneous_updates=simultaneous)
-            loops["asynchronous" + (" + simultaneous updates" if simultaneous else "")] = rate
-            rows.append((key, rate, None, "{:,.0f}", note))
+        ours_async = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
+                                          updates_per_step=updates, steps=steps, hidden=256, asynchronous=True)
+        rows.append(("train_env_steps_per_s_async", ours_async, None, "{:,.0f}",
+                     "the same, --asynchronous: acting on one device while learning on another"))
     parts = step_breakdown(train_lib.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
                                                        hidden=256), repeats=args.repeats)
     rows.append(("train_step_ms", 1e3 * num_envs / ours, None, "{:.2f}", f"one training step of {num_envs} envs"))
@@ -148,7 +141,7 @@ def learn_rows(args):
                      "the same on 2 devices (envs and minibatch split, gradients averaged)"))
     rows.append(("train_speedup_vs_brax_sac_sync", ours / max(sac), None, "{:.2f}x",
                  "one-device loop / brax SAC's faster row"))
-    which = max(loops, key=loops.get)
-    rows.append(("train_speedup_vs_brax_sac", loops[which] / max(sac), lambda v: v >= 1.5, "{:.2f}x",
-                 f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
+    which = "asynchronous" if ours_async > ours else "one-device"
+    rows.append(("train_speedup_vs_brax_sac", max(ours, ours_async) / max(sac), lambda v: v >= 1.5, "{:.2f}x",
+                 f"our faster loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
     return rows

@@ -911,7 +911,8 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
       when the run was stopped before its first checkpoint).
     on_chunk: optional hook called with the finished chunk count after each chunk (tests).
     record: written atomically to RUN/config.json once the inputs are checked (the CLI's
-      config_lib.run_record); None writes no config.json.
+      config_lib.run_record, with its preset's name). None: a new run records config_lib.run_record
+      with no preset name (so `mjx-racer eval RUN` and load_policy read it); a resume keeps its own.
     devices: D devices to split the envs, replay and minibatch over (None = all; see make_mesh).
       Under jax.distributed every process calls `run` alike and only process 0 writes run_dir.
   Returns:
@@ -921,6 +922,8 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
     losses, OSError when the run folder cannot be written.
   """
   t0 = time.time()
+  if record is None and not resume:
+    record = config_lib.run_record(config, track_json, "")
   track_key = json.dumps(track_json, sort_keys=True)
   trainer = make_trainer(config, track_key) if devices is None else make_trainer(config, track_key, devices)
   _connect_processes(trainer.layout.mesh)
@@ -1247,9 +1250,11 @@ def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
 
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
                algo: str = "ddpg", hidden: int = 200, devices: int = 1, asynchronous: bool = False,
-               simultaneous_updates: bool = False) -> float:
+               simultaneous_updates: bool = False, windows: int = 3) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
-  on `devices` devices, or acting and learning at the same time on two (asynchronous)."""
+  on `devices` devices, or acting and learning at the same time on two (asynchronous): the best of
+  `windows` back-to-back windows of about `steps` env steps each (brax SAC's rate in the bench is
+  likewise its best epoch after the first)."""
   config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden,
                              asynchronous, simultaneous_updates)
   chunks = max(1, config_lib.num_chunks(config) - 1)
@@ -1258,14 +1263,21 @@ def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_
     state = start_async(trainer.pipeline, trainer.init(seed_keys(config)))
     state = jax.block_until_ready(async_chunk(trainer.pipeline, *state, 0)[:3])  # compiles every piece
     state = jax.block_until_ready(async_chunk(trainer.pipeline, *state, 1)[:3])  # now with pending steps
+
+    def advance(state, c):
+      return async_chunk(trainer.pipeline, *state, c)[:3]
+    first = 2
+  else:
+    trainer, state = warm_trainer(config, devices)
+
+    def advance(carry, c):
+      return trainer.chunk(carry, jnp.int32(c))[0]
+    first = 1
+  best = 0.0
+  for w in range(windows):
     t = time.perf_counter()
-    for c in range(2, chunks + 2):
-      state = async_chunk(trainer.pipeline, *state, c)[:3]
+    for c in range(first + w * chunks, first + (w + 1) * chunks):
+      state = advance(state, c)
     jax.block_until_ready(state)
-    return chunks * config_lib.chunk_env_steps(config) / (time.perf_counter() - t)
-  trainer, carry = warm_trainer(config, devices)
-  t = time.perf_counter()
-  for c in range(1, chunks + 1):
-    carry, _ = trainer.chunk(carry, jnp.int32(c))
-  jax.block_until_ready(carry)
-  return chunks * config_lib.chunk_env_steps(config) / (time.perf_counter() - t)
+    best = max(best, chunks * config_lib.chunk_env_steps(config) / (time.perf_counter() - t))
+  return best

@@ -108,10 +108,10 @@ def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, caps
   np.testing.assert_allclose(again["eval_return"][0], best.evaluation["eval_return"], rtol=1e-5)
   with pytest.raises(ValueError, match="which"):
     load_policy(run_dir, which="first")
-  never = dataclasses.replace(SHORT, eval_every=0)
+  never = dataclasses.replace(SHORT, eval_every=0)  # and no record: train.run writes config.json itself
   with pytest.raises(ValueError, match="best checkpoint"):
-    load_policy(_train(tmp_path, "never", never, record=config_lib.run_record(never, TRACK, "smoke"))[0],
-                which="best")
+    load_policy(_train(tmp_path, "never", never)[0], which="best")
+  assert train.read_run(str(tmp_path / "never"))[:2] == (never, TRACK)
 
 
 def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
