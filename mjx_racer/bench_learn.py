@@ -3,9 +3,11 @@
 Both learners run on the same environment with flat `physical`+`laser`
 observations, the same number of environments, minibatch size and gradient
 updates per vectorized environment step; steps/s excludes compilation (brax: the
-best `training/sps` of its epochs after the first; ours: the best of 3 windows). Each runs on one device and,
-where there are two, on two: our asynchronous loop (act on one, learn on the
-other) and brax SAC split over both. The goal row compares the faster of each.
+best `training/sps` of its epochs after the first; ours: the best of 3 windows),
+and each is the best of LEARN_ROUNDS runs made in turns with the others. Each runs
+on one device and, where there are two, on two: our asynchronous loop (act on one,
+learn on the other; with and without simultaneous actor and critic updates, which
+brax SAC makes) and brax SAC split over both. The goal row compares the fastest of each.
 Our one-device training step is then split: the env step and the update, each
 timed alone.
 """
@@ -20,6 +22,8 @@ import jax.numpy as jnp
 from brax.envs.base import Wrapper
 
 FLAT_SENSORS = ("physical", "laser")
+LEARN_ROUNDS = 2
+"""Each learner is timed this many times, in turns with the others; its best is kept."""
 
 
 class FlatObsWrapper(Wrapper):
@@ -117,31 +121,44 @@ def learn_rows(args):
     rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}", "all sensors; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
     two = jax.local_device_count() >= 2
-    ours = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
-                                updates_per_step=updates, steps=steps, hidden=256)
-    rows.append(("train_env_steps_per_s", ours, None, "{:,.0f}",
-                 f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device"))
-    ours_async = 0.0
-    if two:
-        ours_async = train_lib.throughput(args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch,
-                                          updates_per_step=updates, steps=steps, hidden=256, asynchronous=True)
-        rows.append(("train_env_steps_per_s_async", ours_async, None, "{:,.0f}",
-                     "the same, --asynchronous: acting on one device while learning on another"))
+    loops = {"one-device": dict(),  # name: throughput options
+             **({"asynchronous": dict(asynchronous=True),
+                 "asynchronous + simultaneous updates": dict(asynchronous=True, simultaneous_updates=True)}
+                if two else {})}
+    sac_devices = (1, 2) if two else (1,)
+    ours, sac = dict.fromkeys(loops, 0.0), dict.fromkeys(sac_devices, 0.0)
+    for _ in range(LEARN_ROUNDS):  # in turns, so that a slow spell of the machine hits both sides
+        for name, options in loops.items():
+            ours[name] = max(ours[name], train_lib.throughput(
+                args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch, updates_per_step=updates,
+                steps=steps, hidden=256, **options))
+        for d in sac_devices:
+            sac[d] = max(sac[d], brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=d))
+    notes = {"one-device": f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device",
+             "asynchronous": "the same, --asynchronous: acting on one device while learning on another",
+             "asynchronous + simultaneous updates":
+                 "the same, also --simultaneous-updates (actor and critic gradients from one state, as brax SAC)"}
+    keys = {"one-device": "train_env_steps_per_s", "asynchronous": "train_env_steps_per_s_async",
+            "asynchronous + simultaneous updates": "train_env_steps_per_s_async_simultaneous"}
+    rows += [(keys[name], rate, None, "{:,.0f}", notes[name]) for name, rate in ours.items()]
     parts = step_breakdown(train_lib.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
                                                        hidden=256), repeats=args.repeats)
-    rows.append(("train_step_ms", 1e3 * num_envs / ours, None, "{:.2f}", f"one training step of {num_envs} envs"))
+    rows.append(("train_step_ms", 1e3 * num_envs / ours["one-device"], None, "{:.2f}",
+                 f"one training step of {num_envs} envs"))
     rows.append(("train_env_step_ms", parts["env"], None, "{:.2f}", f"of which: {num_envs} env steps alone"))
     rows.append(("train_update_ms", parts["update"], None, "{:.2f}", f"of which: one update (batch {batch}) alone"))
-    sac = [brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000)]
-    rows.append(("brax_sac_env_steps_per_s", sac[0], None, "{:,.0f}",
+    rows.append(("brax_sac_env_steps_per_s", sac[1], None, "{:,.0f}",
                  "brax defaults (2x256), same env, envs, batch, U, one device"))
     if two:
-        sac.append(brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=2))
-        rows.append(("brax_sac_env_steps_per_s_2dev", sac[1], None, "{:,.0f}",
+        rows.append(("brax_sac_env_steps_per_s_2dev", sac[2], None, "{:,.0f}",
                      "the same on 2 devices (envs and minibatch split, gradients averaged)"))
-    rows.append(("train_speedup_vs_brax_sac_sync", ours / max(sac), None, "{:.2f}x",
+    best_sac = max(sac.values())
+    rows.append(("train_speedup_vs_brax_sac_sync", ours["one-device"] / best_sac, None, "{:.2f}x",
                  "one-device loop / brax SAC's faster row"))
-    which = "asynchronous" if ours_async > ours else "one-device"
-    rows.append(("train_speedup_vs_brax_sac", max(ours, ours_async) / max(sac), lambda v: v >= 1.5, "{:.2f}x",
-                 f"our faster loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
+    if two:
+        rows.append(("train_speedup_vs_brax_sac_async", ours["asynchronous"] / best_sac, None, "{:.2f}x",
+                     "asynchronous loop (the default sequential updates) / brax SAC's faster row"))
+    which = max(ours, key=ours.get)
+    rows.append(("train_speedup_vs_brax_sac", ours[which] / best_sac, lambda v: v >= 1.5, "{:.2f}x",
+                 f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
     return rows
