@@ -216,7 +216,8 @@ def variant_of(name: str) -> str:
 
 def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
     """The validated TrainConfig of a run."""
-    overrides = dict(profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds)
+    overrides = dict(profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds,
+                     stop_when_lapped=False)  # the training curves cover the whole budget
     overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
     if spec.variant == "sd-aux":
         overrides["aux_weight"] = profile.aux_weight

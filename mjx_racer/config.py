@@ -44,6 +44,10 @@ class TrainConfig:
   track's start, the others from random centerline points (seeded, the same at every evaluation).
   The eval_* metrics are their means (eval_lap_time: over the episodes that lapped) and pick
   best.npz; 1 = the fixed-start episode alone."""
+  stop_when_lapped: bool = False
+  """Beyond the paper: stop the run (with a checkpoint, exit status 0) at the first evaluation in
+  which every episode of every seed drove a full lap, so that its last checkpoint is a policy that
+  laps; False = always train `steps` env steps."""
   agent: AgentConfig = AgentConfig(algo="ddpg", dropout="sensor")
   """Agent hyper-parameters; `agent.batch_size` is the minibatch size of every update."""
   num_envs: int = 16
@@ -134,6 +138,9 @@ class TrainConfig:
     _check(not self.brake_anneal or self.noise_start > 0, "brake_anneal",
            "False when noise_start is 0 (it scales brake_prob by noise_scale / noise_start)", self.brake_anneal)
     _check(isinstance(self.asynchronous, bool), "asynchronous", "True or False", self.asynchronous)
+    _check(isinstance(self.stop_when_lapped, bool), "stop_when_lapped", "True or False", self.stop_when_lapped)
+    _check(not self.stop_when_lapped or self.eval_every > 0, "stop_when_lapped",
+           "False when eval_every is 0 (it stops at an evaluation)", self.stop_when_lapped)
     try:
       env_lib.EnvConfig(**env_options(self)).validate()
     except ValueError as e:
@@ -201,7 +208,7 @@ CPU_DEFAULT = TrainConfig(
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
     chunk_steps=100, log_every=8_000, eval_every=16_000, eval_episodes=8, checkpoint_every=32_000,
     noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1,
-    brake_anneal=True)
+    brake_anneal=True, stop_when_lapped=True)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
 Sensor Dropout masks the actor only (critic_dropout=False); the pre-tanh penalty of 1e-2 and
@@ -219,7 +226,10 @@ runs, with batch statistics it did not in any of five (README). Each evaluation 
 deterministic episodes (the track's start and 7 random starts) every 16k env steps, and best.npz
 is the one with the most laps on average: on the same 3 seed-runs (without brake_anneal) this picked
 checkpoints that lapped from 7 of 24 held-out random starts, against 1 of 24 with one fixed-start
-episode every 32k; with both, 20 of 24 (README)."""
+episode every 32k; with both, 20 of 24 (README). The run stops at the first evaluation in which
+all 8 episodes of every seed lap (stop_when_lapped, beyond the paper): the evaluations peak at
+48k-96k env steps and fall back by 160k in every run so far, so that the last checkpoint of a full
+run does not lap (README)."""
 
 CPU_NAF = dataclasses.replace(
     CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
@@ -281,7 +291,7 @@ def _sensor_tuple(sensors) -> tuple:
 
 
 # --- JSON round trip ---------------------------------------------------------------
-_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "agent.lr_decay_updates", "agent.simultaneous_updates")
+_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "stop_when_lapped", "agent.lr_decay_updates", "agent.simultaneous_updates")
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'
 cached runs of earlier runs stay valid (from_dict fills the default back in)."""

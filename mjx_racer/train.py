@@ -135,7 +135,8 @@ class Trainer:
   Attributes:
     init: keys (K, 2) -> Carry with leading K, laid out on the mesh.
     chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
-    evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps}: (K,).
+    evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps,
+      eval_lapped}: (K,) (make_evaluate).
     agent, env, eval_env: the built objects.
     layout: the device mesh and where each Carry leaf lies on it (asynchronous: the learner's device).
     pipeline: the asynchronous run's pieces (config.asynchronous), else None.
@@ -599,7 +600,9 @@ def episode_means(out: dict) -> dict:
 
 def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   """TrainState -> eval metrics of config.eval_episodes deterministic episodes (no noise, all sensors):
-  the first from the fixed start of eval_env, the others from random starts of random_env (PRNGKey(1))."""
+  the first from the fixed start of eval_env, the others from random starts of random_env (PRNGKey(1)).
+  Besides the logged eval_* means, `eval_lapped` is the fraction of the episodes that drove a lap
+  (stop_when_lapped reads it; it is not logged)."""
   full = jnp.ones((len(config.sensors),), bool)
   extra = config.eval_episodes - 1
   if extra and random_env is None:
@@ -634,8 +637,10 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
 
   def evaluate(train_state: TrainState) -> dict:
     if not extra:
-      return episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
-    return episode_means(episodes(train_state))
+      out = episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
+      return dict(out, eval_lapped=(out["eval_lap_time"] > 0).astype(jnp.float32))
+    out = episodes(train_state)
+    return dict(episode_means(out), eval_lapped=jnp.mean((out["eval_lap_time"] > 0).astype(jnp.float32)))
 
   evaluate.starts, evaluate.episodes = starts, episodes  # leading axis eval_episodes (tests)
   return evaluate
@@ -973,7 +978,7 @@ def _loop(config, trainer, carry, start, logger, meta, best, ckpt_path, saved, o
       if host.checkpoint_due(c, stop):
         host.save(c, carry)
       if stop:
-        return INTERRUPTED
+        return INTERRUPTED if stop == "interrupted" else 0
   return 0
 
 
@@ -995,7 +1000,7 @@ def _loop_async(config, trainer, carry, start, logger, meta, best, ckpt_path, sa
         learner, pending = pipe.insert_chunk(learner, pending), None
         host.save(c, join_parts(actor, learner))
       if stop:
-        return INTERRUPTED
+        return INTERRUPTED if stop == "interrupted" else 0
   return 0
 
 
@@ -1033,18 +1038,21 @@ class _HostSteps:
     self.total, self.per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
     self.rate_t, self.rate_steps = time.time(), start * self.per_chunk
 
-  def after_chunk(self, c: int, summary: dict, trainer: Trainer, train_state: Callable) -> bool:
-    """Checks, logs and evaluates chunk c (train_state() = the state to evaluate); True = stop now."""
+  def after_chunk(self, c: int, summary: dict, trainer: Trainer, train_state: Callable) -> str | None:
+    """Checks, logs and evaluates chunk c (train_state() = the state to evaluate). Returns None to go
+    on, or why to stop now: "interrupted" (SIGINT) or "lapped" (stop_when_lapped)."""
     config, logger = self.config, self.logger
     before, after, last = c * self.per_chunk, (c + 1) * self.per_chunk, c + 1 == self.total
     _check_finite(summary, before, after, self.saved)
     logger.add_chunk(summary)
+    lapped = False
     if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
       state = train_state()
       result = jax.device_get(trainer.evaluate(state))
+      lapped = bool(np.all(result.pop("eval_lapped") >= 1.0)) and config.stop_when_lapped and not last
       logger.add_eval(result)
       self.best.add(result, state, after)
-    if config_lib.crossed(config.log_every, before, after) or last:
+    if config_lib.crossed(config.log_every, before, after) or last or lapped:
       logger.write_rows(after)
     now = time.time()
     logger.progress(after, (after - self.rate_steps) * config.seeds / max(now - self.rate_t, 1e-9),
@@ -1052,11 +1060,16 @@ class _HostSteps:
     self.rate_t, self.rate_steps = now, after
     if self.on_chunk is not None:
       self.on_chunk(c + 1)
-    return _any_process(self.sigint.raised)
+    if _any_process(self.sigint.raised):
+      return "interrupted"
+    if lapped and jax.process_index() == 0:
+      print(f"\nstopping at {after:,} env steps: every evaluation episode of every seed drove a lap "
+            "(stop_when_lapped); the last checkpoint is this policy", file=sys.stderr, flush=True)
+    return "lapped" if lapped else None
 
-  def checkpoint_due(self, c: int, stop: bool) -> bool:
+  def checkpoint_due(self, c: int, stop: str | None) -> bool:
     before, after = c * self.per_chunk, (c + 1) * self.per_chunk
-    return config_lib.crossed(self.config.checkpoint_every, before, after) or c + 1 == self.total or stop
+    return config_lib.crossed(self.config.checkpoint_every, before, after) or c + 1 == self.total or stop is not None
 
   def save(self, c: int, carry: Carry) -> None:
     after = (c + 1) * self.per_chunk
@@ -1101,6 +1114,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--eval-episodes", type=int, metavar="E",
                       help="beyond the paper: deterministic episodes per evaluation (the fixed start, then random "
                            "starts); their means pick best.npz (default: the preset's)")
+  parser.add_argument("--stop-when-lapped", action=argparse.BooleanOptionalAction, default=None,
+                      help="beyond the paper: stop at the first evaluation in which every episode of every seed "
+                           "laps (cpu-default and cpu-naf do)")
   parser.add_argument("--eval-every", type=int, metavar="N", help="env steps between evaluations (0 = never)")
   parser.add_argument("--track", help="shipped track name or track JSON path")
   parser.add_argument("--steps", type=int, help="env steps per seed, summed over envs")
@@ -1120,7 +1136,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 _OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "lr_decay_updates", "n_step", "start_speed_max",
-              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "simultaneous_updates", "target_noise", "target_batch_stats", "asynchronous", "eval_episodes", "eval_every", "track", "steps", "num_envs",
+              "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "simultaneous_updates", "target_noise", "target_batch_stats", "asynchronous", "stop_when_lapped", "eval_episodes", "eval_every", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
 

@@ -114,6 +114,32 @@ def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, caps
   assert train.read_run(str(tmp_path / "never"))[:2] == (never, TRACK)
 
 
+def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episode_lapped(tmp_path, monkeypatch,
+                                                                                          capsys):
+  """The real loop and trainer; only the evaluation's eval_lapped is set (the tiny track's short runs
+  never lap): from the second evaluation on it reports every episode lapped, so the run stops there."""
+  from mjx_racer import checkpoint
+  config = dataclasses.replace(SHORT, steps=4_800, stop_when_lapped=True)
+  real = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  calls = []
+
+  def evaluate(state):
+    result = dict(real.evaluate(state))
+    calls.append(float(result["eval_lapped"][0]))  # the real fraction (this policy: no episode laps)
+    result["eval_lapped"] = jnp.full_like(result["eval_lapped"], 1.0 if len(calls) >= 2 else 0.0)
+    return result
+
+  monkeypatch.setattr(train, "make_trainer", lambda *a, **k: dataclasses.replace(real, evaluate=evaluate))
+  run_dir, status = _train(tmp_path, "stop", config)
+  assert status == 0 and calls == [0.0, 0.0]  # stopped at the second of three evaluations
+  rows = _rows(run_dir)
+  assert int(rows[-1]["env_steps"]) == 3_200 and rows[-1]["eval_return"] != ""
+  assert "stopping at 3,200 env steps" in capsys.readouterr().err
+  assert checkpoint.read_manifest(os.path.join(run_dir, "checkpoint.npz"))["meta"]["env_steps"] == 3_200
+  with pytest.raises(ValueError, match="stop_when_lapped"):
+    config_lib.resolve("smoke", stop_when_lapped=True, eval_every=0)
+
+
 def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
   meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
   state = lambda a, b: {"w": np.array([[a, a], [b, b]], np.float32)}  # two seeds
@@ -191,7 +217,8 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
 
 
 @pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8), ("lr_decay_updates", 500),
-                                          ("simultaneous_updates", True)])
+                                          ("simultaneous_updates", True),
+                                          ("stop_when_lapped", True)])
 def test_later_fields_are_recorded_only_when_set(field, value):
   where = (lambda d: d["agent"]) if field in config_lib.AGENT_FIELDS else (lambda d: d)
   record = config_lib.to_dict(config_lib.SMOKE)
@@ -220,6 +247,7 @@ def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics()
   assert np.ptp(per_episode["eval_return"]) > 0  # the episodes differ, so the mean is not any one of them
   for name in ("eval_return", "eval_laps", "eval_progress", "eval_steps"):
     np.testing.assert_allclose(summary[name], np.mean(per_episode[name]), rtol=1e-5, err_msg=name)
+  assert summary["eval_lapped"] == np.mean(per_episode["eval_lap_time"] > 0)  # what stop_when_lapped reads
   with pytest.raises(ValueError, match="random_env"):
     train.make_evaluate(config, trainer.agent, trainer.eval_env)
 
@@ -244,6 +272,7 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
     (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
     (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes"),
     (dict(lr_decay_updates=-1), "lr_decay_updates"), (dict(simultaneous_updates=1), "simultaneous_updates"),
+    (dict(stop_when_lapped=1), "stop_when_lapped"),
     (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
