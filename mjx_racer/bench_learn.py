@@ -121,26 +121,25 @@ def learn_rows(args):
     rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}", "all sensors; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
     two = jax.local_device_count() >= 2
-    loops = {"one-device": dict(),  # name: throughput options
-             **({"asynchronous": dict(asynchronous=True),
-                 "asynchronous + simultaneous updates": dict(asynchronous=True, simultaneous_updates=True)}
-                if two else {})}
+    loops = [  # (name, row key, throughput options, note); the asynchronous ones need two devices
+        ("one-device", "train_env_steps_per_s", {},
+         f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device"),
+        ("asynchronous", "train_env_steps_per_s_async", dict(asynchronous=True),
+         "the same, --asynchronous: acting on one device while learning on another"),
+        ("asynchronous + simultaneous updates", "train_env_steps_per_s_async_simultaneous",
+         dict(asynchronous=True, simultaneous_updates=True),
+         "the same, also --simultaneous-updates (actor and critic gradients from one state, as brax SAC)"),
+    ][:3 if two else 1]
     sac_devices = (1, 2) if two else (1,)
-    ours, sac = dict.fromkeys(loops, 0.0), dict.fromkeys(sac_devices, 0.0)
+    ours, sac = {name: 0.0 for name, *_ in loops}, dict.fromkeys(sac_devices, 0.0)
     for _ in range(LEARN_ROUNDS):  # in turns, so that a slow spell of the machine hits both sides
-        for name, options in loops.items():
+        for name, _, options, _ in loops:
             ours[name] = max(ours[name], train_lib.throughput(
                 args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch, updates_per_step=updates,
                 steps=steps, hidden=256, **options))
         for d in sac_devices:
             sac[d] = max(sac[d], brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=d))
-    notes = {"one-device": f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device",
-             "asynchronous": "the same, --asynchronous: acting on one device while learning on another",
-             "asynchronous + simultaneous updates":
-                 "the same, also --simultaneous-updates (actor and critic gradients from one state, as brax SAC)"}
-    keys = {"one-device": "train_env_steps_per_s", "asynchronous": "train_env_steps_per_s_async",
-            "asynchronous + simultaneous updates": "train_env_steps_per_s_async_simultaneous"}
-    rows += [(keys[name], rate, None, "{:,.0f}", notes[name]) for name, rate in ours.items()]
+    rows += [(key, ours[name], None, "{:,.0f}", note) for name, key, _, note in loops]
     parts = step_breakdown(train_lib.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
                                                        hidden=256), repeats=args.repeats)
     rows.append(("train_step_ms", 1e3 * num_envs / ours["one-device"], None, "{:.2f}",

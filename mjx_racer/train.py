@@ -601,8 +601,8 @@ def episode_means(out: dict) -> dict:
 def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   """TrainState -> eval metrics of config.eval_episodes deterministic episodes (no noise, all sensors):
   the first from the fixed start of eval_env, the others from random starts of random_env (PRNGKey(1)).
-  Besides the logged eval_* means, `eval_lapped` is the fraction of the episodes that drove a lap
-  (stop_when_lapped reads it; it is not logged)."""
+  Besides the logged eval_* means, `eval_lapped` (1 for an episode that drove a lap, else 0; its
+  mean over the episodes is the fraction that lapped) is what stop_when_lapped reads; it is not logged."""
   full = jnp.ones((len(config.sensors),), bool)
   extra = config.eval_episodes - 1
   if extra and random_env is None:
@@ -623,7 +623,7 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
     (state, _, ret, first_lap), alive = jax.lax.scan(eval_step, init, None, length=config.eval_max_steps)
     return dict(eval_return=ret, eval_laps=state.pipeline_state.laps.astype(jnp.float32),
                 eval_lap_time=first_lap, eval_progress=state.pipeline_state.progress,
-                eval_steps=jnp.sum(alive))
+                eval_steps=jnp.sum(alive), eval_lapped=(first_lap > 0).astype(jnp.float32))
 
   def starts() -> State:
     fixed = jax.tree_util.tree_map(lambda x: x[None], eval_env.reset(jax.random.PRNGKey(0)))
@@ -637,10 +637,8 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
 
   def evaluate(train_state: TrainState) -> dict:
     if not extra:
-      out = episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
-      return dict(out, eval_lapped=(out["eval_lap_time"] > 0).astype(jnp.float32))
-    out = episodes(train_state)
-    return dict(episode_means(out), eval_lapped=jnp.mean((out["eval_lap_time"] > 0).astype(jnp.float32)))
+      return episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
+    return episode_means(episodes(train_state))
 
   evaluate.starts, evaluate.episodes = starts, episodes  # leading axis eval_episodes (tests)
   return evaluate
@@ -1247,14 +1245,15 @@ def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
 
 def throughput_config(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
                       algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False,
-                      simultaneous_updates: bool = False) -> config_lib.TrainConfig:
-  """The config `throughput` times: learning from the first vectorized step, Sensor Dropout, no aux loss."""
+                      **overrides) -> config_lib.TrainConfig:
+  """The config `throughput` times: learning from the first vectorized step, Sensor Dropout, no aux loss;
+  `overrides`: further config fields (config_lib.resolve), e.g. simultaneous_updates=True."""
   return config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
                             batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
                             steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
                             buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
                             dropout="sensor", aux_weight=0.0, hidden=hidden, asynchronous=asynchronous,
-                            simultaneous_updates=simultaneous_updates)
+                            **overrides)
 
 
 def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
@@ -1266,13 +1265,13 @@ def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
 
 def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
                algo: str = "ddpg", hidden: int = 200, devices: int = 1, asynchronous: bool = False,
-               simultaneous_updates: bool = False, windows: int = 3) -> float:
+               windows: int = 3, **overrides) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
   on `devices` devices, or acting and learning at the same time on two (asynchronous): the best of
   `windows` back-to-back windows of about `steps` env steps each (brax SAC's rate in the bench is
-  likewise its best epoch after the first)."""
+  likewise its best epoch after the first); `overrides` as in throughput_config."""
   config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden,
-                             asynchronous, simultaneous_updates)
+                             asynchronous, **overrides)
   chunks = max(1, config_lib.num_chunks(config) - 1)
   if asynchronous:
     trainer = make_trainer(config, json.dumps(load_track(config.track).to_json(), sort_keys=True))

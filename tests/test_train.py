@@ -136,8 +136,6 @@ def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episo
   assert int(rows[-1]["env_steps"]) == 3_200 and rows[-1]["eval_return"] != ""
   assert "stopping at 3,200 env steps" in capsys.readouterr().err
   assert checkpoint.read_manifest(os.path.join(run_dir, "checkpoint.npz"))["meta"]["env_steps"] == 3_200
-  with pytest.raises(ValueError, match="stop_when_lapped"):
-    config_lib.resolve("smoke", stop_when_lapped=True, eval_every=0)
 
 
 def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
@@ -272,7 +270,7 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
     (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
     (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes"),
     (dict(lr_decay_updates=-1), "lr_decay_updates"), (dict(simultaneous_updates=1), "simultaneous_updates"),
-    (dict(stop_when_lapped=1), "stop_when_lapped"),
+    (dict(stop_when_lapped=1), "stop_when_lapped"), (dict(stop_when_lapped=True, eval_every=0), "stop_when_lapped"),
     (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates")])
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
