@@ -4,6 +4,8 @@ multimodal ones without and with Sensor Dropout, from each run's metrics.csv.
 The curve is the training episode return (mean over envs of each env's last finished
 episode), mean and spread over seeds at each logging step. 'Convergence' is compared by
 the mean of that curve over training (area under the curve); 'final' is its last point.
+A second table lists each seed's deterministic evaluations (the `eval_*` columns): the best
+one (by return, the one `best.npz` holds), the last one, and how many had an episode that lapped.
 """
 
 from __future__ import annotations
@@ -36,6 +38,60 @@ def summary(c: dict) -> dict:
     final = finite[-1] if finite else float("nan")
     last_std = next((s for m, s in zip(reversed(c["mean"]), reversed(c["std"])) if np.isfinite(m)), float("nan"))
     return {"final": final, "final_std": last_std, "auc": float(np.mean(finite)) if finite else float("nan")}
+
+
+EVAL_COLUMNS = (("env_steps", "env_steps"), ("return", "eval_return"), ("progress", "eval_progress"),
+                ("laps", "eval_laps"), ("lap_time", "eval_lap_time"))
+
+
+def _eval_point(row: dict) -> dict:
+    return {key: float(row[column]) for key, column in EVAL_COLUMNS}
+
+
+def evaluations(rows: list) -> dict:
+    """Per seed (str), the run's deterministic evaluations: {'count', 'lapping', 'best', 'last'}.
+
+    'best' (highest eval_return, as best.npz) and 'last' are {'env_steps', 'return', 'progress',
+    'laps', 'lap_time'}, with laps the mean over the evaluation's episodes; 'lapping' counts the
+    evaluations in which at least one episode lapped. Seeds without an evaluation are left out.
+    """
+    out = {}
+    for seed in sorted({int(r["seed"]) for r in rows}):
+        ev = [r for r in rows if int(r["seed"]) == seed and np.isfinite(r["eval_return"])]
+        if not ev:
+            continue
+        best = max(ev, key=lambda r: r["eval_return"])
+        out[str(seed)] = {"count": len(ev), "lapping": int(sum(r["eval_laps"] > 0 for r in ev)),
+                          "best": _eval_point(best), "last": _eval_point(ev[-1])}
+    return out
+
+
+def _eval_cell(point: dict, steps: bool) -> str:
+    text = f"{point['progress']:,.0f}"
+    if point["laps"] > 0:
+        text += f" ({point['laps']:.3g} laps/ep)"
+    return text + (f" at {point['env_steps'] / 1000:g}k" if steps else "")
+
+
+def evaluation_table(evals: dict) -> str:
+    """Markdown: per run, each seed's best and last evaluation and its lapping evaluations."""
+    rows = []
+    for name, by_seed in evals.items():
+        seeds = list(by_seed.values())
+        if not seeds:
+            rows.append([name, "no evaluation", "", ""])
+            continue
+        rows.append([name, ", ".join(_eval_cell(s["best"], True) for s in seeds),
+                     ", ".join(_eval_cell(s["last"], False) for s in seeds),
+                     ", ".join(f"{s['lapping']}/{s['count']}" for s in seeds)])
+    seeds = [s for by_seed in evals.values() for s in by_seed.values()]
+    note = (f"Over all runs: the best evaluation has a lapping episode in {sum(s['best']['laps'] > 0 for s in seeds)} "
+            f"of {len(seeds)} seeds, the last in {sum(s['last']['laps'] > 0 for s in seeds)}. The other experiments use "
+            "each seed's last checkpoint." if seeds else
+            "This profile's runs do not evaluate during training.")
+    headers = ["run", "best evaluation per seed: mean progress in m (mean laps per episode)",
+               "last evaluation per seed", "evaluations with a lapping episode, per seed"]
+    return common.md_table(headers, rows) + "\n\n" + note
 
 
 def label(spec: common.RunSpec) -> str:
@@ -82,9 +138,11 @@ def main(profile: common.Profile, results: str) -> dict:
     rows = [[n, label(specs[n]), common.fmt(stats[n]["final"], stats[n]["final_std"]), common.fmt(stats[n]["auc"])]
             for n in specs]
     headers = ["run", "policy", "final return (mean ± std over seeds)", "mean return over training"]
-    body = common.md_table(headers, rows)
+    evals = {name: evaluations(common.read_metrics(results, name)) for name in specs}
+    body = (common.md_table(headers, rows) + "\n\n### Deterministic evaluations during training\n\n"
+            + evaluation_table(evals))
     return common.finish(results, STEM, 1, TITLE, profile, body, claims_for(stats, profile), [png], curves=curves,
-                         summary=stats)
+                         summary=stats, evaluations=evals)
 
 
 if __name__ == "__main__":

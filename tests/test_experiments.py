@@ -86,6 +86,7 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
 def test_numbers_are_sane(results):
     curves = _json(results, "01_training_curves")["curves"]
     assert set(curves) == set(common.run_specs(common.QUICK))
+    assert _json(results, "01_training_curves")["evaluations"] == {name: {} for name in curves}  # eval_every=0
     for c in curves.values():
         assert len(c["steps"]) == 4 and c["steps"] == sorted(c["steps"])
     t1 = _json(results, "02_noise_robustness")["results"]["ddpg"]["rows"]
@@ -174,6 +175,30 @@ def test_narrow_keeps_only_the_asked_runs_and_seeds():
             common.narrow(common.FULL, **bad)
     with pytest.raises(SystemExit, match="algos"):
         run_all.main(["--profile", "quick", "--algos", "sac", "--report-only"])
+
+
+def test_training_evaluations_pick_each_seeds_best_and_last_and_count_the_lapping_ones():
+    curves = importlib.import_module("experiments.01_training_curves")
+    nan = float("nan")
+
+    def row(seed, steps, ret=nan, laps=nan, progress=nan):
+        return dict(seed=float(seed), env_steps=float(steps), eval_return=ret, eval_laps=laps, eval_progress=progress,
+                    eval_lap_time=120.0 if laps > 0 else 0.0)
+
+    rows = [row(0, 100), row(1, 100),  # a logging row without an evaluation
+            row(0, 200, 50.0, 0.0, 400.0), row(1, 200, 900.0, 0.5, 2100.0),
+            row(0, 400, 700.0, 1.25, 3600.0), row(1, 400, 10.0, 0.0, 2500.0), row(2, 100)]  # best by return, not by progress
+    evals = curves.evaluations(rows)
+    assert set(evals) == {"0", "1"}  # seed 2 never evaluated
+    assert evals["0"]["count"] == 2 and evals["0"]["lapping"] == 1
+    assert evals["0"]["best"] == evals["0"]["last"] == dict(env_steps=400.0, **{"return": 700.0}, progress=3600.0,
+                                                           laps=1.25, lap_time=120.0)
+    assert evals["1"]["best"]["env_steps"] == 200.0 and evals["1"]["last"]["progress"] == 2500.0
+    table = curves.evaluation_table({"run-a": evals, "run-b": {}})
+    assert "| run-a | 3,600 (1.25 laps/ep) at 0.4k, 2,100 (0.5 laps/ep) at 0.2k | 3,600 (1.25 laps/ep), 2,500 | 1/2, 1/2 |" \
+        in table
+    assert "| run-b | no evaluation |" in table
+    assert "lapping episode in 2 of 2 seeds, the last in 1." in table
 
 
 def test_metric_helpers():
