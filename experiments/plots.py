@@ -63,6 +63,8 @@ def line_panels(path: str, panels: Sequence[dict], xlabel: str, ylabel: str, tit
     """Line plots; a series is {'label', 'x', 'y', optional 'err'} (shaded +- err)."""
     if backend() == "pillow":
         return _pillow(path, panels, title, _draw_lines, xlabel, ylabel)
+    from matplotlib import ticker
+
     plt, fig, axes = _figure(len(panels), title)
     for ax, panel in zip(axes, panels):
         for s in panel["series"]:
@@ -72,6 +74,7 @@ def line_panels(path: str, panels: Sequence[dict], xlabel: str, ylabel: str, tit
                 err = np.asarray(s["err"], float)
                 ax.fill_between(x, y - err, y + err, alpha=0.2)
         ax.set(title=panel["title"], xlabel=xlabel, ylabel=ylabel)
+        ax.xaxis.set_major_formatter(ticker.EngFormatter(sep=""))  # 100k, not 100000 running into its neighbours
         ax.legend(fontsize=7)
     return _save(plt, fig, path)
 
