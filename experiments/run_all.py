@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -88,12 +89,28 @@ def _demote(markdown: str) -> str:
     return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
 
 
+def training_seconds(profile: common.Profile, results: str) -> tuple:
+    """(seconds, runs): the summed training wall time of the profile's runs that have a metrics.csv,
+    each run's last `wall_time_s` (it counts on across resumes), whichever pass trained them."""
+    total, runs = 0.0, 0
+    for name in common.run_specs(profile):
+        if os.path.isfile(os.path.join(common.run_dir(results, name), "metrics.csv")):
+            times = [r["wall_time_s"] for r in common.read_metrics(results, name) if math.isfinite(r["wall_time_s"])]
+            total, runs = total + (times[-1] if times else 0.0), runs + 1
+    return total, runs
+
+
 def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
     """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
+    trained_s, runs = training_seconds(profile, results)
     lines = ["# Sensor Dropout experiments: our numbers beside the paper's", "",
              f"Profile {common.profile_label(profile)}, commit `{_commit()}`, "
              f"written {time.strftime('%Y-%m-%d %H:%M')}, "
-             f"{wall_s / 60:.1f} min for this pass; figures drawn with {plots.backend()}.", ""]
+             f"{wall_s / 60:.1f} min for this pass (a pass trains only the runs it does not find, and "
+             "reuses cached sweeps); "
+             f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
+             "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
+             "side with `--jobs` overlap in time).", ""]
     if profile.name == "quick":
         lines += ["> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
                   "circuits). These numbers only show that the pipeline works end to end; they mean nothing "

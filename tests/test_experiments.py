@@ -5,6 +5,7 @@ results folder (a few minutes on 2 CPU cores with a warm JAX compilation cache);
 test then checks what it wrote. Small pure helpers are tested directly.
 """
 
+import csv
 import importlib
 import json
 import os
@@ -74,6 +75,13 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
     with open(os.path.join(results, "REPORT.md")) as f:
         report = f.read()
     assert "Quick profile" in report and "mean nothing" in report
+    seconds, runs = run_all.training_seconds(common.QUICK, results)
+    last_rows = []
+    for name in common.run_specs(common.QUICK):
+        with open(os.path.join(common.run_dir(results, name), "metrics.csv")) as f:
+            last_rows.append(list(csv.DictReader(f))[-1])
+    assert runs == len(last_rows) == 9 and seconds == pytest.approx(sum(float(r["wall_time_s"]) for r in last_rows))
+    assert f"The 9 run(s) trained for {seconds / 60:.1f} min in all" in report
     assert "FAILED" not in report and "not run" not in report
     for number, stem, _ in run_all.EXPERIMENTS:
         assert f"Experiment {number} (" in report
