@@ -118,8 +118,9 @@ FULL = Profile(
     naf_preset="cpu-naf", train=(("track", "training"),), seeds=3, uni_algos=("ddpg", "naf"),
     multi_variants=tuple((algo, ("none", "dropout", "sd", "sd-aux", "sd2")) for algo in ("ddpg", "naf")),
     aux_weight=0.1, eval_episodes=5, eval_max_steps=1500, noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
-    reference_episodes=6, reference_steps=400, meta_updates=3000, meta_batch=64, jobs=1)
-"""The training / testing circuits, 3 seeds, cpu-default budgets (hours on a 2-core CPU)."""
+    reference_episodes=6, reference_steps=400, meta_updates=3000, meta_batch=64, jobs=2)
+"""The training / testing circuits, 3 seeds, cpu-default budgets (hours on a 2-core CPU). Two runs train
+side by side, as in every full pass measured (2 cores, 23 GB of memory)."""
 
 PROFILES = {"quick": QUICK, "full": FULL}
 
