@@ -5,7 +5,8 @@ The curve is the training episode return (mean over envs of each env's last fini
 episode), mean and spread over seeds at each logging step. 'Convergence' is compared by
 the mean of that curve over training (area under the curve); 'final' is its last point.
 A second table lists each seed's deterministic evaluations (the `eval_*` columns): the best
-one (by return, the one `best.npz` holds), the last one, and how many had an episode that lapped.
+one (ranked as `best.npz` ranks them: most laps, then return), the last one, and how many had an
+episode that lapped.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from experiments import common, plots  # noqa: E402
+from mjx_racer import train as train_lib  # noqa: E402
 
 STEM = "01_training_curves"
 TITLE = "Experiment 1 (Fig. 3): training curves"
@@ -51,7 +53,7 @@ def _eval_point(row: dict) -> dict:
 def evaluations(rows: list) -> dict:
     """Per seed (str), the run's deterministic evaluations: {'count', 'lapping', 'best', 'last'}.
 
-    'best' (highest eval_return, as best.npz) and 'last' are {'env_steps', 'return', 'progress',
+    'best' (train.eval_rank: the one best.npz holds) and 'last' are {'env_steps', 'return', 'progress',
     'laps', 'lap_time'}, with laps the mean over the evaluation's episodes; 'lapping' counts the
     evaluations in which at least one episode lapped. Seeds without an evaluation are left out.
     """
@@ -60,7 +62,7 @@ def evaluations(rows: list) -> dict:
         ev = [r for r in rows if int(r["seed"]) == seed and np.isfinite(r["eval_return"])]
         if not ev:
             continue
-        best = max(ev, key=lambda r: r["eval_return"])
+        best = max(ev, key=train_lib.eval_rank)  # the first of equals, as best.npz keeps it
         out[str(seed)] = {"count": len(ev), "lapping": int(sum(r["eval_laps"] > 0 for r in ev)),
                           "best": _eval_point(best), "last": _eval_point(ev[-1])}
     return out
@@ -126,7 +128,8 @@ def main(profile: common.Profile, results: str) -> dict:
     """Experiment 1: training curves (Fig. 3) from the runs' metrics.csv."""
     specs = common.run_specs(profile)
     common.ensure_runs(profile, results)
-    curves = {name: curve(common.read_metrics(results, name)) for name in specs}
+    metrics = {name: common.read_metrics(results, name) for name in specs}
+    curves = {name: curve(rows) for name, rows in metrics.items()}
     stats = {name: summary(c) for name, c in curves.items()}
     panels = []
     for algo in sorted({s.algo for s in specs.values()}, reverse=True):  # NAF first, as in the paper
@@ -138,7 +141,7 @@ def main(profile: common.Profile, results: str) -> dict:
     rows = [[n, label(specs[n]), common.fmt(stats[n]["final"], stats[n]["final_std"]), common.fmt(stats[n]["auc"])]
             for n in specs]
     headers = ["run", "policy", "final return (mean ± std over seeds)", "mean return over training"]
-    evals = {name: evaluations(common.read_metrics(results, name)) for name in specs}
+    evals = {name: evaluations(rows) for name, rows in metrics.items()}
     body = (common.md_table(headers, rows) + "\n\n### Deterministic evaluations during training\n\n"
             + evaluation_table(evals))
     return common.finish(results, STEM, 1, TITLE, profile, body, claims_for(stats, profile), [png], curves=curves,

@@ -808,9 +808,16 @@ def _write(path: str, tree, meta: dict, what: str) -> None:
                   path) from e
 
 
+def eval_rank(result: dict) -> tuple:
+  """How best.npz ranks one seed's evaluations (higher is better): the most laps, and among equal
+  laps the highest return (a slow lap beats a fast crash). `result`: eval_laps (absent in records
+  older than it: 0) and eval_return."""
+  return float(result.get("eval_laps", 0.0)), float(result["eval_return"])
+
+
 class _BestKeeper:
-  """Host only: RUN/best.npz holds, per seed, the train state of its best evaluation so far: the most
-  laps, and among equal laps the highest return (a slow lap beats a fast crash).
+  """Host only: RUN/best.npz holds, per seed, the train state of its best evaluation so far, by
+  eval_rank.
 
   The last checkpoint is where training stopped; this one is the policy that drove best in the
   deterministic evaluation (eval_episodes episodes, ranked by their means; `load_policy(RUN,
@@ -829,7 +836,7 @@ class _BestKeeper:
   def add(self, result: dict, train_state, env_steps: int) -> None:
     laps = np.asarray(result.get("eval_laps", np.zeros_like(result["eval_return"])), np.float64)
     scores = np.asarray(result["eval_return"], np.float64)
-    better = np.array([b is None or (l, s) > (b.get("eval_laps", 0.0), b["eval_return"])
+    better = np.array([b is None or eval_rank(dict(eval_laps=l, eval_return=s)) > eval_rank(b)
                        for l, s, b in zip(laps, scores, self.best)])
     if jax.process_count() > 1:  # process 0's file decides; the others join the gather
       better = np.asarray(multihost_utils.broadcast_one_to_all(better))

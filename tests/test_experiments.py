@@ -194,16 +194,18 @@ def test_training_evaluations_pick_each_seeds_best_and_last_and_count_the_lappin
                     eval_lap_time=120.0 if laps > 0 else 0.0)
 
     rows = [row(0, 100), row(1, 100),  # a logging row without an evaluation
-            row(0, 200, 50.0, 0.0, 400.0), row(1, 200, 900.0, 0.5, 2100.0),
-            row(0, 400, 700.0, 1.25, 3600.0), row(1, 400, 10.0, 0.0, 2500.0), row(2, 100)]  # best by return, not by progress
+            row(0, 200, 50.0, 0.0, 400.0), row(1, 200, 900.0, 0.5, 2100.0), row(1, 300, 600.0, 1.0, 1900.0),
+            row(0, 400, 700.0, 1.25, 3600.0), row(1, 400, 10.0, 0.0, 2500.0), row(2, 100)]
     evals = curves.evaluations(rows)
     assert set(evals) == {"0", "1"}  # seed 2 never evaluated
     assert evals["0"]["count"] == 2 and evals["0"]["lapping"] == 1
     assert evals["0"]["best"] == evals["0"]["last"] == dict(env_steps=400.0, **{"return": 700.0}, progress=3600.0,
                                                            laps=1.25, lap_time=120.0)
-    assert evals["1"]["best"]["env_steps"] == 200.0 and evals["1"]["last"]["progress"] == 2500.0
+    # seed 1: best by laps before return (as best.npz), not by return (200) or progress (400)
+    assert evals["1"]["best"]["env_steps"] == 300.0 and evals["1"]["last"]["progress"] == 2500.0
+    assert evals["1"]["count"] == 3 and evals["1"]["lapping"] == 2
     table = curves.evaluation_table({"run-a": evals, "run-b": {}})
-    assert "| run-a | 3,600 (1.25 laps/ep) at 0.4k, 2,100 (0.5 laps/ep) at 0.2k | 3,600 (1.25 laps/ep), 2,500 | 1/2, 1/2 |" \
+    assert "| run-a | 3,600 (1.25 laps/ep) at 0.4k, 1,900 (1 laps/ep) at 0.3k | 3,600 (1.25 laps/ep), 2,500 | 1/2, 2/3 |" \
         in table
     assert "| run-b | no evaluation |" in table
     assert "lapping episode in 2 of 2 seeds, the last in 1." in table
