@@ -9,7 +9,8 @@ on one device and, where there are two, on two: our asynchronous loop (act on on
 learn on the other; with and without simultaneous actor and critic updates, which
 brax SAC makes) and brax SAC split over both. The goal row compares the fastest of each.
 Our one-device training step is then split: the env step and the update, each
-timed alone.
+timed alone. The multimodal rows do the same for the all-sensor learner at
+cpu-default's settings (envs, minibatch, updates per step, networks, fusion).
 """
 
 from __future__ import annotations
@@ -112,13 +113,39 @@ def step_breakdown(config, repeats: int = 5) -> dict:
     return out
 
 
+def multimodal_rows(args, preset: str = "cpu-default"):
+    """Rows for the all-sensor learner at a preset's settings (its envs, minibatch, updates per step,
+    networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
+    and the update each timed alone."""
+    from mjx_racer import config as config_lib, train as train_lib
+
+    base = config_lib.PRESETS[preset]
+    n, batch, u = base.num_envs, base.agent.batch_size, base.updates_per_step
+    options = dict(hidden=base.agent.hidden, preset=preset)
+    rate = train_lib.throughput(args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u,
+                                steps=n * 200, **options)
+    parts = step_breakdown(train_lib.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options),
+                           repeats=args.repeats)
+    what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
+    return [
+        ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
+        ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", f"the same loop's gradient updates/s"),
+        ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
+        ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
+    ]
+
+
 def learn_rows(args):
     """Rows (key, value, goal, format, note) for the learner part of the bench."""
     from mjx_racer import train as train_lib
 
     rows = []
-    bytes_per = train_lib.replay_bytes_per_transition(("physical", "laser", "camera"))
-    rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}", "all sensors; goal <= 13 KB"))
+    from mjx_racer import config as config_lib
+
+    bytes_per = train_lib.replay_bytes_per_transition(("physical", "laser", "camera"),
+                                                      config=config_lib.PRESETS["cpu-default"])
+    rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}",
+                 "all sensors, cpu-default's start histories included; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
     two = jax.local_device_count() >= 2
     loops = [  # (name, row key, throughput options, note); the asynchronous ones need two devices
@@ -160,4 +187,4 @@ def learn_rows(args):
     which = max(ours, key=ours.get)
     rows.append(("train_speedup_vs_brax_sac", ours[which] / best_sac, lambda v: v >= 1.5, "{:.2f}x",
                  f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
-    return rows
+    return rows + multimodal_rows(args)

@@ -37,6 +37,10 @@ class TrainConfig:
   start_speed_max: float = 0.0
   """When above start_speed, training resets draw their speed uniformly from
   [start_speed, start_speed_max] m/s (EnvConfig.start_speed_max); 0 = off."""
+  start_history: bool = False
+  """The frame stacks of a moving training reset show the car moving (EnvConfig.start_history):
+  the frames of the last control steps along its start velocity; False = copies of the first
+  frame, which at a random start speed look the same at every speed."""
   eval_max_steps: int = 2500
   """Control-step limit of the deterministic evaluation episode (fixed start, speed 0)."""
   eval_episodes: int = 1
@@ -161,7 +165,7 @@ def _check(ok, field: str, allowed: str, got) -> None:
 def env_options(config: TrainConfig) -> dict:
   """EnvConfig fields of the training env."""
   return dict(max_steps=config.max_steps, random_start=config.random_start, start_speed=config.start_speed,
-              start_speed_max=config.start_speed_max)
+              start_speed_max=config.start_speed_max, start_history=config.start_history)
 
 
 def eval_env_options(config: TrainConfig, random_start: bool = False) -> dict:
@@ -184,12 +188,28 @@ def per_env_capacity(config: TrainConfig) -> int:
   return config.buffer_capacity // config.num_envs
 
 
+HISTORY_EVERY = 128
+"""With start_history, the replay keeps the start history of one episode per this many stored steps
+of each env (episodes are longer than that on average; a shorter one's stacks repeat the first frame)."""
+
+
+def history_slots(config: TrainConfig) -> int:
+  """Episodes per env whose start histories the replay keeps: 0 without start_history or stacked sensors."""
+  stacked = any(s in ("laser", "camera") for s in config.sensors)
+  if not (config.start_history and stacked):
+    return 0
+  return max(1, per_env_capacity(config) // HISTORY_EVERY)
+
+
 def crossed(interval: int, before: int, after: int) -> bool:
   """True when a multiple of `interval` lies in (before, after]; interval 0 = never."""
   return interval > 0 and after // interval > before // interval
 
 
 # --- presets ------------------------------------------------------------------------
+BATCH_SIZE = 16
+"""cpu-default's minibatch."""
+
 SMOKE = TrainConfig(
     track="tiny", sensors=("physical", "laser"), max_steps=300, eval_max_steps=400,
     agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=64, batch_size=64, reward_scale=0.1, tau=0.01,
@@ -201,45 +221,33 @@ SMOKE = TrainConfig(
 
 CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
-    start_speed_max=20.0,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.01,
-                      gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2,
-                      target_batch_stats=True),
+    start_speed_max=20.0, start_history=True,
+    agent=AgentConfig(algo="ddpg", dropout="sensor", fusion="balanced", hidden=200, batch_size=BATCH_SIZE,
+                      reward_scale=0.1, tau=0.01, gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3,
+                      preact_reg=1e-2, target_batch_stats=True),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
     chunk_steps=100, log_every=8_000, eval_every=16_000, eval_episodes=8, checkpoint_every=32_000,
     noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1,
     brake_anneal=True, stop_when_lapped=True)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
-Sensor Dropout masks the actor only (critic_dropout=False); the pre-tanh penalty of 1e-2 and
-unbiased exploration noise keep the throttle off its +1 bound. Two exploration aids let the
-policy learn to brake before corners: training episodes start at a random point AND a random
-speed in [0, 20] m/s (so the car meets every corner fast, not only after a standing start), and
-10% of steps brake by a uniform amount (additive noise never brakes a saturated throttle), a
-fraction that decays with the noise scale (brake_anneal, beyond the paper: 10% -> 0.8%) so that
-late in the run the car drives at its own policy's speeds.
-3-step returns, gamma 0.97 and tau 0.01 move values back faster in the run's 10k updates (with
-gamma 0.99 and tau 0.005 its Q was still rising linearly at the end). The Bellman target
-normalises the next states with their own batch-norm statistics (target_batch_stats, beyond the
-paper): with the target networks' running statistics the critic diverged late in the run in most
-runs, with batch statistics it did not in any of five (README). Each evaluation drives 8
-deterministic episodes (the track's start and 7 random starts) every 16k env steps, and best.npz
-is the one with the most laps on average: on the same 3 seed-runs (without brake_anneal) this picked
-checkpoints that lapped from 7 of 24 held-out random starts, against 1 of 24 with one fixed-start
-episode every 32k; with both, 20 of 24 (README). The run stops at the first evaluation in which
-all 8 episodes of every seed lap (stop_when_lapped, beyond the paper): the evaluations peak at
-48k-96k env steps and fall back by 160k in every run so far, so that the last checkpoint of a full
-run does not lap (README)."""
+- Networks: the balanced fusion (every sensor block batch-normalised and weighted to the same
+  squared norm, the same fused norm in every dropping configuration); Sensor Dropout masks the
+  actor only, the critic sees every sensor.
+- Exploring starts: training episodes start at a random centerline point and a random speed in
+  [0, 20] m/s, with stacks that show the car moving (start_history); 10% of steps brake by a
+  uniform amount, a fraction that decays with the noise scale (brake_anneal) to 0.8%.
+- Learning: minibatch BATCH_SIZE after each step of the 16 envs, 3-step returns, gamma 0.97,
+  tau 0.01, a pre-tanh penalty of 1e-2 with unbiased noise (the throttle stays off its bound),
+  and Bellman targets that normalise next states with their own batch statistics.
+- Evaluation: 8 deterministic episodes (the track's start and 7 random starts, speed 0) every
+  16k env steps; best.npz keeps the one with the most laps; the run stops at the first
+  evaluation in which every episode of every seed laps (stop_when_lapped)."""
 
 CPU_NAF = dataclasses.replace(
     CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
-"""NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage
-term, so it gets the weaker pre-tanh penalty (1e-3) and throttle-biased noise (0.3); with
-cpu-default's 1e-2 and 0 it stayed near zero throttle and did not leave the start. It shares
-cpu-default's exploring starts, brake exploration with brake annealing, 3-step returns, gamma,
-tau, target batch statistics and 8-episode evaluations. Without brake annealing one run's best
-checkpoint lapped from none of 8 held-out random starts; with it, 3 seeds' best checkpoints
-lapped from 8, 8 and 8 (README)."""
+"""NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage term, so it
+gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator)."""
 
 PAPER = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,
@@ -291,7 +299,8 @@ def _sensor_tuple(sensors) -> tuple:
 
 
 # --- JSON round trip ---------------------------------------------------------------
-_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "stop_when_lapped", "agent.lr_decay_updates", "agent.simultaneous_updates")
+_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "stop_when_lapped", "start_history", "agent.lr_decay_updates",
+                       "agent.simultaneous_updates", "agent.fusion")
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'
 cached runs of earlier runs stay valid (from_dict fills the default back in)."""

@@ -65,6 +65,11 @@ class EnvConfig:
     """When above start_speed, each reset draws its forward speed uniformly from
     [start_speed, start_speed_max] m/s (exploring starts: with random_start, the car then
     meets every corner at every speed, not only at the speed it reaches from a standstill)."""
+    start_history: bool = True
+    """The laser and camera stacks of a reset hold the frames the car would have seen in its last
+    STACK - 1 control steps had it been driving straight at its start velocity, so that a moving
+    start looks moving from the first step; False = STACK copies of the first frame (the same
+    thing at a standing start)."""
 
     def validate(self) -> None:
         checks = [
@@ -175,12 +180,12 @@ class RacerEnv(Env):
         # autoreset branch's tracing and compilation small.
         data = mjx.make_data(self._model).replace(qpos=qpos, qvel=qvel)
         s, lateral, tangent, index = self._project(qpos[:2])
-        laser, frame = self._sense(qpos, s)
+        laser_ring, camera_ring = self._start_rings(qpos, qvel, s)
         zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
         rstate = RacerState(
             data=data, physical=self._physical(qpos, qvel, lateral, tangent), track_index=index,
-            laser_ring=jnp.repeat(laser[None], STACK, 0) if laser is not None else jnp.zeros((0,)),
-            camera_ring=jnp.repeat(frame[None], STACK, 0) if frame is not None else jnp.zeros((0,), jnp.uint8),
+            laser_ring=laser_ring if laser_ring is not None else jnp.zeros((0,)),
+            camera_ring=camera_ring if camera_ring is not None else jnp.zeros((0,), jnp.uint8),
             s=s, progress=zero_f, laps=zero_i, lap_start=zero_f, last_lap_time=zero_f,
             steps=zero_i, stalled=zero_i, bad_actions=zero_i)
         obs = self._observe(rstate)
@@ -246,6 +251,25 @@ class RacerEnv(Env):
         qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
         qvel = qvel.at[jnp.asarray(self._ids["spin_dofs"])].set(v / scene_lib.WHEEL_RADIUS)
         return qpos, qvel
+
+    def _start_rings(self, qpos, qvel, s):
+        """(laser ring, camera ring) of a reset, row 0 newest; None for a sensor that is off.
+
+        With start_history and a start speed that can be above 0, row k is sensed at the pose
+        k control steps back along the start velocity (same heading); else every row is the
+        first frame.
+        """
+        if self._lidar is None and self._camera is None:
+            return None, None
+        moving = max(self.config.start_speed, self.config.start_speed_max) > 0
+        if not (self.config.start_history and moving):  # static: a standing start needs one frame
+            laser, frame = self._sense(qpos, s)
+            ring = lambda x: None if x is None else jnp.repeat(x[None], STACK, 0)
+            return ring(laser), ring(frame)
+        back = jnp.arange(STACK, dtype=jnp.float32)[:, None] * self.dt  # (STACK, 1) seconds ago
+        poses = jnp.repeat(qpos[None], STACK, 0).at[:, :2].add(-back * qvel[None, :2])
+        arcs = jax.vmap(lambda xy: self._project(xy)[0])(poses[:, :2]).at[0].set(s)
+        return jax.vmap(self._sense)(poses, arcs)
 
     def _physics(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         steer, accel = action[0], action[1]

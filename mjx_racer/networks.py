@@ -14,7 +14,11 @@ by fixed constants inside the network:
            conv2d 32 2x2 stride 2 -> relu -> BN    (B, 4, 4, 32)  flatten  K = 512
 
 The flattened blocks are concatenated in canonical sensor order into the fused
-state; Sensor Dropout multiplies block i by alpha_c * delta_c^(i) (section 4), the
+state. Sensor Dropout multiplies block i by the fusion rule's multiplier
+(sensor_dropout.block_scales): fusion="paper" is the paper's alpha_c * delta_c^(i) on
+these blocks as they are; fusion="balanced" also batch-normalises the physical block
+(so every block is unit-variance features), weights each block so that all add the
+same squared norm, and keeps the fused norm the same in every configuration. The
 "standard dropout" baseline applies inverted Dropout to the fused state instead.
 Then fused -> fc 200 relu -> [., extra] -> fc 200 relu -> linear head, where extra
 is the action of a critic: it joins at the second layer, as in DDPG (Lillicrap et
@@ -140,16 +144,22 @@ def _draw_params(key: PRNGKey, specs: list) -> Params:
   return params
 
 
-def _bn_init(sensors, convs) -> tuple[Params, Params]:
+def _bn_channels(sensor: str, convs, normalise_physical: bool) -> tuple:
+  """Channels of each batch norm of a sensor's path: one per convolution; physical: one
+  over its 10 values when normalise_physical, else none."""
+  if sensor == "physical":
+    return (feature_width("physical"),) if normalise_physical else ()
+  return tuple(filters for _, _, filters in convs[sensor][0])
+
+
+def _bn_init(sensors, convs, normalise_physical: bool) -> tuple[Params, Params]:
   """Batch-norm affine parameters (scale 1, shift 0) and running stats (0, 1)."""
   params, state = {}, {}
   for s in sensors:
     params[s], state[s] = {}, {}
-    if s == "physical":
-      continue
-    for i, (_, _, filters) in enumerate(convs[s][0]):
-      params[s][f"bn{i}"] = {"scale": jnp.ones(filters), "bias": jnp.zeros(filters)}
-      state[s][f"bn{i}"] = {"mean": jnp.zeros(filters), "var": jnp.ones(filters)}
+    for i, channels in enumerate(_bn_channels(s, convs, normalise_physical)):
+      params[s][f"bn{i}"] = {"scale": jnp.ones(channels), "bias": jnp.zeros(channels)}
+      state[s][f"bn{i}"] = {"mean": jnp.zeros(channels), "var": jnp.ones(channels)}
   return params, state
 
 
@@ -252,7 +262,7 @@ def preprocess(sensor: str, x: jax.Array) -> jax.Array:
 
 def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hidden: int = 200,
                  bn_momentum: float = 0.99, dropout_rate: float = 0.0,
-                 head_init_scale: float = 3e-3, stack: int = 4) -> Network:
+                 head_init_scale: float = 3e-3, stack: int = 4, fusion: str = "paper") -> Network:
   """Builds a multimodal network.
 
   Args:
@@ -266,6 +276,7 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
       when apply/fuse get a dropout_key.
     head_init_scale: head weights start in U(-scale, scale).
     stack: frames per stacked sensor (input channels of the extractors).
+    fusion: "paper" or "balanced" (module docstring; sensor_dropout.block_scales).
 
   Returns:
     Network.
@@ -275,13 +286,16 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
     raise ValueError(f"dropout_rate must be in [0, 1), got {dropout_rate}")
   if not 0 <= bn_momentum < 1:
     raise ValueError(f"bn_momentum must be in [0, 1), got {bn_momentum}")
+  if fusion not in sensor_dropout.FUSIONS:
+    raise ValueError(f"fusion must be one of {sensor_dropout.FUSIONS}, got {fusion!r}")
+  normalise_physical = fusion == "balanced"
   widths = tuple(feature_width(s) for s in sensors)
   convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
 
   specs = _param_specs(sensors, convs, sum(widths), extra_size, hidden, head_size, head_init_scale)
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
-    params, bn_state = _bn_init(sensors, convs)
+    params, bn_state = _bn_init(sensors, convs, normalise_physical)
     drawn = _draw_params(key, specs)
     for s in sensors:
       params[s].update(drawn.pop(s, {}))
@@ -291,7 +305,10 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
     features, new_state = {}, {}
     for s in sensors:
       x = preprocess(s, obs[s])
-      if s == "physical":
+      if s == "physical" and normalise_physical:
+        x, bn = batch_norm(params[s]["bn0"], bn_state[s]["bn0"], x, train, bn_momentum)
+        features[s], new_state[s] = x, {"bn0": bn}
+      elif s == "physical":
         features[s], new_state[s] = x, {}
       else:
         features[s], new_state[s] = _extractor_apply(params[s], bn_state[s], x, convs[s][0],
@@ -299,7 +316,7 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
     return features, new_state
 
   def fuse(features, mask: jax.Array, dropout_key: PRNGKey | None = None) -> jax.Array:
-    scales = sensor_dropout.block_scales(mask, widths)  # (B, M)
+    scales = sensor_dropout.block_scales(mask, widths, fusion)  # (B, M)
     fused = jnp.concatenate([features[s] * scales[:, i:i + 1] for i, s in enumerate(sensors)],
                             axis=-1)  # (B, sum K_i)
     if dropout_key is not None and dropout_rate > 0:

@@ -17,9 +17,13 @@ Transition t is (obs_t, a_t, r_t, obs_{t+1}) with obs_{t+1} the next stored step
 the same env; with n-step returns (n_step > 1) it is (obs_t, a_t, sum_k gamma^k r_{t+k},
 obs_{t+m}) with m <= n cut at the episode's end, at a truncation and at the newest step.
 Stacked sensors (laser, camera) are rebuilt at sample time: row k is
-the frame at t-k, except that the walk back stops at the episode's first step (or
-at the oldest stored step), whose frame is repeated -- the env fills its stack at
-reset with copies of the first frame, so this reproduces its observations exactly.
+the frame at t-k. A walk back that reaches the episode's first step continues into
+that reset's own older rows (the env's start history: at a moving start, the frames
+of the last control steps along the start velocity), which `insert` keeps for the
+newest `history_slots` episodes of each env; with history_slots 0, or once an
+episode's rows are overwritten, the first frame is repeated instead (what the env
+emits at a standing start). A walk back that reaches the oldest stored step repeats
+that step's frame. Either way the observations the env emitted are reproduced.
 
 Sampling is uniform over steps that have a successor (age >= 1) and whose stack
 predecessors are still stored (ages <= capacity - 4 once the ring has wrapped).
@@ -107,6 +111,10 @@ class ReplayBuffer:
     is_first: (C, E) bool.
     insert_pos: () int32 slot the next insert writes to.
     count: () int32 total number of inserts so far (not capped).
+    history: the older rows of each episode's first observation per stacked sensor, in
+      history_slots slots per env, e.g. camera (H, E, 3, 64, 64, 3) uint8; {} when H = 0.
+    episode: (C, E) int32 index of the episode of each stored step, per env.
+    episodes: (E,) int32 episodes started per env so far.
     stack_depths: static ((sensor, depth), ...) for stacked sensors.
   """
 
@@ -118,10 +126,14 @@ class ReplayBuffer:
   is_first: jax.Array
   insert_pos: jax.Array
   count: jax.Array
+  history: dict
+  episode: jax.Array
+  episodes: jax.Array
   stack_depths: tuple = dataclasses.field(metadata=dict(static=True))
 
 
-def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2) -> ReplayBuffer:
+def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2,
+         history_slots: int = 0) -> ReplayBuffer:
   """Creates an empty buffer.
 
   Args:
@@ -130,6 +142,8 @@ def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2) -
     example_obs: ONE unbatched obs dict (only shapes and dtypes are used), e.g.
       physical (10,), laser (4, 19), camera (4, 64, 64, 3) uint8.
     action_size: action dimension.
+    history_slots: H, the episodes per env whose first observation's older rows are
+      kept (for envs whose resets fill the stacks with a start history); 0 = none.
 
   Returns:
     An empty ReplayBuffer.
@@ -138,13 +152,17 @@ def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2) -
     raise ValueError(f"capacity must be >= 5 (stack of 4 plus a successor), got {capacity}")
   if int(num_envs) < 1:
     raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+  if int(history_slots) < 0:
+    raise ValueError(f"history_slots must be >= 0, got {history_slots}")
   if not example_obs:
     raise ValueError("example_obs must contain at least one sensor")
-  frames, depths = {}, []
+  frames, depths, history = {}, [], {}
   for name, value in example_obs.items():
     shape, dtype = np.shape(value), jnp.asarray(value).dtype
     if name in STACKED_SENSORS:
       depths.append((name, int(shape[0])))
+      if history_slots and shape[0] > 1:
+        history[name] = jnp.zeros((int(history_slots), num_envs, shape[0] - 1) + tuple(shape[1:]), dtype)
       shape = shape[1:]
     frames[name] = jnp.zeros((capacity, num_envs) + tuple(shape), dtype)
   cn = (capacity, num_envs)
@@ -157,6 +175,9 @@ def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2) -
       is_first=jnp.zeros(cn, bool),
       insert_pos=jnp.zeros((), jnp.int32),
       count=jnp.zeros((), jnp.int32),
+      history=history,
+      episode=jnp.zeros(cn, jnp.int32),
+      episodes=jnp.zeros((num_envs,), jnp.int32),
       stack_depths=tuple(depths),
   )
 
@@ -185,9 +206,14 @@ def insert(buffer: ReplayBuffer, step: StepData) -> ReplayBuffer:
     frames[name] = write(store, value[:, 0] if name in depths else value)
   capacity = buffer.reward.shape[0]
   discard = jnp.zeros(jnp.shape(step.reward), bool) if step.discard is None else jnp.asarray(step.discard, bool)
+  first = jnp.asarray(step.is_first, bool)
+  episodes = buffer.episodes + first.astype(jnp.int32)
   return dataclasses.replace(
       buffer,
       frames=frames,
+      history=_insert_history(buffer.history, step.obs, first, episodes - 1),
+      episode=write(buffer.episode, episodes - 1),
+      episodes=episodes,
       action=write(buffer.action, jnp.where(discard[:, None], 0.0, step.action)),
       reward=write(buffer.reward, jnp.where(discard, 0.0, step.reward)),
       done=write(buffer.done, jnp.asarray(step.done, bool) & ~discard),
@@ -196,6 +222,17 @@ def insert(buffer: ReplayBuffer, step: StepData) -> ReplayBuffer:
       insert_pos=(pos + 1) % capacity,
       count=buffer.count + 1,
   )
+
+
+def _insert_history(history: dict, obs: Obs, first: jax.Array, episode: jax.Array) -> dict:
+  """Keeps the older rows of the stacks of envs whose episode starts now, in slot episode % H."""
+  out = {}
+  for name, store in history.items():
+    env = jnp.arange(first.shape[0])
+    slot = episode % store.shape[0]
+    keep = first.reshape(first.shape + (1,) * (store.ndim - 2))
+    out[name] = store.at[slot, env].set(jnp.where(keep, jnp.asarray(obs[name])[:, 1:], store[slot, env]))
+  return out
 
 
 def num_sampleable(buffer: ReplayBuffer) -> jax.Array:
@@ -211,17 +248,38 @@ def _max_age(buffer: ReplayBuffer) -> jax.Array:
   return jnp.maximum(jnp.where(buffer.count <= capacity, buffer.count - 1, wrapped_max), 0)
 
 
-def _stack_ages(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, depth: int) -> jax.Array:
-  """Ages (B, depth) of the frames forming the stack whose newest frame is at `age`."""
+def _stack_ages(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, depth: int) -> tuple:
+  """(ages, back) (B, depth) of the stack whose newest frame is at `age`.
+
+  Row k is the stored frame at ages[:, k] where back[:, k] == 0; where back[:, k] = j > 0 the
+  walk back passed the episode's first step (at ages[:, k]) and row k is that reset's row j.
+  """
   capacity = buffer.reward.shape[0]
   oldest = jnp.minimum(buffer.count, capacity) - 1
-  ages, blocked = [age], jnp.zeros_like(age, dtype=bool)
+  ages, backs = [age], [jnp.zeros_like(age)]
+  at_first, at_oldest = jnp.zeros_like(age, dtype=bool), jnp.zeros_like(age, dtype=bool)
   for k in range(1, depth):
     prev = ages[-1]
-    prev_first = buffer.is_first[_slot(buffer, prev), env]
-    blocked = blocked | prev_first | (age + k > oldest)
-    ages.append(jnp.where(blocked, prev, age + k))
-  return jnp.stack(ages, axis=1)
+    at_first = at_first | (~at_oldest & buffer.is_first[_slot(buffer, prev), env])
+    at_oldest = at_oldest | (~at_first & (age + k > oldest))
+    ages.append(jnp.where(at_first | at_oldest, prev, age + k))
+    backs.append(jnp.where(at_first, backs[-1] + 1, 0))
+  return jnp.stack(ages, axis=1), jnp.stack(backs, axis=1)
+
+
+def _stack(buffer: ReplayBuffer, name: str, age: jax.Array, env: jax.Array, depth: int) -> jax.Array:
+  """The rebuilt stack (B, depth, *frame) of sensor `name`."""
+  ages, back = _stack_ages(buffer, age, env, depth)
+  slots, envs = _slot(buffer, ages), env[:, None]
+  stored = buffer.frames[name][slots, envs]  # (B, depth, *frame)
+  if name not in buffer.history:
+    return stored
+  history = buffer.history[name]
+  episode = buffer.episode[slots, envs]  # (B, depth): the first step's episode where back > 0
+  kept = buffer.episodes[envs] - 1 - episode < history.shape[0]  # its rows not yet overwritten
+  rows = history[episode % history.shape[0], envs, jnp.maximum(back - 1, 0)]
+  use = ((back > 0) & kept).reshape(back.shape + (1,) * (stored.ndim - 2))
+  return jnp.where(use, rows, stored)
 
 
 def _slot(buffer: ReplayBuffer, age: jax.Array) -> jax.Array:
@@ -236,8 +294,7 @@ def _gather_obs(buffer: ReplayBuffer, age: jax.Array, env: jax.Array) -> dict:
   obs = {}
   for name, store in buffer.frames.items():
     if name in depths:
-      slots = _slot(buffer, _stack_ages(buffer, age, env, depths[name]))  # (B, depth)
-      obs[name] = store[slots, env[:, None]]  # (B, depth, *frame)
+      obs[name] = _stack(buffer, name, age, env, depths[name])  # (B, depth, *frame)
     else:
       obs[name] = store[_slot(buffer, age), env]
   return obs
@@ -350,7 +407,12 @@ def _transitions(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, any_valid
 
 
 def bytes_per_transition(buffer: ReplayBuffer) -> int:
-  """Bytes stored per (step, env) entry, summed over all data leaves (Python int)."""
+  """Bytes stored per (step, env) entry, summed over all data leaves, the start histories
+  spread over the steps (Python int)."""
   leaves = jax.tree_util.tree_leaves(
-      (buffer.frames, buffer.action, buffer.reward, buffer.done, buffer.truncation, buffer.is_first))
-  return sum(math.prod(x.shape[2:]) * x.dtype.itemsize for x in leaves)
+      (buffer.frames, buffer.action, buffer.reward, buffer.done, buffer.truncation, buffer.is_first,
+       buffer.episode))
+  per_step = sum(math.prod(x.shape[2:]) * x.dtype.itemsize for x in leaves)
+  capacity = buffer.reward.shape[0]
+  history = sum(x.shape[0] * math.prod(x.shape[2:]) * x.dtype.itemsize for x in buffer.history.values())
+  return per_step + math.ceil(history / capacity)

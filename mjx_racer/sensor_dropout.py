@@ -13,6 +13,16 @@ canonical order. For M = 3 ("physical", "laser", "camera") the rows are
 The configuration itself is the random variable: it is drawn from an N-state
 categorical P (uniform by default), so the empty configuration c_0 never occurs.
 The rescaling ratio is alpha_c = sum_i K_i / sum_i delta_c^(i) K_i.
+
+Two fusion rules turn a mask into per-block multipliers (FUSIONS):
+- "paper": alpha_c * delta_c^(i), the paper's. It keeps the SUM of the fused features
+  constant, which suits non-negative activations; on zero-mean blocks it scales their
+  magnitude instead (alpha is 57.4 for a 10-wide block beside 52 and 512 others).
+- "balanced": the blocks are unit-variance features (batch-normalised); block i is
+  weighted by sqrt(Kbar / K_i), Kbar = sum_i K_i / M, so that every block adds the same
+  expected squared norm Kbar, and the blocks that are on are scaled by sqrt(M / m_c),
+  m_c of them on. The fused state's expected squared norm is then sum_i K_i in every
+  configuration: the first layer sees inputs of one scale whichever sensors work.
 """
 
 from typing import Sequence
@@ -123,17 +133,31 @@ def alpha(mask: jax.Array, widths: Sequence[int]) -> jax.Array:
   return jnp.where(on > 0, jnp.sum(k) / jnp.where(on > 0, on, 1.0), 0.0)
 
 
-def block_scales(mask: jax.Array, widths: Sequence[int]) -> jax.Array:
-  """Augmented mask M_c^(i) = alpha_c * delta_c^(i) per sensor block.
+FUSIONS = ("paper", "balanced")
+"""The fusion rules of `block_scales` (module docstring)."""
+
+
+def block_scales(mask: jax.Array, widths: Sequence[int], fusion: str = "paper") -> jax.Array:
+  """Multipliers of each sensor block under a fusion rule.
 
   Args:
     mask: (..., M) on/off indicators.
     widths: the M feature widths K_i.
+    fusion: "paper" (the augmented mask alpha_c * delta_c^(i)) or "balanced"
+      (delta_c^(i) * sqrt(Kbar / K_i) * sqrt(M / m_c)); see the module docstring.
 
   Returns:
     (..., M) float32 multipliers for each sensor block.
   """
-  return jnp.asarray(mask, jnp.float32) * alpha(mask, widths)[..., None]
+  on = jnp.asarray(mask, jnp.float32)
+  if fusion == "paper":
+    return on * alpha(mask, widths)[..., None]
+  if fusion != "balanced":
+    raise ValueError(f"fusion must be one of {FUSIONS}, got {fusion!r}")
+  k = np.asarray(widths, np.float64)
+  weight = jnp.asarray(np.sqrt(k.mean() / k), jnp.float32)  # (M,) static
+  count = jnp.sum(on, axis=-1, keepdims=True)
+  return on * weight * jnp.sqrt(len(k) / jnp.maximum(count, 1.0))
 
 
 def all_on(batch: int, num_sensors: int) -> jax.Array:

@@ -185,7 +185,8 @@ def make_init(config, agent, env) -> Callable:
     zeros = jnp.zeros((n,), jnp.float32)
     return Carry(
         train_state=agent.init(key_agent),
-        buffer=replay.init(config_lib.per_env_capacity(config), n, example),
+        buffer=replay.init(config_lib.per_env_capacity(config), n, example,
+                           history_slots=config_lib.history_slots(config)),
         env_state=env_state, ou=jnp.zeros((n, 2), jnp.float32), mask=_acting_masks(config, key_mask, n),
         is_first=jnp.ones((n,), bool), episode_return=zeros, last_return=zeros + jnp.nan,
         last_laps=zeros + jnp.nan, last_progress=zeros + jnp.nan, episodes=jnp.zeros((n,), jnp.int32),
@@ -244,6 +245,8 @@ def _leaf_spec(path, _) -> P:
   name = jax.tree_util.keystr(path)
   if name.startswith((".train_state", ".key", ".buffer.insert_pos", ".buffer.count")):
     return P()
+  if name.startswith(".buffer.episodes"):
+    return P(AXIS)
   return P(None, AXIS) if name.startswith(".buffer") else P(AXIS)
 
 
@@ -1091,6 +1094,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--dropout-probs", metavar="P,P,...",
                       help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)")
   parser.add_argument("--aux-weight", type=float, help="lambda of the auxiliary loss (needs --dropout sensor)")
+  parser.add_argument("--fusion", choices=("paper", "balanced"),
+                      help="how sensor blocks join the fused state: the paper's rescaling on the blocks as they are, "
+                           "or every block normalised to one scale in every dropping configuration (cpu-default)")
   parser.add_argument("--critic-dropout", action=argparse.BooleanOptionalAction, default=None,
                       help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
   parser.add_argument("--lr-decay-updates", type=int, metavar="N",
@@ -1098,6 +1104,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--n-step", type=int, help="n of the n-step returns (1 = one-step targets, the paper's)")
   parser.add_argument("--start-speed-max", type=float, metavar="V",
                       help="training resets draw their speed from [start_speed, V] m/s (0 = off: every reset at start_speed)")
+  parser.add_argument("--start-history", action=argparse.BooleanOptionalAction, default=None,
+                      help="the frame stacks of a moving training reset show the car moving (cpu-default: yes)")
   parser.add_argument("--brake-prob", type=float, metavar="P",
                       help="probability per env and step that exploration brakes by a uniform amount")
   parser.add_argument("--brake-anneal", action=argparse.BooleanOptionalAction, default=None,
@@ -1140,7 +1148,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
-_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "lr_decay_updates", "n_step", "start_speed_max",
+_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "fusion", "lr_decay_updates", "n_step",
+              "start_speed_max", "start_history",
               "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "simultaneous_updates", "target_noise", "target_batch_stats", "asynchronous", "stop_when_lapped", "eval_episodes", "eval_every", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")
 
@@ -1241,26 +1250,29 @@ def main(args) -> int:
 
 
 # --- measurements used by `mjx-racer bench` (host code) ------------------------------
-def replay_bytes_per_transition(sensors, image_size: int = 64) -> int:
-  """Replay bytes per stored transition for a sensor set (shapes only, nothing allocated)."""
+def replay_bytes_per_transition(sensors, image_size: int = 64, config: config_lib.TrainConfig | None = None) -> int:
+  """Replay bytes per stored transition for a sensor set (shapes only, nothing allocated), with the
+  start-history slots of `config` (None: without them)."""
   shapes = {"physical": ((10,), jnp.float32), "laser": ((4, 19), jnp.float32),
             "camera": ((4, image_size, image_size, 3), jnp.uint8)}
   example = {k: jnp.zeros(*shapes[k]) for k in sensors}
-  buffer = jax.eval_shape(lambda: replay.init(8, 1, example))
+  capacity = 8 if config is None else config_lib.per_env_capacity(config)
+  slots = 0 if config is None else config_lib.history_slots(config)
+  buffer = jax.eval_shape(lambda: replay.init(capacity, 1, example, history_slots=slots))
   return replay.bytes_per_transition(buffer)
 
 
 def throughput_config(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-                      algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False,
+                      algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False, preset: str = "smoke",
                       **overrides) -> config_lib.TrainConfig:
-  """The config `throughput` times: learning from the first vectorized step, Sensor Dropout, no aux loss;
-  `overrides`: further config fields (config_lib.resolve), e.g. simultaneous_updates=True."""
-  return config_lib.resolve("smoke", track=track, sensors=",".join(sensors), num_envs=num_envs,
+  """The config `throughput` times: `preset` learning from the first vectorized step, Sensor Dropout, no aux
+  loss; `overrides`: further config fields (config_lib.resolve), e.g. simultaneous_updates=True."""
+  return config_lib.resolve(preset, track=track, sensors=",".join(sensors), num_envs=num_envs,
                             batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
                             steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
                             buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
                             dropout="sensor", aux_weight=0.0, hidden=hidden, asynchronous=asynchronous,
-                            **overrides)
+                            stop_when_lapped=False, eval_every=0, **overrides)
 
 
 def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:

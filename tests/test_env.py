@@ -329,3 +329,29 @@ def test_physical_sensor_matches_mujoco(tiny, tiny_reset_state):
         ref = np.r_[v, lateral / (0.5 * env.track.width), theta, spin, np.mean(spin[2:])]
         np.testing.assert_allclose(np.asarray(state.obs["physical"][b]), ref, atol=2e-3, rtol=1e-4)
     assert np.abs(np.asarray(state.obs["physical"])[:4, 0]).min() > 3.0  # moving: the check is not vacuous
+
+
+def test_moving_reset_stacks_show_the_car_moving():
+    # At a moving start the stacks hold the frames of the last control steps along the start
+    # velocity: their frame-to-frame change matches what the car sees once it has really driven.
+    options = dict(sensors=("laser", "camera"), start_speed=12.0, image_size=16)
+    env = make_env("tiny", **options)
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    state = reset(jax.random.PRNGKey(0))
+    ring = np.asarray(state.obs["laser"])
+    for k in range(1, 4):  # row k: sensed at the pose k steps back
+        qpos = state.pipeline_state.data.qpos.at[:2].add(-k * env.dt * state.pipeline_state.data.qvel[:2])
+        laser, frame = env._sense(qpos, env._project(qpos[:2])[0])
+        np.testing.assert_allclose(ring[k], np.asarray(laser), rtol=1e-5, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(state.obs["camera"][k]), np.asarray(frame))
+    change_at_reset = np.abs(np.diff(ring, axis=0)).mean()
+    for _ in range(3):  # coast: the speed stays about 12 m/s
+        state = step(state, jnp.zeros(2))
+    change_driven = np.abs(np.diff(np.asarray(state.obs["laser"]), axis=0)).mean()
+    assert change_at_reset > 0.1 and change_at_reset == pytest.approx(change_driven, rel=0.25)
+    assert not np.array_equal(np.asarray(state.obs["camera"][0]), np.asarray(state.obs["camera"][3]))
+    for standing in (make_env("tiny", **dict(options, start_speed=0.0)),
+                     make_env("tiny", **options, start_history=False)):
+        still = jax.jit(standing.reset)(jax.random.PRNGKey(0)).obs
+        for name in ("laser", "camera"):
+            assert np.all(np.asarray(still[name]) == np.asarray(still[name][:1])), name

@@ -206,3 +206,43 @@ def test_two_seeds_differ():
   b, _ = net.init(jax.random.key(1))
   assert not np.allclose(a["laser"]["conv0"]["w"], b["laser"]["conv0"]["w"])
   assert not np.allclose(a["fc0"]["w"], b["fc0"]["w"])
+
+
+def _fused_norms(fusion, seed=11, batch=64):
+  """Mean fused-input norm per dropping configuration, batch-norm in train mode, on one fixed batch."""
+  net = _jit(networks.make_network(networks.SENSORS, head_size=2, hidden=4, fusion=fusion))
+  params, bn = net.init(jax.random.key(seed))
+  features, _ = net.extract(params, bn, _obs(seed, batch), True)
+  table = sensor_dropout.dropping_configs(3)
+  norms = [float(jnp.mean(jnp.linalg.norm(net.fuse(features, jnp.broadcast_to(row, (batch, 3))), axis=1)))
+           for row in table]
+  return features, np.array(norms)
+
+
+def test_balanced_fusion_normalises_every_block_to_unit_scale():
+  features, _ = _fused_norms("balanced")
+  for s in networks.SENSORS:
+    rms = float(jnp.sqrt(jnp.mean(jnp.square(features[s]))))
+    assert rms == pytest.approx(1.0, abs=0.02), s
+  # The paper's fusion leaves the physical block at its fixed scale (here about 1.0-1.3 for these
+  # uniform draws, but 0.002-0.05 per feature in real driving; see networks.PHYSICAL_SCALE).
+  paper, _ = _fused_norms("paper")
+  np.testing.assert_allclose(paper["physical"], _obs(11, 64)["physical"] / networks.PHYSICAL_SCALE, rtol=1e-6)
+
+
+def test_balanced_fusion_keeps_the_fused_norm_across_the_seven_configurations():
+  _, balanced = _fused_norms("balanced")
+  assert balanced.max() / balanced.min() < 1.2, balanced
+  _, paper = _fused_norms("paper")
+  assert paper.max() / paper.min() > 3.0, paper  # the paper's alpha on zero-mean blocks
+
+
+def test_balanced_fusion_has_a_physical_batch_norm_and_rejects_unknown_fusions():
+  net = _jit(networks.make_network(("physical",), head_size=1, hidden=4, fusion="balanced"))
+  params, bn = net.init(jax.random.key(0))
+  assert params["physical"]["bn0"]["scale"].shape == (10,) and bn["physical"]["bn0"]["var"].shape == (10,)
+  obs = _obs(3, 8, ("physical",))
+  _, new_bn = net.apply(params, bn, obs, jnp.ones((8, 1), bool), True)
+  assert not np.allclose(new_bn["physical"]["bn0"]["mean"], 0.0)  # running statistics move in train mode
+  with pytest.raises(ValueError, match="fusion"):
+    networks.make_network(("physical",), head_size=1, fusion="concat")

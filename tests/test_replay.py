@@ -26,11 +26,17 @@ def _stacked(frames):
               camera=np.stack([f["camera"] for f in frames]))
 
 
-def _simulate(num_steps, seed):
-  """Runs a fake env with random resets; returns per-step records and StepData list."""
+def _simulate(num_steps, seed, moving=False):
+  """Runs a fake env with random resets; returns per-step records and StepData list.
+  moving: each reset's stack holds STACK distinct frames (a start history), else copies."""
   rng = np.random.default_rng(seed)
   uid = iter(range(1, 10**6))
-  stacks = [[_frame(next(uid))] * STACK for _ in range(NUM_ENVS)]
+
+  def start():
+    first = _frame(next(uid))
+    return [first] + [_frame(next(uid)) if moving else first for _ in range(STACK - 1)]
+
+  stacks = [start() for _ in range(NUM_ENVS)]
   first = [True] * NUM_ENVS
   records, steps = {}, []
   for t in range(num_steps):
@@ -46,17 +52,16 @@ def _simulate(num_steps, seed):
         obs={k: np.stack([o[k] for o in obs]) for k in obs[0]}, action=action, reward=reward,
         done=done, truncation=trunc, is_first=np.array(first)))
     for e in range(NUM_ENVS):
-      new = _frame(next(uid))
       if done[e] or trunc[e]:
-        stacks[e], first[e] = [new] * STACK, True
+        stacks[e], first[e] = start(), True
       else:
-        stacks[e], first[e] = [new] + stacks[e][:STACK - 1], False
+        stacks[e], first[e] = [_frame(next(uid))] + stacks[e][:STACK - 1], False
       records.setdefault(("next", t, e), _stacked(stacks[e]))
   return records, steps
 
 
-def _fill(steps):
-  buf = replay.init(CAPACITY, NUM_ENVS, {k: v[0] for k, v in steps[0].obs.items()})
+def _fill(steps, history_slots=0):
+  buf = replay.init(CAPACITY, NUM_ENVS, {k: v[0] for k, v in steps[0].obs.items()}, history_slots=history_slots)
   insert = jax.jit(replay.insert)
   for s in steps:
     buf = insert(buf, s)
@@ -111,6 +116,43 @@ def test_rebuilt_stacks_equal_env_stacks(num_steps):
   records, steps = _simulate(num_steps, seed=num_steps)
   batch = jax.jit(replay.sample, static_argnums=2)(_fill(steps), jax.random.key(1), 1500)
   assert set(_check_against_records(batch, records)) == _valid_range(num_steps)
+
+
+@pytest.mark.parametrize("num_steps", [7, 40])
+def test_rebuilt_stacks_carry_each_resets_start_history(num_steps):
+  records, steps = _simulate(num_steps, seed=num_steps, moving=True)
+  batch = jax.jit(replay.sample, static_argnums=2)(_fill(steps, history_slots=CAPACITY), jax.random.key(1), 1500)
+  assert set(_check_against_records(batch, records)) == _valid_range(num_steps)
+
+
+def test_overwritten_start_histories_fall_back_to_the_first_frame():
+  records, steps = _simulate(40, seed=5, moving=True)
+  buf = _fill(steps, history_slots=1)  # only each env's newest episode keeps its start history
+  batch = jax.tree_util.tree_map(np.asarray, jax.jit(replay.sample, static_argnums=2)(buf, jax.random.key(1), 1500))
+  newest = np.asarray(buf.episodes) - 1
+  kinds = set()
+  for i in range(1500):
+    rec = records[int(batch.obs["physical"][i, 0])]
+    env_stack, got = rec["obs"]["laser"], batch.obs["laser"][i]
+    if np.array_equal(got, env_stack):
+      kinds.add("history")
+    else:  # rows past the episode's first step repeat it; rows before it are as the env emitted them
+      same = [np.array_equal(g, e) for g, e in zip(got, env_stack)]
+      j = same.index(False)
+      np.testing.assert_array_equal(got[j:], np.repeat(got[j - 1:j], STACK - j, 0))
+      kinds.add("repeat")
+  assert kinds == {"history", "repeat"}
+  assert newest.min() > 1  # several episodes per env, so older ones lost their histories
+
+
+def test_history_slots_cost_memory_only_when_asked():
+  example = {"laser": np.zeros((STACK, 5), np.float32), "camera": np.zeros((STACK, 2, 2, 3), np.uint8)}
+  plain, kept = replay.init(CAPACITY, NUM_ENVS, example), replay.init(CAPACITY, NUM_ENVS, example, history_slots=4)
+  assert plain.history == {} and kept.history["camera"].shape == (4, NUM_ENVS, STACK - 1, 2, 2, 3)
+  extra = -(-4 * (STACK - 1) * (5 * 4 + 12) // CAPACITY)
+  assert replay.bytes_per_transition(kept) == replay.bytes_per_transition(plain) + extra
+  with pytest.raises(ValueError, match="history_slots"):
+    replay.init(CAPACITY, NUM_ENVS, example, history_slots=-1)
 
 
 @pytest.mark.parametrize("num_steps", [7, 40])
@@ -199,7 +241,7 @@ def test_dtypes_kept_and_size_budget():
   assert buf.frames["laser"].shape == (8, 2, 19)
   assert buf.done.dtype == jnp.bool_
   assert replay.bytes_per_transition(buf) <= 13000
-  assert replay.bytes_per_transition(buf) == 64 * 64 * 3 + 19 * 4 + 10 * 4 + 2 * 4 + 4 + 3
+  assert replay.bytes_per_transition(buf) == 64 * 64 * 3 + 19 * 4 + 10 * 4 + 2 * 4 + 4 + 3 + 4  # + episode index
   step = replay.StepData(obs={k: np.stack([v, v]) for k, v in example.items()},
                          action=np.zeros((2, 2)), reward=np.zeros(2), done=np.zeros(2),
                          truncation=np.zeros(2), is_first=np.ones(2))

@@ -80,3 +80,18 @@ def test_alpha_exact_for_every_configuration():
   # Weighted sum of block widths is preserved: sum_i M_i K_i == sum_i K_i.
   np.testing.assert_allclose(scales @ np.asarray(widths, np.float32), sum(widths), rtol=1e-6)
   assert float(sd.alpha(np.zeros(3, bool), widths)) == 0.0
+
+
+def test_balanced_scales_keep_the_expected_squared_norm_in_every_configuration():
+  widths = (10, 52, 512)
+  table = sd.dropping_configs(3)
+  scales = np.asarray(sd.block_scales(table, widths, "balanced"))
+  # Unit-variance features: E||fused||^2 = sum_i scale_i^2 K_i, the same sum K in all 7 rows.
+  np.testing.assert_allclose(np.square(scales) @ np.asarray(widths, np.float64), sum(widths), rtol=1e-5)
+  np.testing.assert_array_equal(scales == 0, ~table)
+  # All on: each block adds the same squared norm, mean(K) = 191.3.
+  np.testing.assert_allclose(np.square(scales[-1]) * widths, np.mean(widths), rtol=1e-5)
+  # The paper's rule keeps the weighted SUM instead, which inflates small blocks: 57.4 for physical alone.
+  assert np.asarray(sd.block_scales(table, widths, "paper"))[0, 0] == pytest.approx(574 / 10, rel=1e-6)
+  with pytest.raises(ValueError, match="fusion"):
+    sd.block_scales(table, widths, "sum")

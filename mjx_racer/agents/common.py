@@ -47,6 +47,11 @@ class AgentConfig:
   """Minibatch size of the paper (used by the training loop)."""
   dropout: str = "none"
   """'none', 'standard' (Dropout on the fused state) or 'sensor' (Sensor Dropout)."""
+  fusion: str = "paper"
+  """How the sensor blocks join the fused state (sensor_dropout.block_scales): 'paper' = the
+  paper's rescaling alpha_c on the blocks as they are, physical divided by fixed constants;
+  'balanced' = every block batch-normalised (physical too) and weighted to the same squared
+  norm, rescaled so that the fused norm is the same in every dropping configuration."""
   dropout_probs: tuple | None = None
   """Sensor Dropout configuration probabilities (see sensor_dropout.config_probs); None = uniform."""
   standard_dropout_rate: float = 0.5
@@ -92,6 +97,8 @@ class AgentConfig:
     """Raises ValueError naming the bad field; returns self."""
     if self.algo not in ("ddpg", "naf"):
       raise ValueError(f"algo must be 'ddpg' or 'naf', got {self.algo!r}")
+    if self.fusion not in sensor_dropout.FUSIONS:
+      raise ValueError(f"fusion must be one of {', '.join(sensor_dropout.FUSIONS)}, got {self.fusion!r}")
     if self.dropout not in ("none", "standard", "sensor"):
       raise ValueError(f"dropout must be 'none', 'standard' or 'sensor', got {self.dropout!r}")
     for name in ("gamma", "tau"):
@@ -208,7 +215,7 @@ def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0):
   """A networks.Network with the config's sizes, BN momentum and dropout rate."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
   return networks.make_network(sensors, head_size, extra_size, config.hidden, config.bn_momentum,
-                               rate, config.head_init_scale)
+                               rate, config.head_init_scale, fusion=config.fusion)
 
 
 def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
