@@ -221,8 +221,8 @@ SMOKE = TrainConfig(
 
 CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
-    start_speed_max=20.0, start_history=True,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", fusion="balanced", hidden=200, batch_size=BATCH_SIZE,
+    start_speed_max=20.0,
+    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=BATCH_SIZE,
                       reward_scale=0.1, tau=0.01, gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3,
                       preact_reg=1e-2, target_batch_stats=True),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
@@ -231,11 +231,10 @@ CPU_DEFAULT = TrainConfig(
     brake_anneal=True, stop_when_lapped=True)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
-- Networks: the balanced fusion (every sensor block batch-normalised and weighted to the same
-  squared norm, the same fused norm in every dropping configuration); Sensor Dropout masks the
-  actor only, the critic sees every sensor.
+- Networks: the paper's fusion; Sensor Dropout masks the actor only, the critic sees every
+  sensor. (`fusion="balanced"` and `start_history=True` are options; see docs/sensor-dropout.md.)
 - Exploring starts: training episodes start at a random centerline point and a random speed in
-  [0, 20] m/s, with stacks that show the car moving (start_history); 10% of steps brake by a
+  [0, 20] m/s; 10% of steps brake by a
   uniform amount, a fraction that decays with the noise scale (brake_anneal) to 0.8%.
 - Learning: minibatch BATCH_SIZE after each step of the 16 envs, 3-step returns, gamma 0.97,
   tau 0.01, a pre-tanh penalty of 1e-2 with unbiased noise (the throttle stays off its bound),
