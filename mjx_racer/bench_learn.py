@@ -15,6 +15,7 @@ cpu-default's settings (envs, minibatch, updates per step, networks, fusion).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -129,7 +130,7 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
     return [
         ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
-        ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", f"the same loop's gradient updates/s"),
+        ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
         ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
         ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
     ]
@@ -137,15 +138,15 @@ def multimodal_rows(args, preset: str = "cpu-default"):
 
 def learn_rows(args):
     """Rows (key, value, goal, format, note) for the learner part of the bench."""
-    from mjx_racer import train as train_lib
+    from mjx_racer import config as config_lib, train as train_lib
 
     rows = []
-    from mjx_racer import config as config_lib
-
-    bytes_per = train_lib.replay_bytes_per_transition(("physical", "laser", "camera"),
-                                                      config=config_lib.PRESETS["cpu-default"])
-    rows.append(("replay_bytes_per_transition", bytes_per, lambda v: v <= 13_000, "{:,.0f}",
-                 "all sensors, cpu-default's start histories included; goal <= 13 KB"))
+    sensors, preset = ("physical", "laser", "camera"), config_lib.PRESETS["cpu-default"]
+    for key, config, note in (("replay_bytes_per_transition", preset, "all sensors, cpu-default"),
+                              ("replay_bytes_per_transition_start_history",
+                               dataclasses.replace(preset, start_history=True), "the same with --start-history")):
+        rows.append((key, train_lib.replay_bytes_per_transition(sensors, config), lambda v: v <= 13_000,
+                     "{:,.0f}", f"{note}; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
     two = jax.local_device_count() >= 2
     loops = [  # (name, row key, throughput options, note); the asynchronous ones need two devices

@@ -16,7 +16,7 @@ import hashlib
 import json
 import math
 
-from mjx_racer import env as env_lib, sensor_dropout
+from mjx_racer import env as env_lib, replay, sensor_dropout
 from mjx_racer.agents import AgentConfig
 
 
@@ -194,9 +194,11 @@ of each env (episodes are longer than that on average; a shorter one's stacks re
 
 
 def history_slots(config: TrainConfig) -> int:
-  """Episodes per env whose start histories the replay keeps: 0 without start_history or stacked sensors."""
-  stacked = any(s in ("laser", "camera") for s in config.sensors)
-  if not (config.start_history and stacked):
+  """Episodes per env whose start histories the replay keeps: 0 without start_history, moving starts or
+  stacked sensors (the stacks of a standing start are copies of its first frame)."""
+  stacked = any(s in replay.STACKED_SENSORS for s in config.sensors)
+  moving = max(config.start_speed, config.start_speed_max) > 0
+  if not (config.start_history and moving and stacked):
     return 0
   return max(1, per_env_capacity(config) // HISTORY_EVERY)
 
@@ -207,9 +209,6 @@ def crossed(interval: int, before: int, after: int) -> bool:
 
 
 # --- presets ------------------------------------------------------------------------
-BATCH_SIZE = 16
-"""cpu-default's minibatch."""
-
 SMOKE = TrainConfig(
     track="tiny", sensors=("physical", "laser"), max_steps=300, eval_max_steps=400,
     agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=64, batch_size=64, reward_scale=0.1, tau=0.01,
@@ -222,9 +221,9 @@ SMOKE = TrainConfig(
 CPU_DEFAULT = TrainConfig(
     track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
     start_speed_max=20.0,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=BATCH_SIZE,
-                      reward_scale=0.1, tau=0.01, gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3,
-                      preact_reg=1e-2, target_batch_stats=True),
+    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.01,
+                      gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2,
+                      target_batch_stats=True),
     num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
     chunk_steps=100, log_every=8_000, eval_every=16_000, eval_episodes=8, checkpoint_every=32_000,
     noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1,
@@ -234,9 +233,9 @@ CPU_DEFAULT = TrainConfig(
 - Networks: the paper's fusion; Sensor Dropout masks the actor only, the critic sees every
   sensor. (`fusion="balanced"` and `start_history=True` are options; see docs/sensor-dropout.md.)
 - Exploring starts: training episodes start at a random centerline point and a random speed in
-  [0, 20] m/s; 10% of steps brake by a
-  uniform amount, a fraction that decays with the noise scale (brake_anneal) to 0.8%.
-- Learning: minibatch BATCH_SIZE after each step of the 16 envs, 3-step returns, gamma 0.97,
+  [0, 20] m/s; 10% of steps brake by a uniform amount, a fraction that decays with the noise
+  scale (brake_anneal) to 0.8%.
+- Learning: minibatch 16 after each step of the 16 envs, 3-step returns, gamma 0.97,
   tau 0.01, a pre-tanh penalty of 1e-2 with unbiased noise (the throttle stays off its bound),
   and Bellman targets that normalise next states with their own batch statistics.
 - Evaluation: 8 deterministic episodes (the track's start and 7 random starts, speed 0) every

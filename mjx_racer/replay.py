@@ -113,8 +113,8 @@ class ReplayBuffer:
     count: () int32 total number of inserts so far (not capped).
     history: the older rows of each episode's first observation per stacked sensor, in
       history_slots slots per env, e.g. camera (H, E, 3, 64, 64, 3) uint8; {} when H = 0.
-    episode: (C, E) int32 index of the episode of each stored step, per env.
-    episodes: (E,) int32 episodes started per env so far.
+    episode: (C, E) int32 index of the episode of each stored step, counted per env (the newest
+      step's is the env's current episode).
     stack_depths: static ((sensor, depth), ...) for stacked sensors.
   """
 
@@ -128,7 +128,6 @@ class ReplayBuffer:
   count: jax.Array
   history: dict
   episode: jax.Array
-  episodes: jax.Array
   stack_depths: tuple = dataclasses.field(metadata=dict(static=True))
 
 
@@ -177,7 +176,6 @@ def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2,
       count=jnp.zeros((), jnp.int32),
       history=history,
       episode=jnp.zeros(cn, jnp.int32),
-      episodes=jnp.zeros((num_envs,), jnp.int32),
       stack_depths=tuple(depths),
   )
 
@@ -207,13 +205,12 @@ def insert(buffer: ReplayBuffer, step: StepData) -> ReplayBuffer:
   capacity = buffer.reward.shape[0]
   discard = jnp.zeros(jnp.shape(step.reward), bool) if step.discard is None else jnp.asarray(step.discard, bool)
   first = jnp.asarray(step.is_first, bool)
-  episodes = buffer.episodes + first.astype(jnp.int32)
+  episode = buffer.episode[(pos - 1) % capacity] + first.astype(jnp.int32)  # the previous step's, or the next
   return dataclasses.replace(
       buffer,
       frames=frames,
-      history=_insert_history(buffer.history, step.obs, first, episodes - 1),
-      episode=write(buffer.episode, episodes - 1),
-      episodes=episodes,
+      history=_insert_history(buffer.history, step.obs, first, episode),
+      episode=write(buffer.episode, episode),
       action=write(buffer.action, jnp.where(discard[:, None], 0.0, step.action)),
       reward=write(buffer.reward, jnp.where(discard, 0.0, step.reward)),
       done=write(buffer.done, jnp.asarray(step.done, bool) & ~discard),
@@ -276,7 +273,8 @@ def _stack(buffer: ReplayBuffer, name: str, age: jax.Array, env: jax.Array, dept
     return stored
   history = buffer.history[name]
   episode = buffer.episode[slots, envs]  # (B, depth): the first step's episode where back > 0
-  kept = buffer.episodes[envs] - 1 - episode < history.shape[0]  # its rows not yet overwritten
+  current = buffer.episode[_slot(buffer, jnp.zeros_like(env)), env][:, None]  # each env's newest episode
+  kept = current - episode < history.shape[0]  # its rows not yet overwritten
   rows = history[episode % history.shape[0], envs, jnp.maximum(back - 1, 0)]
   use = ((back > 0) & kept).reshape(back.shape + (1,) * (stored.ndim - 2))
   return jnp.where(use, rows, stored)

@@ -245,8 +245,6 @@ def _leaf_spec(path, _) -> P:
   name = jax.tree_util.keystr(path)
   if name.startswith((".train_state", ".key", ".buffer.insert_pos", ".buffer.count")):
     return P()
-  if name.startswith(".buffer.episodes"):
-    return P(AXIS)
   return P(None, AXIS) if name.startswith(".buffer") else P(AXIS)
 
 
@@ -1096,7 +1094,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--aux-weight", type=float, help="lambda of the auxiliary loss (needs --dropout sensor)")
   parser.add_argument("--fusion", choices=("paper", "balanced"),
                       help="how sensor blocks join the fused state: the paper's rescaling on the blocks as they are, "
-                           "or every block normalised to one scale in every dropping configuration (cpu-default)")
+                           "or every block normalised to one scale in every dropping configuration (default: paper)")
   parser.add_argument("--critic-dropout", action=argparse.BooleanOptionalAction, default=None,
                       help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
   parser.add_argument("--lr-decay-updates", type=int, metavar="N",
@@ -1105,7 +1103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--start-speed-max", type=float, metavar="V",
                       help="training resets draw their speed from [start_speed, V] m/s (0 = off: every reset at start_speed)")
   parser.add_argument("--start-history", action=argparse.BooleanOptionalAction, default=None,
-                      help="the frame stacks of a moving training reset show the car moving (cpu-default: yes)")
+                      help="the frame stacks of a moving training reset show the car moving (default: no)")
   parser.add_argument("--brake-prob", type=float, metavar="P",
                       help="probability per env and step that exploration brakes by a uniform amount")
   parser.add_argument("--brake-anneal", action=argparse.BooleanOptionalAction, default=None,
@@ -1250,15 +1248,14 @@ def main(args) -> int:
 
 
 # --- measurements used by `mjx-racer bench` (host code) ------------------------------
-def replay_bytes_per_transition(sensors, image_size: int = 64, config: config_lib.TrainConfig | None = None) -> int:
-  """Replay bytes per stored transition for a sensor set (shapes only, nothing allocated), with the
-  start-history slots of `config` (None: without them)."""
+def replay_bytes_per_transition(sensors, config: config_lib.TrainConfig, image_size: int = 64) -> int:
+  """Replay bytes per stored transition for a sensor set with `config`'s per-env capacity and
+  start-history slots (shapes only, nothing allocated)."""
   shapes = {"physical": ((10,), jnp.float32), "laser": ((4, 19), jnp.float32),
             "camera": ((4, image_size, image_size, 3), jnp.uint8)}
   example = {k: jnp.zeros(*shapes[k]) for k in sensors}
-  capacity = 8 if config is None else config_lib.per_env_capacity(config)
-  slots = 0 if config is None else config_lib.history_slots(config)
-  buffer = jax.eval_shape(lambda: replay.init(capacity, 1, example, history_slots=slots))
+  buffer = jax.eval_shape(lambda: replay.init(config_lib.per_env_capacity(config), 1, example,
+                                              history_slots=config_lib.history_slots(config)))
   return replay.bytes_per_transition(buffer)
 
 

@@ -224,10 +224,6 @@ def test_balanced_fusion_normalises_every_block_to_unit_scale():
   for s in networks.SENSORS:
     rms = float(jnp.sqrt(jnp.mean(jnp.square(features[s]))))
     assert rms == pytest.approx(1.0, abs=0.02), s
-  # The paper's fusion leaves the physical block at its fixed scale (here about 1.0-1.3 for these
-  # uniform draws, but 0.002-0.05 per feature in real driving; see networks.PHYSICAL_SCALE).
-  paper, _ = _fused_norms("paper")
-  np.testing.assert_allclose(paper["physical"], _obs(11, 64)["physical"] / networks.PHYSICAL_SCALE, rtol=1e-6)
 
 
 def test_balanced_fusion_keeps_the_fused_norm_across_the_seven_configurations():

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import replay
+from mjx_racer import config as config_lib, replay
 
 CAPACITY, NUM_ENVS, STACK = 11, 3, 4
 
@@ -129,20 +129,29 @@ def test_overwritten_start_histories_fall_back_to_the_first_frame():
   records, steps = _simulate(40, seed=5, moving=True)
   buf = _fill(steps, history_slots=1)  # only each env's newest episode keeps its start history
   batch = jax.tree_util.tree_map(np.asarray, jax.jit(replay.sample, static_argnums=2)(buf, jax.random.key(1), 1500))
-  newest = np.asarray(buf.episodes) - 1
+  episode = np.asarray(buf.episode)
+  stored_episodes = episode[(int(buf.insert_pos) - 1) % CAPACITY] - episode.min(axis=0) + 1  # per env
   kinds = set()
   for i in range(1500):
     rec = records[int(batch.obs["physical"][i, 0])]
     env_stack, got = rec["obs"]["laser"], batch.obs["laser"][i]
     if np.array_equal(got, env_stack):
-      kinds.add("history")
+      kinds.add("as emitted")
     else:  # rows past the episode's first step repeat it; rows before it are as the env emitted them
       same = [np.array_equal(g, e) for g, e in zip(got, env_stack)]
       j = same.index(False)
       np.testing.assert_array_equal(got[j:], np.repeat(got[j - 1:j], STACK - j, 0))
       kinds.add("repeat")
-  assert kinds == {"history", "repeat"}
-  assert newest.min() > 1  # several episodes per env, so older ones lost their histories
+  assert kinds == {"as emitted", "repeat"}
+  assert stored_episodes.min() > 1  # several episodes per env, so older ones lost their histories
+
+
+def test_training_keeps_start_histories_only_for_moving_starts_with_stacked_sensors():
+  moving = config_lib.resolve("cpu-default", start_history=True)
+  assert config_lib.history_slots(moving) == 65_536 // 16 // config_lib.HISTORY_EVERY
+  for config in (config_lib.resolve("cpu-default"), config_lib.resolve("cpu-default", start_history=True, sensors="physical"),
+                 config_lib.resolve("cpu-default", start_history=True, start_speed_max=0.0)):
+    assert config_lib.history_slots(config) == 0
 
 
 def test_history_slots_cost_memory_only_when_asked():
