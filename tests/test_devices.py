@@ -10,10 +10,12 @@ cheapest program to compile) and a metrics row per chunk of 800 env steps: chunk
 (U = 2 from env step 2000).
 
 What "the same run" means here:
-- warm-up rows are identical on any device count: env i gets the same random
-  numbers whatever the split, and nothing is reduced across devices yet; so a
-  2-device checkpoint taken there and resumed on 1 device gives exactly the rows
-  of the 1-device run;
+- warm-up rows agree to float32 rounding on any device count: env i gets the same
+  random numbers whatever the split, so its episode is the same bit for bit; only
+  the rows' means over envs (reward_mean) are sums over devices, whose order XLA
+  picks per CPU (on some CPUs they differ in the last bit). A 2-device checkpoint
+  taken there and resumed on 1 device then gives exactly the 1-device run's rows
+  with updates;
 - rows with updates agree to rtol 1e-4. A 2-device update sums the minibatch's
   gradients, batch-norm statistics and losses as two partial sums plus an
   all-reduce, so it differs by float32 rounding (3e-7 to 5e-6 measured here
@@ -59,14 +61,14 @@ import jax
 import numpy as np
 from mjx_racer import config as config_lib, train
 from mjx_racer.track import load_track
-config = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0)
+config = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0, start_speed_max=10.0, start_history=True)
 trainer = train.make_trainer(config, json.dumps(load_track("tiny").to_json(), sort_keys=True), 2)
 carry = trainer.init(np.asarray(train.seed_keys(config)))
 shapes = lambda x: sorted({s.data.shape for s in x.addressable_shards})
 print(json.dumps(dict(
     devices=trainer.layout.mesh.size,
     laser=shapes(carry.env_state.obs["laser"]), ring=shapes(carry.buffer.frames["laser"]),
-    ou=shapes(carry.ou),
+    ou=shapes(carry.ou), history=shapes(carry.buffer.history["laser"]), episodes=shapes(carry.buffer.episode),
     params_replicated=all(x.sharding.is_fully_replicated for x in jax.tree_util.tree_leaves(carry.train_state)),
     collectives=sorted(set(re.findall(r"= \S+ (all-reduce|all-gather|all-to-all|collective-permute)\(",
                                       trainer.chunk.lower(carry, np.int32(0)).compile().as_text()))))))
@@ -108,9 +110,15 @@ def _rows(run_dir):
 
 
 def _assert_same_run(rows, ref, exact: bool = False):
-  """Identical warm-up rows, the row with updates identical or equal to RTOL (module docstring)."""
+  """Warm-up rows equal to float32 rounding, the row with updates identical or equal to RTOL (module docstring)."""
   assert [r["env_steps"] for r in rows] == [r["env_steps"] for r in ref] == ["800", "1600", "2400"]
-  assert rows[:2] == ref[:2]
+  for row, want_row in zip(rows[:2], ref[:2]):
+    assert row.keys() == want_row.keys()
+    for key, want in want_row.items():
+      if want in ("", "nan") or key == "seed":
+        assert row[key] == want, key
+      else:
+        np.testing.assert_allclose(float(row[key]), float(want), rtol=1e-6, atol=0, err_msg=key)
   if exact:
     assert rows[2] == ref[2]
   for key, want in ref[2].items():
@@ -175,7 +183,7 @@ def test_two_devices_train_like_one_and_their_checkpoint_resumes_on_one(runs):
 
 
 def test_sharded_layout_and_data_parallel_update(tmp_path):
-  """Each device holds 4 of the 8 envs and their replay ring; parameters are replicated; the
+  """Each device holds 4 of the 8 envs and their replay ring (start histories included); parameters are replicated; the
   compiled chunk all-reduces (gradients, batch statistics) and never gathers envs, ring or minibatch."""
   code, out = _finish(_start(tmp_path, "layout", [], devices=2, script=LAYOUT))
   assert code == 0, out[-3000:]
@@ -183,6 +191,7 @@ def test_sharded_layout_and_data_parallel_update(tmp_path):
   assert found["devices"] == 2
   assert found["laser"] == [[1, 4, 4, 19]] and found["ou"] == [[1, 4, 2]]
   assert found["ring"] == [[1, 2000, 4, 19]]
+  assert found["history"] == [[1, 2000 // 128, 4, 3, 19]] and found["episodes"] == [[1, 2000, 4]]  # HISTORY_EVERY 128
   assert found["params_replicated"]
   assert found["collectives"] == ["all-reduce"], found["collectives"]
 
