@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen mujoco.Renderer, before m
 # The suite is mostly compilation. XLA's older CPU fusion emitters compile a training chunk in
 # about 60% of the time of the default ones at about the same run time, and LLVM's optimization
 # level 1 (XLA's default is 3) takes another quarter off; its programs run slower (the camera env
-# about 3x), which the suite's short runs hardly feel (see the README's Status;
+# about 3x), which the suite's short runs hardly feel (see docs/results-history.md;
 # `python -m experiments.compile_times` measures both). Set before JAX starts; subprocesses of the
 # tests inherit them.
 FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1")
