@@ -298,7 +298,8 @@ def _sensor_tuple(sensors) -> tuple:
 
 # --- JSON round trip ---------------------------------------------------------------
 _OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "stop_when_lapped", "start_history", "agent.lr_decay_updates",
-                       "agent.simultaneous_updates", "agent.fusion")
+                       "agent.simultaneous_updates", "agent.fusion",
+                       "agent.sd_objective")
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'
 cached runs of earlier runs stay valid (from_dict fills the default back in)."""

@@ -1095,6 +1095,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--fusion", choices=("paper", "balanced"),
                       help="how sensor blocks join the fused state: the paper's rescaling on the blocks as they are, "
                            "or every block normalised to one scale in every dropping configuration (default: paper)")
+  parser.add_argument("--sd-objective", choices=("sampled", "all"),
+                      help="DDPG: the actor's Sensor Dropout loss on one sampled configuration per sample (the "
+                           "paper's), or on every configuration weighted by its probability (default: sampled)")
   parser.add_argument("--critic-dropout", action=argparse.BooleanOptionalAction, default=None,
                       help="drop sensors in the critic (NAF: V and L) too (default: no, it sees every sensor)")
   parser.add_argument("--lr-decay-updates", type=int, metavar="N",
@@ -1146,7 +1149,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
-_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "fusion", "lr_decay_updates", "n_step",
+_OVERRIDES = ("algo", "sensors", "dropout", "dropout_probs", "critic_dropout", "aux_weight", "fusion", "sd_objective", "lr_decay_updates", "n_step",
               "start_speed_max", "start_history",
               "brake_prob", "brake_anneal", "grad_clip", "twin_critic", "simultaneous_updates", "target_noise", "target_batch_stats", "asynchronous", "stop_when_lapped", "eval_episodes", "eval_every", "track", "steps", "num_envs",
               "batch_size", "updates_per_step", "seeds", "seed")

@@ -164,6 +164,25 @@ def test_ddpg_actor_loss_gradient_does_not_touch_critic():
   assert float(jnp.abs(grads["actor"]["fc0"]["w"]).max()) > 0.0
 
 
+@pytest.mark.parametrize("critic_dropout", [False, True])
+def test_all_configurations_objective_is_the_expectation_of_the_sampled_one(critic_dropout):
+  """sd_objective='all' = sum_j p_j (the sampled loss with every sample on configuration c_j), and its
+  gradient reaches every sub-policy from every sample."""
+  probs = (0.5, 0.3, 0.2)
+  base = dict(dropout="sensor", dropout_probs=probs, aux_weight=0.3, head_init_scale=1.0, preact_reg=0.1,
+              critic_dropout=critic_dropout, **SMALL)
+  sampled = agents.make_agent(agents.AgentConfig(**base), ("physical", "laser"))
+  every = agents.make_agent(agents.AgentConfig(sd_objective="all", **base), ("physical", "laser"))
+  state, batch = sampled.init(jax.random.key(5)), _batch(5)
+  masks = np.array([[True, False], [False, True], [True, True]])  # the dropping configurations, in order
+  loss = lambda agent, mask: agent.loss_fns["actor"](state.params, state, batch, mask, None)[0]
+  expected = sum(p * float(loss(sampled, np.repeat(m[None], 8, 0))) for p, m in zip(probs, masks))
+  assert float(loss(every, None)) == pytest.approx(expected, rel=1e-5)
+  grads = jax.grad(lambda p: every.loss_fns["actor"](p, state, batch, None, None)[0])(state.params)
+  assert float(jnp.abs(grads["actor"]["laser"]["conv0"]["w"]).max()) > 0.0
+  assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["critic"]))
+
+
 def _laser_swapped(batch):
   return dataclasses.replace(batch, obs=dict(batch.obs, laser=_obs(9, 8)["laser"]),
                              next_obs=dict(batch.next_obs, laser=_obs(10, 8)["laser"]))
@@ -244,6 +263,8 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(critic_dropout=1), "critic_dropout"), (dict(twin_critic=1), "twin_critic"),
     (dict(target_batch_stats=1), "target_batch_stats"),
     (dict(target_noise=-0.1), "target_noise"), (dict(target_noise_clip=0.0), "target_noise_clip"),
+    (dict(sd_objective="every"), "sd_objective"), (dict(sd_objective="all"), "dropout='sensor'"),
+    (dict(algo="naf", dropout="sensor", sd_objective="all"), "algo='ddpg'"),
     (dict(algo="naf", twin_critic=True), "DDPG options"), (dict(algo="naf", target_noise=0.2), "DDPG options"),
 ])
 def test_config_validation(kwargs, match):

@@ -14,6 +14,8 @@ from mjx_racer import networks, optim, sensor_dropout
 from mjx_racer.types import Params, PRNGKey
 
 ACTION_SIZE = 2
+SD_OBJECTIVES = ("sampled", "all")
+"""AgentConfig.sd_objective values."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +54,13 @@ class AgentConfig:
   paper's rescaling alpha_c on the blocks as they are, physical divided by fixed constants;
   'balanced' = every block batch-normalised (physical too) and weighted to the same squared
   norm, rescaled so that the fused norm is the same in every dropping configuration."""
+  sd_objective: str = "sampled"
+  """DDPG only: how the actor's Sensor Dropout loss covers the dropping configurations.
+  'sampled' = the paper's: one configuration c_i ~ P per minibatch sample. 'all' = the
+  expectation over P itself: every sample trains every sub-policy, sum_j p_j Q(s_i, mu_{c_j}(s_i)).
+  The sensor features of s_i are computed once and only the fused trunk runs per
+  configuration, so 'all' gives each sub-policy the whole minibatch (7x the samples for three
+  sensors) for about the cost of one more forward pass of the trunks."""
   dropout_probs: tuple | None = None
   """Sensor Dropout configuration probabilities (see sensor_dropout.config_probs); None = uniform."""
   standard_dropout_rate: float = 0.5
@@ -99,6 +108,11 @@ class AgentConfig:
       raise ValueError(f"algo must be 'ddpg' or 'naf', got {self.algo!r}")
     if self.fusion not in sensor_dropout.FUSIONS:
       raise ValueError(f"fusion must be one of {', '.join(sensor_dropout.FUSIONS)}, got {self.fusion!r}")
+    if self.sd_objective not in SD_OBJECTIVES:
+      raise ValueError(f"sd_objective must be one of {', '.join(SD_OBJECTIVES)}, got {self.sd_objective!r}")
+    if self.sd_objective == "all" and (self.algo != "ddpg" or self.dropout != "sensor"):
+      raise ValueError("sd_objective='all' is the DDPG actor's loss over every Sensor Dropout configuration; it "
+                       f"needs algo='ddpg' and dropout='sensor', got algo={self.algo!r}, dropout={self.dropout!r}")
     if self.dropout not in ("none", "standard", "sensor"):
       raise ValueError(f"dropout must be 'none', 'standard' or 'sensor', got {self.dropout!r}")
     for name in ("gamma", "tau"):

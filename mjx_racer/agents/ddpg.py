@@ -3,8 +3,9 @@ auxiliary loss of section 4.
 
 Networks: actor mu(s) = tanh(net(s)) and critic Q(s, a) = net(s, a), each with its
 own feature extractors; the action enters the critic at its second hidden layer.
-One update (the actor with a per-sample dropping configuration c_i; the critic with
-the same c_i only when critic_dropout, else with every sensor on):
+One update (the actor with a per-sample dropping configuration c_i, or with all of them
+weighted by p_j when sd_objective='all'; the critic with the same c_i only when
+critic_dropout, else with every sensor on):
   1. critic: minimise mean_i w_i (Q(s_i, a_i) - y_i)^2,
      y_i = reward_scale r_i + discount_i Q~(s'_i, mu~(s'_i))  (targets, eval mode);
   2. actor: minimise -mean_i w_i Q(s_i, mu_{c_i}(s_i)) + L_aux + preact_reg * mean ||z_i||^2
@@ -82,6 +83,11 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
                                target_q_mean=common.weighted_mean(y, batch.weight)))
 
   def aux_term(actions, state, batch: Transition):
+    target, best = aux_target(state, batch)
+    return common.aux_loss(actions, target, batch.weight, config.aux_weight), best
+
+  def aux_target(state, batch: Transition):
+    """(mu~_{c*}(s) (B, A), c*): the target sub-policy that the target critic scores best."""
     tp, tb = state.target_params, state.target_bn_state
     b = batch.reward.shape[0]
     feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
@@ -91,11 +97,12 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
     fused = critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors))
     q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
-    target, best = common.best_config_targets(sub, q, batch.weight, probs)
-    return common.aux_loss(actions, target, batch.weight, config.aux_weight), best
+    return common.best_config_targets(sub, q, batch.weight, probs)
 
   def actor_loss(params, state, batch: Transition, mask, key):
     """Loss of the actor; the critic's parameters are behind stop_gradient."""
+    if config.sd_objective == "all":
+      return actor_loss_all(params, state, batch)
     pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
     actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(first(params["critic"]))
@@ -105,6 +112,29 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     aux, best = (aux_term(actions, state, batch) if config.aux_weight > 0
                  else (jnp.zeros(()), jnp.full((), -1, jnp.int32)))
     penalty = common.preact_penalty(pre, batch.weight, config.preact_reg)
+    return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
+
+  def actor_loss_all(params, state, batch: Transition):
+    """The actor's loss as the expectation over every configuration c_j with its p_j: one
+    feature extraction of actor and critic, N fused trunks (sd_objective='all')."""
+    b = batch.reward.shape[0]
+    feats, new_bn = actor.extract(params["actor"], state.bn_state["actor"], batch.obs, True)
+    masks = common.all_config_masks(num_sensors, b)  # (N, B, M)
+    pre = jax.vmap(lambda m: actor.trunk(params["actor"], actor.fuse(feats, m))[0])(masks)  # (N, B, A)
+    actions = jnp.tanh(pre)
+    critic_params = jax.lax.stop_gradient(first(params["critic"]))
+    cfeats, _ = critic.extract(critic_params, first(state.bn_state["critic"]), batch.obs, True)
+    q = jax.vmap(lambda a, m: critic.trunk(critic_params, critic.fuse(cfeats, common.critic_inputs(config, m, None)[0]),
+                                           a)[0][:, 0])(actions, masks)  # (N, B)
+    p = jnp.asarray(probs)
+    per_config = jax.vmap(common.weighted_mean, in_axes=(0, None))
+    pg_loss = -jnp.sum(p * per_config(q, batch.weight))
+    penalty = jnp.sum(p * jax.vmap(common.preact_penalty, in_axes=(0, None, None))(pre, batch.weight, config.preact_reg))
+    aux, best = jnp.zeros(()), jnp.full((), -1, jnp.int32)
+    if config.aux_weight > 0:
+      target, best = aux_target(state, batch)
+      aux = jnp.sum(p * jax.vmap(common.aux_loss, in_axes=(0, None, None, None))(
+          actions, target, batch.weight, config.aux_weight))
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
   def update(state: common.TrainState, batch: Transition, key: PRNGKey):
