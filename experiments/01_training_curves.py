@@ -19,7 +19,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from experiments import common, plots  # noqa: E402
-from mjx_racer import train as train_lib  # noqa: E402
+from mjx_racer.training import loop as train_lib  # noqa: E402
 
 STEM = "01_training_curves"
 TITLE = "Experiment 1 (Fig. 3): training curves"

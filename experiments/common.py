@@ -29,9 +29,11 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from mjx_racer import checkpoint, config as config_lib, evaluate as ev, sensor_dropout, train
-from mjx_racer.policy import Policy, load_policy
-from mjx_racer.track import load_track
+from mjx_racer.training import checkpoint, config as config_lib, loop as train
+from mjx_racer.evaluation import sweep as ev
+from mjx_racer.learn import sensor_dropout
+from mjx_racer.evaluation.policy import Policy, load_policy
+from mjx_racer.sim.track import load_track
 
 SENSORS = ("physical", "laser", "camera")
 FULL_SUBSET = "+".join(SENSORS)

@@ -23,8 +23,9 @@ import time
 import jax
 
 from experiments import common
-from mjx_racer import bench, train
-from mjx_racer.track import load_track
+from mjx_racer.bench import suite as bench
+from mjx_racer.training import loop as train
+from mjx_racer.sim.track import load_track
 
 PATTERN = re.compile(r"Finished (tracing|XLA compilation of) (?:jit\()?(\w+)\)?.* in ([0-9.]+) sec")
 

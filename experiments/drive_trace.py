@@ -20,7 +20,7 @@ import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from mjx_racer.policy import WHICH, load_policy  # noqa: E402
+from mjx_racer.evaluation.policy import WHICH, load_policy  # noqa: E402
 
 
 def trace(policy, steps: int) -> dict:

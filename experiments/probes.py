@@ -22,10 +22,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import agents, config as config_lib, evaluate as ev, networks, optim, scene, sensor_dropout
-from mjx_racer.agents import common as agent_common
-from mjx_racer.env import make_env
-from mjx_racer.policy import Policy
+from mjx_racer.learn import agents, networks, optim, sensor_dropout
+from mjx_racer.training import config as config_lib
+from mjx_racer.evaluation import sweep as ev
+from mjx_racer.sim import scene
+from mjx_racer.learn.agents import common as agent_common
+from mjx_racer.sim.env import make_env
+from mjx_racer.evaluation.policy import Policy
 
 from experiments.common import SENSORS, act_config
 

@@ -14,8 +14,8 @@ if "DISPLAY" not in os.environ:  # headless: MuJoCo's offscreen renderer needs E
 with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints a notice when MuJoCo Warp (GPU) is absent
     from mujoco import mjx  # noqa: F401
 
-from mjx_racer.env import EnvConfig, EnvConfigError, RacerEnv, SENSORS, make_env
-from mjx_racer.track import Track, TrackError, load_track, shipped_tracks
+from mjx_racer.sim.env import EnvConfig, EnvConfigError, RacerEnv, SENSORS, make_env
+from mjx_racer.sim.track import Track, TrackError, load_track, shipped_tracks
 
 __all__ = ["EnvConfig", "EnvConfigError", "RacerEnv", "SENSORS", "Track", "TrackError", "load_track",
            "make_env", "shipped_tracks", "load_policy"]
@@ -24,6 +24,6 @@ __all__ = ["EnvConfig", "EnvConfigError", "RacerEnv", "SENSORS", "Track", "Track
 def load_policy(run_dir, seed=0, which="last"):
     """Loads a trained policy from a run directory: its last checkpoint or, with which="best",
     its best training evaluation (see mjx_racer.policy.load_policy)."""
-    from mjx_racer.policy import load_policy as _load
+    from mjx_racer.evaluation.policy import load_policy as _load
 
     return _load(run_dir, seed, which)

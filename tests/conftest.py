@@ -129,7 +129,7 @@ def place(state, env, poses: Poses):
     The centerline bookkeeping (s, and the projector's index hint if the state has
     one) is set to the new position's sample.
     """
-    from mjx_racer import scene as scene_lib
+    from mjx_racer.sim import scene as scene_lib
 
     tr, m = env.track, env.scene.physics
     rs = state.pipeline_state
@@ -166,7 +166,7 @@ def zeros_action():
 def train_run(tmp_path_factory, config, track_json, name: str) -> str:
     """Trains `config` on `track_json` into a fresh folder (config.json written by train.run) and
     returns the folder: the run that policy and evaluation tests load."""
-    from mjx_racer import config as config_lib, train
+    from mjx_racer.training import config as config_lib, loop as train
 
     run_dir = str(tmp_path_factory.mktemp(name))
     record = config_lib.run_record(config, track_json, "smoke")

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import agents, networks, replay
-from mjx_racer.agents import common, naf
+from mjx_racer.learn import agents, networks, replay
+from mjx_racer.learn.agents import common, naf
 
 ALGOS = ["ddpg", "naf"]
 SMALL = dict(hidden=16)
@@ -347,7 +347,7 @@ def test_preact_penalty_pulls_a_saturated_policy_back(algo):
 
 
 def test_adam_step_clips_and_returns_the_unclipped_norm():
-  from mjx_racer import optim
+  from mjx_racer.learn import optim
   params, grads = {"w": jnp.zeros(4)}, {"w": jnp.array([3.0, 4.0, 0.0, 0.0])}  # norm 5
   state = optim.adam(0.1).init(params)
   clipped, _, norm = common.adam_step(params, grads, state, 0.1, clip=1.0)
@@ -363,7 +363,7 @@ def test_adam_step_clips_and_returns_the_unclipped_norm():
 
 def test_adam_step_decays_the_rate_linearly_to_zero():
   """lr_decay_updates=4: updates 1..6 are Adam's scaled by 1, 3/4, 1/2, 1/4, 0, 0."""
-  from mjx_racer import optim
+  from mjx_racer.learn import optim
   params, state = {"w": jnp.ones(3)}, optim.adam(0.1).init({"w": jnp.ones(3)})
   free_params, free_state = params, state
   for t, scale in enumerate((1.0, 0.75, 0.5, 0.25, 0.0, 0.0)):

@@ -4,8 +4,8 @@ import jax
 import numpy as np
 
 from mjx_racer import make_env
-from mjx_racer.bench import markdown_table
-from mjx_racer.bench_learn import FlatObsWrapper
+from mjx_racer.bench.suite import markdown_table
+from mjx_racer.bench.learn import FlatObsWrapper
 
 
 def test_flat_obs_wrapper_concatenates_physical_then_laser():
@@ -34,8 +34,8 @@ def test_bad_bench_options_fail_before_measuring(capsys):
 
 
 def test_step_breakdown_times_env_and_update_alone():
-    from mjx_racer import train
-    from mjx_racer.bench_learn import step_breakdown
+    from mjx_racer.training import loop as train
+    from mjx_racer.bench.learn import step_breakdown
 
     config = train.throughput_config("tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0,
                                      hidden=16)

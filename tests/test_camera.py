@@ -57,7 +57,7 @@ def test_camera_matches_mujoco_renderer(frames):
 
 def test_camera_sees_sky_ground_and_walls(frames):
     """Not a blank image: the scene's colours are all there somewhere (else the comparison is vacuous)."""
-    from mjx_racer import scene as scene_lib
+    from mjx_racer.sim import scene as scene_lib
 
     ours, _ = frames
     for name, rgb in (("sky", scene_lib.SKY_RGB), ("wall", scene_lib.WALL_RGB),

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import checkpoint
+from mjx_racer.training import checkpoint
 
 
 def _tree(scale=1.0):

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from mjx_racer import cli
-from mjx_racer.track import load_track
+from mjx_racer.sim.track import load_track
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -44,7 +44,8 @@ RTOL = 1e-4
 
 TRAIN = r"""
 import dataclasses, os, signal, sys
-from mjx_racer import cli, config as config_lib, train
+from mjx_racer import cli
+from mjx_racer.training import config as config_lib, loop as train
 # the smoke preset with a metrics row after every chunk and no evaluation episode (its compile is slow)
 config_lib.PRESETS["smoke"] = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0)
 stop = int(os.environ.get("CTRL_C_AFTER_CHUNK", 0))  # as if Ctrl-C came then: checkpoint and exit 130
@@ -59,8 +60,8 @@ LAYOUT = r"""
 import dataclasses, json, re
 import jax
 import numpy as np
-from mjx_racer import config as config_lib, train
-from mjx_racer.track import load_track
+from mjx_racer.training import config as config_lib, loop as train
+from mjx_racer.sim.track import load_track
 config = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0, start_speed_max=10.0, start_history=True)
 trainer = train.make_trainer(config, json.dumps(load_track("tiny").to_json(), sort_keys=True), 2)
 carry = trainer.init(np.asarray(train.seed_keys(config)))

@@ -308,7 +308,7 @@ def test_physical_sensor_matches_mujoco(tiny, tiny_reset_state):
     import mujoco
 
     from conftest import random_poses
-    from mjx_racer.track import make_projector
+    from mjx_racer.sim.track import make_projector
 
     env = tiny.env
     poses = random_poses(env.track, BATCH, seed=42, speed=8.0)

@@ -13,9 +13,11 @@ import pytest
 from PIL import Image
 
 from conftest import train_run
-from mjx_racer import cli, config as config_lib, evaluate as ev, render
-from mjx_racer.policy import load_policy
-from mjx_racer.track import load_track
+from mjx_racer import cli
+from mjx_racer.training import config as config_lib
+from mjx_racer.evaluation import sweep as ev, render
+from mjx_racer.evaluation.policy import load_policy
+from mjx_racer.sim.track import load_track
 
 TRACK = load_track("tiny").to_json()
 RUN = dataclasses.replace(

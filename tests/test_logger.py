@@ -2,7 +2,7 @@
 
 import re
 
-from mjx_racer.logger import Logger
+from mjx_racer.training.logger import Logger
 
 
 def _eta_seconds(line: str) -> int:

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import networks, sensor_dropout
+from mjx_racer.learn import networks, sensor_dropout
 
 
 def _obs(seed, batch, sensors=networks.SENSORS):

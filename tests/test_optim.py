@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from mjx_racer import optim
+from mjx_racer.learn import optim
 
 
 def _loss(params, x, y):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_racer import physics, scene as scene_lib, tires
-from mjx_racer.track import load_track
+from mjx_racer.sim import physics, scene as scene_lib, tires
+from mjx_racer.sim.track import load_track
 
 
 def test_lean_step_equals_mjx_step_on_the_car():

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from conftest import train_run
-from mjx_racer import config as config_lib
-from mjx_racer.policy import load_policy
-from mjx_racer.track import load_track
+from mjx_racer.training import config as config_lib
+from mjx_racer.evaluation.policy import load_policy
+from mjx_racer.sim.track import load_track
 
 TRACK = load_track("tiny").to_json()
 # All three sensors (the one camera run of the suite), Sensor Dropout, a few tiny chunks.

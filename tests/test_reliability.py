@@ -27,9 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import checkpoint, cli, config as config_lib, replay, train
-from mjx_racer.logger import Logger
-from mjx_racer.track import load_track
+from mjx_racer.training import checkpoint, config as config_lib, loop as train
+from mjx_racer import cli
+from mjx_racer.learn import replay
+from mjx_racer.training.logger import Logger
+from mjx_racer.sim.track import load_track
 
 REPO = Path(__file__).resolve().parent.parent
 TRACK = load_track("tiny").to_json()
@@ -312,7 +314,8 @@ def test_nonfinite_parameters_stop_training_and_keep_the_last_checkpoint(tmp_pat
 KILLABLE = r"""
 import dataclasses, io, os, sys, time
 import numpy as np
-from mjx_racer import cli, config as config_lib
+from mjx_racer import cli
+from mjx_racer.training import config as config_lib
 marker = sys.argv[1]
 config_lib.PRESETS["smoke"] = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=1600,
                                                   checkpoint_every=800)

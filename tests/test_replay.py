@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import config as config_lib, replay
+from mjx_racer.training import config as config_lib
+from mjx_racer.learn import replay
 
 CAPACITY, NUM_ENVS, STACK = 11, 3, 4
 

@@ -5,8 +5,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_racer import scene as scene_lib
-from mjx_racer.track import load_track
+from mjx_racer.sim import scene as scene_lib
+from mjx_racer.sim.track import load_track
 
 
 @pytest.fixture(scope="module")

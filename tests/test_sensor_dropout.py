@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mjx_racer import sensor_dropout as sd
+from mjx_racer.learn import sensor_dropout as sd
 
 
 @pytest.mark.parametrize("m", [1, 2, 3, 4])

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_racer import scene as scene_lib, tires
-from mjx_racer.track import load_track
+from mjx_racer.sim import scene as scene_lib, tires
+from mjx_racer.sim.track import load_track
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer.track import MAX_WIDTH, Track, TrackError, load_track, make_projector, shipped_tracks
+from mjx_racer.sim.track import MAX_WIDTH, Track, TrackError, load_track, make_projector, shipped_tracks
 
 R = 60.0
 

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer import config as config_lib, train
-from mjx_racer.track import load_track
+from mjx_racer.training import config as config_lib, loop as train
+from mjx_racer.sim.track import load_track
 
 TIMING = ("wall_time_s", "steps_per_s")
 TRACK = load_track("tiny").to_json()
@@ -94,7 +94,7 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
 
 
 def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, capsys):
-  from mjx_racer.policy import load_policy
+  from mjx_racer.evaluation.policy import load_policy
   run_dir, _ = _train(tmp_path, "best", record=config_lib.run_record(SHORT, TRACK, "smoke"))
   evals = [(float(r["eval_return"]), int(r["env_steps"])) for r in _rows(run_dir) if r["eval_return"] != ""]
   assert len(evals) == 2
@@ -118,7 +118,7 @@ def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episo
                                                                                           capsys):
   """The real loop and trainer; only the evaluation's eval_lapped is set (the tiny track's short runs
   never lap): from the second evaluation on it reports every episode lapped, so the run stops there."""
-  from mjx_racer import checkpoint
+  from mjx_racer.training import checkpoint
   config = dataclasses.replace(SHORT, steps=4_800, stop_when_lapped=True)
   real = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   calls = []
@@ -228,7 +228,7 @@ def test_later_fields_are_recorded_only_when_set(field, value):
 
 
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
-  from mjx_racer.env import make_env
+  from mjx_racer.sim.env import make_env
   config = dataclasses.replace(SHORT, eval_episodes=3)
   trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   random_env = make_env(load_track(TRACK), config.sensors, **config_lib.eval_env_options(config, random_start=True))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mjx_racer import make_env
-from mjx_racer.wrappers import SensorFailure, SensorNoise
+from mjx_racer.sim.wrappers import SensorFailure, SensorNoise
 
 
 @pytest.fixture(scope="module")

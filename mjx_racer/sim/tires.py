@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_racer import scene as scene_lib
+from mjx_racer.sim import scene as scene_lib
 
 WHEELS = ("fl", "fr", "rl", "rr")
 GRAVITY = 9.81

@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import agents, checkpoint, config as config_lib
-from mjx_racer.env import make_env as make_racer_env
-from mjx_racer.track import load_track
+from mjx_racer.learn import agents
+from mjx_racer.training import checkpoint, config as config_lib
+from mjx_racer.sim.env import make_env as make_racer_env
+from mjx_racer.sim.track import load_track
 
 
 @dataclasses.dataclass(frozen=True)

@@ -81,11 +81,12 @@ from brax.envs.base import State
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from mjx_racer import agents, checkpoint, config as config_lib, replay, sensor_dropout
-from mjx_racer.agents import TrainState
-from mjx_racer.env import make_env
-from mjx_racer.logger import Logger
-from mjx_racer.track import load_track
+from mjx_racer.learn import agents, replay, sensor_dropout
+from mjx_racer.training import checkpoint, config as config_lib
+from mjx_racer.learn.agents import TrainState
+from mjx_racer.sim.env import make_env
+from mjx_racer.training.logger import Logger
+from mjx_racer.sim.track import load_track
 from mjx_racer.types import PRNGKey
 
 INTERRUPTED = 130

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mjx_racer.track import Track
+from mjx_racer.sim.track import Track
 
 # Ground labels (texture classes) and their colours.
 GRASS, ASPHALT, EDGE_LINE, CENTER_LINE, START_LINE = range(5)

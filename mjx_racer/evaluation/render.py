@@ -23,9 +23,9 @@ import jax
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mjx_racer.env import check_sensors
-from mjx_racer.policy import WHICH, Policy, load_policy
-from mjx_racer.wrappers import SensorFailure
+from mjx_racer.sim.env import check_sensors
+from mjx_racer.evaluation.policy import WHICH, Policy, load_policy
+from mjx_racer.sim.wrappers import SensorFailure
 
 CHASE_SIZE = (480, 360)  # width, height of the chase view (the full scene's framebuffer is 640x480)
 PANEL = 180  # side of the camera and lidar panels

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mjx_racer import scene as scene_lib
-from mjx_racer.track import Track
+from mjx_racer.sim import scene as scene_lib
+from mjx_racer.sim.track import Track
 
 
 def track_preview(track: Track, size: int = 900) -> Image.Image:

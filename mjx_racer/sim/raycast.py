@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import scene as scene_lib
-from mjx_racer.track import Track, wrap_angle
+from mjx_racer.sim import scene as scene_lib
+from mjx_racer.sim.track import Track, wrap_angle
 
 N_SECTORS = 16
 BIN_LENGTH = 5.0  # m of centerline per culling bin

@@ -25,8 +25,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _track_show(args) -> int:
-    from mjx_racer.track import load_track
-    from mjx_racer.viz import track_preview
+    from mjx_racer.sim.track import load_track
+    from mjx_racer.sim.preview import track_preview
 
     track = load_track(args.track)
     print(f"track    {track.name}  ({track.source})")
@@ -40,25 +40,25 @@ def _track_show(args) -> int:
 
 
 def _bench(args) -> int:
-    from mjx_racer.bench import run_bench
+    from mjx_racer.bench.suite import run_bench
 
     return run_bench(args)
 
 
 def _train(args) -> int:
-    from mjx_racer.train import main as train_main
+    from mjx_racer.training.loop import main as train_main
 
     return train_main(args)
 
 
 def _eval(args) -> int:
-    from mjx_racer.evaluate import main as eval_main
+    from mjx_racer.evaluation.sweep import main as eval_main
 
     return eval_main(args)
 
 
 def _render(args) -> int:
-    from mjx_racer.render import main as render_main
+    from mjx_racer.evaluation.render import main as render_main
 
     return render_main(args)
 
@@ -73,19 +73,19 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--out", help="write a top-down PNG preview here")
     show.set_defaults(func=_track_show)
     bench = sub.add_parser("bench", help="measure simulator and training throughput")
-    from mjx_racer.bench import add_arguments as bench_args
+    from mjx_racer.bench.suite import add_arguments as bench_args
 
     bench_args(bench)
     bench.set_defaults(func=_bench)
     try:
-        from mjx_racer.train import add_arguments as train_args
+        from mjx_racer.training.loop import add_arguments as train_args
     except ImportError:  # the training module is optional while it is being written
         train_args = None
     if train_args is not None:
         train = sub.add_parser("train", help="train a DDPG or NAF policy")
         train_args(train)
         train.set_defaults(func=_train)
-    from mjx_racer import evaluate, render
+    from mjx_racer.evaluation import sweep as evaluate, render
 
     evaluate_parser = sub.add_parser("eval", help="evaluate a trained policy over sensor subsets, noise and tracks")
     evaluate.add_arguments(evaluate_parser)
@@ -110,7 +110,7 @@ def _asynchronous_training(args) -> bool:
         return False
     if args.asynchronous:
         return True
-    from mjx_racer import config as config_lib  # parsing and importing start no JAX backend
+    from mjx_racer.training import config as config_lib  # parsing and importing start no JAX backend
     if args.resume:
         try:
             with open(os.path.join(args.resume, "config.json")) as f:
@@ -135,6 +135,3 @@ def main(argv=None) -> int:
         print(f"mjx-racer: error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
         return 2
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from mjx_racer.checkpoint import write_atomic
+from mjx_racer.training.checkpoint import write_atomic
 
 COLUMNS = ("seed", "env_steps", "wall_time_s", "steps_per_s", "episodes", "episode_return", "episode_laps",
            "episode_progress", "reward_mean", "noise_scale", "critic_loss", "actor_loss", "aux_loss", "q_mean",

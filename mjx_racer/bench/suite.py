@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjx_racer import physics as physics_lib, tires
+from mjx_racer.sim import physics as physics_lib, tires
 
 
 def add_arguments(p) -> None:
@@ -74,7 +74,7 @@ def env_rate(track, sensors, n_envs, n_steps, repeats, mesh=None, **options):
     """(env control steps/s of n_envs envs with random actions, best of `repeats` scans of n_steps
     after compiling, the env); mesh: shard the envs over its devices."""
     import jax
-    from mjx_racer.env import make_env
+    from mjx_racer.sim.env import make_env
 
     env = make_env(track, sensors, **options)
     reset, roll = _rollout_fn(env, n_envs, n_steps, mesh)
@@ -195,7 +195,7 @@ def _native_loop_rate(env, n_steps, repeats=3):
 
 def _compile_time(track):
     import jax
-    from mjx_racer.env import make_env
+    from mjx_racer.sim.env import make_env
 
     jax.config.update("jax_enable_compilation_cache", False)
     env = make_env(track)
@@ -279,7 +279,7 @@ def run_bench(args) -> int:
         report("physics_ratio_vs_rollout", mjx_rate / native_rate, lambda v: v >= 0.5, "{:.2f}x", "goal >= 0.5x")
     if "learn" not in skip:
         try:
-            from mjx_racer.bench_learn import learn_rows
+            from mjx_racer.bench.learn import learn_rows
         except ImportError:
             learn_rows = None
         if learn_rows is not None:

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import sensor_dropout
+from mjx_racer.learn import sensor_dropout
 from mjx_racer.types import Obs, Params, PRNGKey
 
 SENSORS = ("physical", "laser", "camera")

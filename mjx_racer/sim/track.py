@@ -23,7 +23,7 @@ from scipy.interpolate import CubicSpline
 
 MAX_COORD = 1.0e5  # 100 km: anything beyond this is a unit mistake.
 MAX_WIDTH = 50.0
-TRACKS_DIR = Path(os.environ.get("MJX_RACER_TRACKS", Path(__file__).resolve().parent.parent / "tracks"))
+TRACKS_DIR = Path(os.environ.get("MJX_RACER_TRACKS", Path(__file__).resolve().parents[2] / "tracks"))
 
 
 class TrackError(ValueError):

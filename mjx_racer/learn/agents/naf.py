@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import sensor_dropout
-from mjx_racer.agents import common
-from mjx_racer.replay import Transition
+from mjx_racer.learn import sensor_dropout
+from mjx_racer.learn.agents import common
+from mjx_racer.learn.replay import Transition
 from mjx_racer.types import PRNGKey
 
 _ROWS, _COLS = np.tril_indices(common.ACTION_SIZE)

@@ -36,9 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 
-from mjx_racer import agents, sensor_dropout, wrappers
-from mjx_racer.policy import WHICH, Policy, load_policy
-from mjx_racer.track import load_track
+from mjx_racer.learn import agents, sensor_dropout
+from mjx_racer.sim import wrappers
+from mjx_racer.evaluation.policy import WHICH, Policy, load_policy
+from mjx_racer.sim.track import load_track
 from mjx_racer.types import PRNGKey
 
 FAILURE_MODES = ("none", "random", "all-subsets")

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State, Wrapper
 
-from mjx_racer import sensor_dropout
+from mjx_racer.learn import sensor_dropout
 
 
 class SensorNoise(Wrapper):

@@ -24,8 +24,8 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from mjx_racer import physics, raycast, scene as scene_lib, tires
-from mjx_racer.track import Track, load_track, make_projector, wrap_angle
+from mjx_racer.sim import physics, raycast, scene as scene_lib, tires
+from mjx_racer.sim.track import Track, load_track, make_projector, wrap_angle
 
 SENSORS = ("physical", "laser", "camera")
 STACK = 4

@@ -6,11 +6,11 @@
   state, metrics = agent.update(state, batch, key)      # batch: replay.Transition
 """
 
-from mjx_racer import networks
-from mjx_racer.agents.common import (Agent, AgentConfig, TrainState, noise_scale, ou_init,
+from mjx_racer.learn import networks
+from mjx_racer.learn.agents.common import (Agent, AgentConfig, TrainState, noise_scale, ou_init,
                                      ou_reset, ou_step)
-from mjx_racer.agents.ddpg import make_ddpg
-from mjx_racer.agents.naf import make_naf
+from mjx_racer.learn.agents.ddpg import make_ddpg
+from mjx_racer.learn.agents.naf import make_naf
 
 __all__ = ["Agent", "AgentConfig", "TrainState", "make_agent", "noise_scale", "ou_init",
            "ou_reset", "ou_step"]

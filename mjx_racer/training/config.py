@@ -16,8 +16,9 @@ import hashlib
 import json
 import math
 
-from mjx_racer import env as env_lib, replay, sensor_dropout
-from mjx_racer.agents import AgentConfig
+from mjx_racer.sim import env as env_lib
+from mjx_racer.learn import replay, sensor_dropout
+from mjx_racer.learn.agents import AgentConfig
 
 
 @dataclasses.dataclass(frozen=True)

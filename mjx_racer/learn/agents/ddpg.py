@@ -26,9 +26,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from mjx_racer import sensor_dropout
-from mjx_racer.agents import common
-from mjx_racer.replay import Transition
+from mjx_racer.learn import sensor_dropout
+from mjx_racer.learn.agents import common
+from mjx_racer.learn.replay import Transition
 from mjx_racer.types import Metrics, PRNGKey
 
 

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer import networks, optim, sensor_dropout
+from mjx_racer.learn import networks, optim, sensor_dropout
 from mjx_racer.types import Params, PRNGKey
 
 ACTION_SIZE = 2

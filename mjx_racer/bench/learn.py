@@ -67,7 +67,7 @@ def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, step
     the first). On D devices brax splits the envs and each minibatch over them and averages the gradients."""
     from brax.training.agents.sac import train as sac
 
-    from mjx_racer.env import make_env
+    from mjx_racer.sim.env import make_env
 
     _patch_device_put_replicated()
     env = FlatObsWrapper(make_env(track, FLAT_SENSORS, max_steps=max_steps, random_start=True))
@@ -83,8 +83,8 @@ def step_breakdown(config, repeats: int = 5) -> dict:
     """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
     chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
     'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
-    from mjx_racer import replay
-    from mjx_racer.train import warm_trainer
+    from mjx_racer.learn import replay
+    from mjx_racer.training.loop import warm_trainer
 
     trainer, carry = warm_trainer(config)
     one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
@@ -118,7 +118,7 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     """Rows for the all-sensor learner at a preset's settings (its envs, minibatch, updates per step,
     networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
     and the update each timed alone."""
-    from mjx_racer import config as config_lib, train as train_lib
+    from mjx_racer.training import config as config_lib, loop as train_lib
 
     base = config_lib.PRESETS[preset]
     n, batch, u = base.num_envs, base.agent.batch_size, base.updates_per_step
@@ -138,7 +138,7 @@ def multimodal_rows(args, preset: str = "cpu-default"):
 
 def learn_rows(args):
     """Rows (key, value, goal, format, note) for the learner part of the bench."""
-    from mjx_racer import config as config_lib, train as train_lib
+    from mjx_racer.training import config as config_lib, loop as train_lib
 
     rows = []
     sensors, preset = ("physical", "laser", "camera"), config_lib.PRESETS["cpu-default"]

@@ -1,0 +1,1 @@
+"""`mjx-racer bench`: throughput measurements, kept apart from the library code they measure."""
