@@ -4,7 +4,7 @@ policy with Sensor Dropout, without and with Gaussian sensor noise.
 Meta-controller (section 5.2, after the meta-policy baseline): per seed, an MLP takes the
 processed states (last hidden layers) of the three trained uni-modal policies and outputs
 a 3-way softmax; it is trained (jitted Adam, seeds vmapped) with
-networks.meta_controller_loss ('xent': cross-entropy against the uni-modal policy whose
+meta_controller.meta_controller_loss ('xent': cross-entropy against the uni-modal policy whose
 own critic rates its action highest) on the states of the scripted reference episodes of
 the training circuit. At test time the car follows the argmax policy. Both policies
 drive the same seeded episodes (same starts, same noise draws), all sensors working;

@@ -32,10 +32,10 @@ import numpy as np
 from mjx_racer.training import checkpoint, config as config_lib, loop as train
 from mjx_racer.evaluation import sweep as ev
 from mjx_racer.learn import sensor_dropout
+from mjx_racer.sim.spec import SENSORS
 from mjx_racer.evaluation.policy import Policy, load_policy
 from mjx_racer.sim.track import load_track
 
-SENSORS = ("physical", "laser", "camera")
 FULL_SUBSET = "+".join(SENSORS)
 """Name of the full-sensor configuration."""
 ROLES = ("training", "testing")

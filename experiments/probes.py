@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_racer.learn import agents, networks, optim, sensor_dropout
+from mjx_racer.learn import agents, meta_controller, optim, sensor_dropout
 from mjx_racer.training import config as config_lib
 from mjx_racer.evaluation import sweep as ev
-from mjx_racer.sim import scene
+from mjx_racer.sim import scene, spec
 from mjx_racer.learn.agents import common as agent_common
 from mjx_racer.sim.env import make_env
 from mjx_racer.evaluation.policy import Policy
@@ -147,7 +147,7 @@ def _sub_policy_fn(agent, agent_config, sensors):
 
 
 def _block_grad_fn(agent, agent_config, sensors):
-    net = agent_common.make_net(agent_config, sensors, agent_common.ACTION_SIZE)
+    net = agent_common.make_net(agent_config, sensors, spec.ACTION_SIZE)
     splits = np.cumsum(net.feature_widths)[:-1]
 
     def block_gradient_norms(ts, obs):
@@ -242,9 +242,9 @@ def meta_inputs(uni: Sequence[Policy], obs: dict) -> tuple:
 
 def make_meta_training(widths: Sequence[int], hidden: int, updates: int, batch: int, lr: float = 1e-3) -> Callable:
     """(MetaController, train_meta): train_meta(key, states (B, sum H), q (B, K)) -> (params, losses
-    (updates,)) runs Adam on networks.meta_controller_loss (cross-entropy against argmax_k Q_k)
+    (updates,)) runs Adam on meta_controller.meta_controller_loss (cross-entropy against argmax_k Q_k)
     over random minibatches."""
-    meta = networks.make_meta_controller(widths, hidden)
+    meta = meta_controller.make_meta_controller(widths, hidden)
     adam = optim.adam(lr)
     splits = np.cumsum(widths)[:-1]
 
@@ -255,7 +255,7 @@ def make_meta_training(widths: Sequence[int], hidden: int, updates: int, batch: 
         def meta_update(carry, key_batch):
             params, opt_state = carry
             idx = jax.random.randint(key_batch, (batch,), 0, states.shape[0])
-            loss_fn = lambda p: networks.meta_controller_loss(
+            loss_fn = lambda p: meta_controller.meta_controller_loss(
                 meta.apply(p, jnp.split(states[idx], splits, -1)), q[idx], kind="xent")
             loss, grads = jax.value_and_grad(loss_fn)(params)
             updates_, opt_state = adam.update(grads, opt_state)
@@ -280,7 +280,7 @@ def make_meta_policy(uni_agents: Sequence[agents.Agent], meta) -> types.SimpleNa
             hidden.append(agent.policy_features(ts, o, m)[1])
             actions.append(agent.act_batch(ts, o, m))
         logits = meta.apply(meta_params, hidden)
-        return networks.meta_select(logits, jnp.stack(actions, 1))[0]
+        return meta_controller.meta_select(logits, jnp.stack(actions, 1))[0]
 
     return types.SimpleNamespace(act=act)
 

@@ -41,12 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State
 
-from mjx_racer.sim.env import SENSORS
 from mjx_racer.sim.env import make_env as make_brax_env
+from mjx_racer.sim.spec import ACTION_SIZE, SENSORS
 from mjx_racer.types import PRNGKey
 
 SEED_LIMIT = 2**32  # JAX's PRNGKey takes a uint32 seed here
-ACTION_SIZE = 2
 
 
 @jax.tree_util.register_dataclass

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer.learn import agents, networks, replay
+from mjx_racer.learn import agents, exploration, meta_controller, replay
 from mjx_racer.learn.agents import common, naf
 
 ALGOS = ["ddpg", "naf"]
@@ -275,9 +275,9 @@ def test_config_validation(kwargs, match):
 def test_ou_noise_statistics_and_seeds():
   theta, sigma, envs = 0.15, 0.2, 256
   def body(x, key):
-    x, noise = agents.ou_step(x, key, theta, sigma, scale=2.0)
+    x, noise = exploration.ou_step(x, key, theta, sigma, scale=2.0)
     return x, (x, noise)
-  init = jnp.broadcast_to(agents.ou_init(), (envs, 2))
+  init = jnp.broadcast_to(exploration.ou_init(), (envs, 2))
   _, (xs, noise) = jax.jit(lambda k: jax.lax.scan(body, init, jax.random.split(k, 300)))(
       jax.random.key(0))
   np.testing.assert_allclose(noise, 2.0 * xs, rtol=1e-6)
@@ -285,17 +285,17 @@ def test_ou_noise_statistics_and_seeds():
   assert abs(float(jnp.var(xs[100:])) / stationary - 1) < 0.1
   lag1 = float(jnp.mean(xs[101:] * xs[100:-1]) / jnp.mean(xs[100:] ** 2))
   assert abs(lag1 - (1 - theta)) < 0.03
-  x_a, _ = agents.ou_step(init, jax.random.key(1))
-  x_b, _ = agents.ou_step(init, jax.random.key(2))
+  x_a, _ = exploration.ou_step(init, jax.random.key(1))
+  x_b, _ = exploration.ou_step(init, jax.random.key(2))
   assert not np.allclose(x_a, x_b)
-  reset = agents.ou_reset(x_a, np.arange(envs) % 2 == 0)
+  reset = exploration.ou_reset(x_a, np.arange(envs) % 2 == 0)
   assert (np.asarray(reset[::2]) == 0).all() and np.allclose(reset[1::2], x_a[1::2])
-  assert float(agents.noise_scale(0)) == 1.0 and float(agents.noise_scale(10**9)) == pytest.approx(0.1)
-  assert float(agents.noise_scale(50_000)) == pytest.approx(0.55)
+  assert float(exploration.noise_scale(0)) == 1.0 and float(exploration.noise_scale(10**9)) == pytest.approx(0.1)
+  assert float(exploration.noise_scale(50_000)) == pytest.approx(0.55)
 
 
 def test_meta_controller_shapes_gradients_and_objective():
-  meta = networks.make_meta_controller((6, 4, 5), hidden=8)
+  meta = meta_controller.make_meta_controller((6, 4, 5), hidden=8)
   params = jax.jit(meta.init)(jax.random.key(0))
   rng = np.random.default_rng(0)
   states = [jnp.asarray(rng.normal(size=(10, w)), jnp.float32) for w in (6, 4, 5)]
@@ -303,7 +303,7 @@ def test_meta_controller_shapes_gradients_and_objective():
 
   @functools.partial(jax.jit, static_argnums=1)
   def grad(p, kind="expected_q"):
-    return jax.grad(lambda p: networks.meta_controller_loss(meta.apply(p, states), q, kind=kind))(p)
+    return jax.grad(lambda p: meta_controller.meta_controller_loss(meta.apply(p, states), q, kind=kind))(p)
 
   logits = jax.jit(meta.apply)(params, states)
   assert logits.shape == (10, 3)
@@ -316,7 +316,7 @@ def test_meta_controller_shapes_gradients_and_objective():
   chosen = np.argmax(jax.jit(meta.apply)(trained, states), axis=-1)
   np.testing.assert_array_equal(chosen, np.argmax(q, axis=-1))
   actions = rng.uniform(-1, 1, (10, 3, 2)).astype(np.float32)
-  np.testing.assert_array_equal(jax.jit(networks.meta_select)(logits, actions),
+  np.testing.assert_array_equal(jax.jit(meta_controller.meta_select)(logits, actions),
                                 actions[np.arange(10), np.argmax(logits, -1)])
 
 

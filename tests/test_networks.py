@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from mjx_racer.learn import networks, sensor_dropout
+from mjx_racer.sim import spec
 
 
-def _obs(seed, batch, sensors=networks.SENSORS):
+def _obs(seed, batch, sensors=spec.SENSORS):
   """Raw observations in the env's ranges (NumPy RNG: no per-shape compiles)."""
   rng = np.random.default_rng(seed)
   full = dict(
@@ -28,11 +29,11 @@ def _jit(net):
                              extract=jax.jit(net.extract, static_argnums=3))
 
 
-SUBSETS = [s for r in (1, 2, 3) for s in itertools.combinations(networks.SENSORS, r)]
+SUBSETS = [s for r in (1, 2, 3) for s in itertools.combinations(spec.SENSORS, r)]
 
 
 def test_feature_widths():
-  net = _jit(networks.make_network(networks.SENSORS, head_size=2))
+  net = _jit(networks.make_network(spec.SENSORS, head_size=2))
   assert net.feature_widths == (10, 52, 512)
 
 
@@ -139,7 +140,7 @@ def test_batch_norm_train_and_eval():
 
 
 def test_physical_is_scaled_identity_and_mask_rescales():
-  net = _jit(networks.make_network(networks.SENSORS, head_size=2, hidden=4))
+  net = _jit(networks.make_network(spec.SENSORS, head_size=2, hidden=4))
   params, bn = net.init(jax.random.key(5))
   obs = _obs(6, 3)
   features, _ = net.extract(params, bn, obs, False)
@@ -155,7 +156,7 @@ def test_physical_is_scaled_identity_and_mask_rescales():
 
 
 def test_dropped_sensor_does_not_affect_output():
-  net = _jit(networks.make_network(networks.SENSORS, head_size=2, hidden=8))
+  net = _jit(networks.make_network(spec.SENSORS, head_size=2, hidden=8))
   params, bn = net.init(jax.random.key(7))
   obs = _obs(8, 4)
   other = dict(obs, camera=_obs(9, 4)["camera"])
@@ -210,7 +211,7 @@ def test_two_seeds_differ():
 
 def _fused_norms(fusion, seed=11, batch=64):
   """Mean fused-input norm per dropping configuration, batch-norm in train mode, on one fixed batch."""
-  net = _jit(networks.make_network(networks.SENSORS, head_size=2, hidden=4, fusion=fusion))
+  net = _jit(networks.make_network(spec.SENSORS, head_size=2, hidden=4, fusion=fusion))
   params, bn = net.init(jax.random.key(seed))
   features, _ = net.extract(params, bn, _obs(seed, batch), True)
   table = sensor_dropout.dropping_configs(3)
@@ -221,7 +222,7 @@ def _fused_norms(fusion, seed=11, batch=64):
 
 def test_balanced_fusion_normalises_every_block_to_unit_scale():
   features, _ = _fused_norms("balanced")
-  for s in networks.SENSORS:
+  for s in spec.SENSORS:
     rms = float(jnp.sqrt(jnp.mean(jnp.square(features[s]))))
     assert rms == pytest.approx(1.0, abs=0.02), s
 

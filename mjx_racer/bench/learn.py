@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Wrapper
 
+from mjx_racer.sim import spec
+
 FLAT_SENSORS = ("physical", "laser")
 LEARN_ROUNDS = 2
 """Each learner is timed this many times, in turns with the others; its best is kept."""
@@ -141,7 +143,7 @@ def learn_rows(args):
     from mjx_racer.training import config as config_lib, loop as train_lib
 
     rows = []
-    sensors, preset = ("physical", "laser", "camera"), config_lib.PRESETS["cpu-default"]
+    sensors, preset = spec.SENSORS, config_lib.PRESETS["cpu-default"]
     for key, config, note in (("replay_bytes_per_transition", preset, "all sensors, cpu-default"),
                               ("replay_bytes_per_transition_start_history",
                                dataclasses.replace(preset, start_history=True), "the same with --start-history")):

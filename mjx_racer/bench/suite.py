@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjx_racer.sim import physics as physics_lib, tires
+from mjx_racer.sim import physics as physics_lib, spec, tires
 
 
 def add_arguments(p) -> None:
@@ -233,7 +233,7 @@ def run_bench(args) -> int:
     if unknown:
         raise ValueError(f"--skip {sorted(unknown)[0]!r} is not a part; allowed: native, rollout, learn")
     _sweep_sizes(args.sweep)
-    all_sensors = ("physical", "laser", "camera")
+    all_sensors = spec.SENSORS
     results, rows = {"device": str(jax.devices()[0].device_kind), "n_devices": jax.local_device_count(),
                      "num_envs": args.num_envs, "track": args.track}, []
 

@@ -23,14 +23,14 @@ import jax
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mjx_racer.sim.env import check_sensors
 from mjx_racer.evaluation.policy import WHICH, Policy, load_policy
+from mjx_racer.sim import spec
 from mjx_racer.sim.wrappers import SensorFailure
 
 CHASE_SIZE = (480, 360)  # width, height of the chase view (the full scene's framebuffer is 640x480)
 PANEL = 180  # side of the camera and lidar panels
 LIDAR_VIEW_M = 40.0  # meters from the car to the top edge of the lidar plot
-BEAM_DEG = np.linspace(-90.0, 90.0, 19)  # raycast.make_lidar's beam angles, counter-clockwise from forward
+BEAM_DEG = np.linspace(-90.0, 90.0, spec.LASER_BEAMS)  # raycast.make_lidar's beam angles, counter-clockwise from forward
 BACKGROUND, TEXT, BEAM, HIT, CAR = (24, 24, 24), (235, 235, 235), (60, 160, 255), (255, 210, 60), (255, 80, 80)
 
 
@@ -97,7 +97,7 @@ def rollout_frames(policy: Policy, track: Optional[str] = None, sensors: Optiona
 
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-    working = policy.sensors if sensors is None else check_sensors(sensors)
+    working = policy.sensors if sensors is None else spec.canonical_sensors(sensors)
     extra = [s for s in working if s not in policy.sensors]
     if extra:
         raise ValueError(f"sensor {extra[0]!r} is not one of the policy's ({', '.join(policy.sensors)})")

@@ -36,10 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_racer.learn import sensor_dropout
+from mjx_racer.sim import spec
 from mjx_racer.types import Obs, Params, PRNGKey
-
-SENSORS = ("physical", "laser", "camera")
-"""Canonical sensor order; a network uses any non-empty subset in this order."""
 
 PHYSICAL_SCALE = np.array([60.0, 60.0, 60.0, 1.0, np.pi, 200.0, 200.0, 200.0, 200.0, 200.0],
                           np.float32)
@@ -79,17 +77,6 @@ class Network:
   head_size: int
 
 
-def check_sensors(sensors: Sequence[str]) -> tuple:
-  """Validates a sensor subset; returns it as a tuple in canonical order."""
-  sensors = tuple(sensors)
-  unknown = [s for s in sensors if s not in SENSORS]
-  if not sensors or unknown or len(set(sensors)) != len(sensors):
-    raise ValueError(f"sensors must be a non-empty subset of {SENSORS} without repeats, got {sensors}")
-  if sensors != tuple(s for s in SENSORS if s in sensors):
-    raise ValueError(f"sensors must be in canonical order {SENSORS}, got {sensors}")
-  return sensors
-
-
 def _conv_out(size: int, convs) -> int:
   """Spatial size after VALID convolutions."""
   for kernel, stride, _ in convs:
@@ -100,10 +87,10 @@ def _conv_out(size: int, convs) -> int:
 def feature_width(sensor: str) -> int:
   """K_i, the flattened feature width of one sensor's extractor (Python int)."""
   if sensor == "physical":
-    return 10
+    return spec.PHYSICAL_SIZE
   if sensor == "laser":
-    return _conv_out(19, LASER_CONVS) * LASER_CONVS[-1][2]
-  return _conv_out(64, CAMERA_CONVS) ** 2 * CAMERA_CONVS[-1][2]
+    return _conv_out(spec.LASER_BEAMS, LASER_CONVS) * LASER_CONVS[-1][2]
+  return _conv_out(spec.IMAGE_SIZE, CAMERA_CONVS) ** 2 * CAMERA_CONVS[-1][2]
 
 
 def _param_specs(sensors, convs, n_fused: int, n_extra: int, hidden: int, head_size: int,
@@ -130,7 +117,7 @@ def _param_specs(sensors, convs, n_fused: int, n_extra: int, hidden: int, head_s
   return specs
 
 
-def _draw_params(key: PRNGKey, specs: list) -> Params:
+def draw_params(key: PRNGKey, specs: list) -> Params:
   """All random weights from ONE uniform draw (one RNG kernel keeps compiles fast)."""
   sizes = [int(np.prod(shape)) for _, shape, _ in specs]
   flat = jax.random.uniform(key, (sum(sizes),), jnp.float32, -1.0, 1.0)
@@ -262,11 +249,11 @@ def preprocess(sensor: str, x: jax.Array) -> jax.Array:
 
 def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hidden: int = 200,
                  bn_momentum: float = 0.99, dropout_rate: float = 0.0,
-                 head_init_scale: float = 3e-3, stack: int = 4, fusion: str = "paper") -> Network:
+                 head_init_scale: float = 3e-3, stack: int = spec.STACK, fusion: str = "paper") -> Network:
   """Builds a multimodal network.
 
   Args:
-    sensors: non-empty subset of SENSORS in canonical order.
+    sensors: non-empty subset of spec.SENSORS in canonical order.
     head_size: width of the linear output.
     extra_size: width of an extra input that joins at the second hidden layer (the
       action, for a critic, as in DDPG: Lillicrap et al. 2016); 0 for none.
@@ -281,7 +268,7 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
   Returns:
     Network.
   """
-  sensors = check_sensors(sensors)
+  sensors = spec.check_sensors(sensors)
   if not 0 <= dropout_rate < 1:
     raise ValueError(f"dropout_rate must be in [0, 1), got {dropout_rate}")
   if not 0 <= bn_momentum < 1:
@@ -296,7 +283,7 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
     params, bn_state = _bn_init(sensors, convs, normalise_physical)
-    drawn = _draw_params(key, specs)
+    drawn = draw_params(key, specs)
     for s in sensors:
       params[s].update(drawn.pop(s, {}))
     return {**params, **drawn}, bn_state
@@ -338,76 +325,3 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
 
   return Network(init=init, apply=apply, extract=extract, fuse=fuse, trunk=trunk,
                  sensors=sensors, feature_widths=widths, head_size=head_size)
-
-
-@dataclasses.dataclass(frozen=True)
-class MetaController:
-  """Meta-controller baseline (paper section 5.2): picks one of K uni-modal policies.
-
-  Attributes:
-    init: key -> params.
-    apply: (params, states) -> logits (B, K); states is a list of K arrays (B, D_k),
-      the processed states of the K trained uni-modal policies.
-  """
-
-  init: Callable
-  apply: Callable
-
-
-def make_meta_controller(state_widths: Sequence[int], hidden: int = 200) -> MetaController:
-  """An MLP [states concatenated] -> fc hidden relu -> K logits (softmax = choice).
-
-  Args:
-    state_widths: D_k of each uni-modal policy's processed state (e.g. its last
-      hidden layer from Agent.policy_features).
-    hidden: units of the hidden layer.
-
-  Returns:
-    MetaController.
-  """
-  widths = tuple(int(w) for w in state_widths)
-  if len(widths) < 2 or min(widths) < 1:
-    raise ValueError(f"state_widths needs >= 2 positive widths, got {state_widths}")
-  specs = [(("fc0", "w"), (sum(widths), hidden), 1 / np.sqrt(sum(widths))),
-           (("fc0", "b"), (hidden,), 1 / np.sqrt(sum(widths))),
-           (("head", "w"), (hidden, len(widths)), 1 / np.sqrt(hidden)),
-           (("head", "b"), (len(widths),), 1 / np.sqrt(hidden))]
-
-  def apply(params: Params, states: Sequence[jax.Array]) -> jax.Array:
-    x = jnp.concatenate(list(states), axis=-1)  # (B, sum D_k)
-    x = jax.nn.relu(x @ params["fc0"]["w"] + params["fc0"]["b"])
-    return x @ params["head"]["w"] + params["head"]["b"]
-
-  return MetaController(init=lambda key: _draw_params(key, specs), apply=apply)
-
-
-def meta_controller_loss(logits: jax.Array, q_values: jax.Array, weight: jax.Array | None = None,
-                         kind: str = "expected_q") -> jax.Array:
-  """Training objective of the meta-controller.
-
-  Args:
-    logits: (B, K) meta-controller outputs.
-    q_values: (B, K) critic estimates Q_k(s, mu_k(s)) of each uni-modal policy's action
-      (treated as constants).
-    weight: optional (B,) sample weights.
-    kind: 'expected_q' maximises sum_k softmax_k Q_k; 'xent' is cross-entropy
-      against argmax_k Q_k.
-
-  Returns:
-    () scalar loss to minimise.
-  """
-  q = jax.lax.stop_gradient(q_values)
-  logp = jax.nn.log_softmax(logits, axis=-1)
-  if kind == "expected_q":
-    per_sample = -jnp.sum(jnp.exp(logp) * q, axis=-1)
-  elif kind == "xent":
-    per_sample = -jnp.take_along_axis(logp, jnp.argmax(q, axis=-1)[:, None], axis=-1)[:, 0]
-  else:
-    raise ValueError(f"kind must be 'expected_q' or 'xent', got {kind!r}")
-  w = jnp.ones(q.shape[:1]) if weight is None else weight
-  return jnp.sum(w * per_sample) / jnp.maximum(jnp.sum(w), 1.0)
-
-
-def meta_select(logits: jax.Array, actions: jax.Array) -> jax.Array:
-  """Action of the chosen policy: logits (B, K), actions (B, K, A) -> (B, A)."""
-  return jnp.take_along_axis(actions, jnp.argmax(logits, -1)[:, None, None], axis=1)[:, 0]

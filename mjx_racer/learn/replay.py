@@ -42,10 +42,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_racer.sim import spec
+from mjx_racer.sim.spec import STACKED_SENSORS
 from mjx_racer.types import Obs, PRNGKey
-
-STACKED_SENSORS = ("laser", "camera")
-"""Sensors whose observation is a stack of frames, newest at index 0."""
 
 
 @jax.tree_util.register_dataclass
@@ -131,7 +130,7 @@ class ReplayBuffer:
   stack_depths: tuple = dataclasses.field(metadata=dict(static=True))
 
 
-def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = 2,
+def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = spec.ACTION_SIZE,
          history_slots: int = 0) -> ReplayBuffer:
   """Creates an empty buffer.
 

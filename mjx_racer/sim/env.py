@@ -24,16 +24,9 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from mjx_racer.sim import physics, raycast, scene as scene_lib, tires
+from mjx_racer.sim import physics, raycast, scene as scene_lib, spec, tires
+from mjx_racer.sim.spec import SENSORS, STACK, EnvConfigError
 from mjx_racer.sim.track import Track, load_track, make_projector, wrap_angle
-
-SENSORS = ("physical", "laser", "camera")
-STACK = 4
-
-
-class EnvConfigError(ValueError):
-    """An environment option is invalid."""
-
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
@@ -47,7 +40,7 @@ class EnvConfig:
     """Episode length limit in control steps (truncation)."""
     lidar_range: float = 100.0
     """Laser ranges are clipped here, meters."""
-    image_size: int = 64
+    image_size: int = spec.IMAGE_SIZE
     """Camera images are image_size x image_size RGB."""
     stall_speed: float = 1.0
     """Forward speed (m/s) below which the car counts as stalled."""
@@ -88,21 +81,6 @@ class EnvConfig:
                 raise EnvConfigError(msg)
 
 
-def check_sensors(sensors: Sequence[str]) -> Tuple[str, ...]:
-    """Validates a sensor selection and returns it in canonical order."""
-    if isinstance(sensors, str):
-        sensors = [x for x in sensors.split(",") if x]
-    sensors = tuple(sensors)
-    unknown = [s for s in sensors if s not in SENSORS]
-    if unknown:
-        raise EnvConfigError(f"unknown sensor {unknown[0]!r}; allowed: {', '.join(SENSORS)}")
-    if not sensors:
-        raise EnvConfigError(f"the sensor set is empty; choose a non-empty subset of {', '.join(SENSORS)}")
-    if len(set(sensors)) != len(sensors):
-        raise EnvConfigError(f"sensor listed twice in {','.join(sensors)}")
-    return tuple(s for s in SENSORS if s in sensors)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RacerState:
@@ -135,7 +113,7 @@ class RacerEnv(Env):
         config = dataclasses.replace(config or EnvConfig(), **options)
         config.validate()
         self.config = config
-        self.sensors = check_sensors(sensors)
+        self.sensors = spec.canonical_sensors(sensors)
         self.track: Track = load_track(track)
         self.scene = scene_lib.build_scene(self.track, config.timestep)
         # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
@@ -144,7 +122,8 @@ class RacerEnv(Env):
         self._project = make_projector(self.track)
         self._ids = _model_ids(self.scene.physics)
         self._tire_forces = tires.make_tire_forces(self.scene.physics)
-        self._lidar = raycast.make_lidar(self.scene, 19, config.lidar_range) if "laser" in self.sensors else None
+        self._lidar = (raycast.make_lidar(self.scene, spec.LASER_BEAMS, config.lidar_range)
+                       if "laser" in self.sensors else None)
         self._camera = (raycast.make_camera(self.scene, np.asarray(self._ids["cam_pos"]), np.asarray(self._ids["cam_rot"]),
                                             config.image_size, config.image_size)
                         if "camera" in self.sensors else None)
@@ -156,13 +135,12 @@ class RacerEnv(Env):
 
     @property
     def observation_size(self) -> Dict[str, Tuple[int, ...]]:
-        sizes = {"physical": (10,), "laser": (STACK, 19),
-                 "camera": (STACK, self.config.image_size, self.config.image_size, 3)}
-        return {k: sizes[k] for k in self.sensors}
+        specs = spec.observation_specs(self.sensors, self.config.image_size)
+        return {k: shape for k, (shape, _) in specs.items()}
 
     @property
     def action_size(self) -> int:
-        return 2
+        return spec.ACTION_SIZE
 
     @property
     def backend(self) -> str:

@@ -16,8 +16,8 @@ import hashlib
 import json
 import math
 
-from mjx_racer.sim import env as env_lib
-from mjx_racer.learn import replay, sensor_dropout
+from mjx_racer.learn import sensor_dropout
+from mjx_racer.sim import env as env_lib, spec
 from mjx_racer.learn.agents import AgentConfig
 
 
@@ -27,7 +27,7 @@ class TrainConfig:
 
   track: str = "training"
   """Shipped track name or path to a track JSON file."""
-  sensors: tuple = ("physical", "laser", "camera")
+  sensors: tuple = spec.SENSORS
   """Non-empty subset of physical, laser, camera (canonical order)."""
   max_steps: int = 1000
   """Training episode limit in control steps (EnvConfig.max_steps; truncation)."""
@@ -108,11 +108,9 @@ class TrainConfig:
     """Raises ValueError naming the bad field and what is allowed; returns self."""
     _check(isinstance(self.track, str) and self.track, "track", "a shipped track name or a JSON path", self.track)
     try:
-      sensors = env_lib.check_sensors(self.sensors)
+      sensors = spec.check_sensors(self.sensors)
     except ValueError as e:
       raise ValueError(f"sensors: {e}") from None
-    if sensors != tuple(self.sensors):
-      raise ValueError(f"sensors must be in canonical order {sensors}, got {tuple(self.sensors)}")
     for name in ("max_steps", "eval_max_steps", "eval_episodes", "num_envs", "steps", "updates_per_step", "buffer_capacity",
                  "seeds", "chunk_steps", "log_every", "noise_decay_steps"):
       value = getattr(self, name)
@@ -197,7 +195,7 @@ of each env (episodes are longer than that on average; a shorter one's stacks re
 def history_slots(config: TrainConfig) -> int:
   """Episodes per env whose start histories the replay keeps: 0 without start_history, moving starts or
   stacked sensors (the stacks of a standing start are copies of its first frame)."""
-  stacked = any(s in replay.STACKED_SENSORS for s in config.sensors)
+  stacked = any(s in spec.STACKED_SENSORS for s in config.sensors)
   moving = max(config.start_speed, config.start_speed_max) > 0
   if not (config.start_history and moving and stacked):
     return 0
@@ -292,7 +290,7 @@ def _sensor_tuple(sensors) -> tuple:
   if isinstance(sensors, str):
     sensors = [s.strip() for s in sensors.split(",") if s.strip()]
   try:
-    return env_lib.check_sensors(sensors)
+    return spec.canonical_sensors(sensors)
   except ValueError as e:
     raise ValueError(f"sensors: {e}") from None
 

@@ -81,7 +81,8 @@ from brax.envs.base import State
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from mjx_racer.learn import agents, replay, sensor_dropout
+from mjx_racer.learn import agents, exploration, replay, sensor_dropout
+from mjx_racer.sim import spec
 from mjx_racer.training import checkpoint, config as config_lib
 from mjx_racer.learn.agents import TrainState
 from mjx_racer.sim.env import make_env
@@ -281,9 +282,9 @@ def make_draws(config, ou: jax.Array, t, key: PRNGKey) -> StepDraws:
   """This step's StepDraws for all N envs (t = global vectorized step)."""
   n = config.num_envs
   key_noise, key_random, key_reset, key_mask, key_brake, key_level = jax.random.split(key, 6)
-  scale = agents.noise_scale(t * n, config.noise_start, config.noise_end, config.noise_decay_steps)
+  scale = exploration.noise_scale(t * n, config.noise_start, config.noise_end, config.noise_decay_steps)
   mean = jnp.array([0.0, config.ou_mean_accel], jnp.float32)
-  ou, noise = agents.ou_step(ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
+  ou, noise = exploration.ou_step(ou, key_noise, config.ou_theta, config.ou_sigma, scale, mean)
   if config.brake_prob > 0:
     rate = config.brake_prob * (scale / config.noise_start if config.brake_anneal else 1.0)
     brake = jax.random.bernoulli(key_brake, rate, (n,))
@@ -339,7 +340,7 @@ def make_transition(config, agent, env) -> Callable:
 
     env_state = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, state)
     carry = dataclasses.replace(
-        carry, env_state=env_state, ou=agents.ou_reset(draws.ou, done),
+        carry, env_state=env_state, ou=exploration.ou_reset(draws.ou, done),
         mask=jnp.where(done[:, None], draws.masks, carry.mask), is_first=done,
         episode_return=jnp.where(done, 0.0, ret), last_return=jnp.where(done, ret, carry.last_return),
         last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
@@ -443,7 +444,7 @@ def _env_summary(config, carry: Carry, metrics: dict, chunk) -> dict:
       episode_return=_finished_mean(carry.last_return, carry.episodes),
       episode_laps=_finished_mean(carry.last_laps, carry.episodes),
       episode_progress=_finished_mean(carry.last_progress, carry.episodes),
-      noise_scale=agents.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps))
+      noise_scale=exploration.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps))
 
 
 def _update_summary(train_state: TrainState, metrics: dict, learn: jax.Array) -> dict:
@@ -1252,12 +1253,11 @@ def main(args) -> int:
 
 
 # --- measurements used by `mjx-racer bench` (host code) ------------------------------
-def replay_bytes_per_transition(sensors, config: config_lib.TrainConfig, image_size: int = 64) -> int:
+def replay_bytes_per_transition(sensors, config: config_lib.TrainConfig, image_size: int = spec.IMAGE_SIZE) -> int:
   """Replay bytes per stored transition for a sensor set with `config`'s per-env capacity and
   start-history slots (shapes only, nothing allocated)."""
-  shapes = {"physical": ((10,), jnp.float32), "laser": ((4, 19), jnp.float32),
-            "camera": ((4, image_size, image_size, 3), jnp.uint8)}
-  example = {k: jnp.zeros(*shapes[k]) for k in sensors}
+  specs = spec.observation_specs(sensors, image_size)
+  example = {k: jnp.zeros(shape, dtype) for k, (shape, dtype) in specs.items()}
   buffer = jax.eval_shape(lambda: replay.init(config_lib.per_env_capacity(config), 1, example,
                                               history_slots=config_lib.history_slots(config)))
   return replay.bytes_per_transition(buffer)

@@ -29,13 +29,14 @@ import jax.numpy as jnp
 from mjx_racer.learn import sensor_dropout
 from mjx_racer.learn.agents import common
 from mjx_racer.learn.replay import Transition
+from mjx_racer.sim import spec
 from mjx_racer.types import Metrics, PRNGKey
 
 
 def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a DDPG agent (config must be validated)."""
-  actor = common.make_net(config, sensors, common.ACTION_SIZE)
-  critic = common.make_net(config, sensors, 1, extra_size=common.ACTION_SIZE)
+  actor = common.make_net(config, sensors, spec.ACTION_SIZE)
+  critic = common.make_net(config, sensors, 1, extra_size=spec.ACTION_SIZE)
   twin = config.twin_critic
   critic_init = (lambda key: jax.vmap(critic.init)(jax.random.split(key, 2))) if twin else critic.init
   nets = {"actor": actor, "critic": common.NetInit(critic_init)}

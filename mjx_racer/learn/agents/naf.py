@@ -25,9 +25,10 @@ import numpy as np
 from mjx_racer.learn import sensor_dropout
 from mjx_racer.learn.agents import common
 from mjx_racer.learn.replay import Transition
+from mjx_racer.sim import spec
 from mjx_racer.types import PRNGKey
 
-_ROWS, _COLS = np.tril_indices(common.ACTION_SIZE)
+_ROWS, _COLS = np.tril_indices(spec.ACTION_SIZE)
 
 
 def lower_triangular(raw: jax.Array, min_diag: float) -> jax.Array:
@@ -40,7 +41,7 @@ def lower_triangular(raw: jax.Array, min_diag: float) -> jax.Array:
   Returns:
     (B, A, A) lower-triangular L with diagonal > min_diag.
   """
-  n = common.ACTION_SIZE
+  n = spec.ACTION_SIZE
   l = jnp.zeros(raw.shape[:1] + (n, n)).at[:, _ROWS, _COLS].set(jax.nn.sigmoid(raw))
   return l + min_diag * jnp.eye(n)
 
@@ -54,7 +55,7 @@ def advantage(action: jax.Array, mu: jax.Array, l: jax.Array) -> jax.Array:
 def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a NAF agent (config must be validated)."""
   n_l = len(_ROWS)
-  mu_net = common.make_net(config, sensors, common.ACTION_SIZE)
+  mu_net = common.make_net(config, sensors, spec.ACTION_SIZE)
   value_net = common.make_net(config, sensors, 1 + n_l)
   nets, lrs = {"mu": mu_net, "value": value_net}, {"mu": config.actor_lr, "value": config.critic_lr}
   num_sensors = len(mu_net.sensors)
