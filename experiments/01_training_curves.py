@@ -19,7 +19,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from experiments import common, plots  # noqa: E402
-from mjx_racer.training import loop as train_lib  # noqa: E402
+from mjx_racer.training import run_folder  # noqa: E402
 
 STEM = "01_training_curves"
 TITLE = "Experiment 1 (Fig. 3): training curves"
@@ -53,7 +53,7 @@ def _eval_point(row: dict) -> dict:
 def evaluations(rows: list) -> dict:
     """Per seed (str), the run's deterministic evaluations: {'count', 'lapping', 'best', 'last'}.
 
-    'best' (train.eval_rank: the one best.npz holds) and 'last' are {'env_steps', 'return', 'progress',
+    'best' (run_folder.eval_rank: the one best.npz holds) and 'last' are {'env_steps', 'return', 'progress',
     'laps', 'lap_time'}, with laps the mean over the evaluation's episodes; 'lapping' counts the
     evaluations in which at least one episode lapped. Seeds without an evaluation are left out.
     """
@@ -62,7 +62,7 @@ def evaluations(rows: list) -> dict:
         ev = [r for r in rows if int(r["seed"]) == seed and np.isfinite(r["eval_return"])]
         if not ev:
             continue
-        best = max(ev, key=train_lib.eval_rank)  # the first of equals, as best.npz keeps it
+        best = max(ev, key=run_folder.eval_rank)  # the first of equals, as best.npz keeps it
         out[str(seed)] = {"count": len(ev), "lapping": int(sum(r["eval_laps"] > 0 for r in ev)),
                           "best": _eval_point(best), "last": _eval_point(ev[-1])}
     return out

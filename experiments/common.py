@@ -29,7 +29,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from mjx_racer.training import checkpoint, config as config_lib, loop as train
+from mjx_racer.training import checkpoint, config as config_lib, loop, run_folder
 from mjx_racer.evaluation import sweep as ev
 from mjx_racer.learn import sensor_dropout
 from mjx_racer.sim.spec import SENSORS
@@ -238,12 +238,11 @@ _ATTEMPTED: set = set()
 
 def _run_state(path: str, record: dict, config) -> str:
     """'done', 'partial' (same config, checkpoint before the end), 'stale' (other config) or 'missing'."""
-    cfg_path, ckpt = os.path.join(path, "config.json"), os.path.join(path, checkpoint.FILENAME)
+    cfg_path, ckpt = os.path.join(path, run_folder.CONFIG_FILENAME), os.path.join(path, checkpoint.FILENAME)
     if not os.path.isfile(cfg_path):
         return "stale" if os.path.exists(path) else "missing"
     try:
-        with open(cfg_path) as f:
-            same = json.load(f) == json.loads(json.dumps(record))
+        same = run_folder.read_record(path) == json.loads(json.dumps(record))
         done = checkpoint.read_manifest(ckpt)["meta"].get("chunks_done") if os.path.isfile(ckpt) else None
     except (OSError, ValueError):
         return "stale"
@@ -255,7 +254,7 @@ def _run_state(path: str, record: dict, config) -> str:
 def _train_job(job: tuple) -> str:
     """Trains one run (in a worker process or inline); returns its name."""
     name, config, track_json, path, record, resume = job
-    status = train.run(config, track_json, path, resume=resume, record=record)
+    status = loop.run(config, track_json, path, resume=resume, record=record)
     if status != 0:
         raise RuntimeError(f"training {name} stopped with status {status}")
     return name
@@ -379,8 +378,7 @@ def noise_levels(profile: Profile) -> dict:
 def _sweep_key(profile: Profile, results: str, names: Sequence[str], role: str) -> str:
     hashes = []
     for name in names:
-        with open(os.path.join(run_dir(results, name), "config.json")) as f:
-            config, track_json = config_lib.from_record(json.load(f))
+        config, track_json, _ = run_folder.read_run(run_dir(results, name))
         mtime = os.path.getmtime(os.path.join(run_dir(results, name), checkpoint.FILENAME))
         hashes.append([name, config_lib.config_hash(config, track_json), config.steps, mtime])
     settings = [profile.track(role), profile.eval_episodes, profile.eval_max_steps, list(profile.noise),

@@ -24,7 +24,7 @@ import jax
 
 from experiments import common
 from mjx_racer.bench import suite as bench
-from mjx_racer.training import loop as train
+from mjx_racer.training import loop
 from mjx_racer.sim.track import load_track
 
 PATTERN = re.compile(r"Finished (tracing|XLA compilation of) (?:jit\()?(\w+)\)?.* in ([0-9.]+) sec")
@@ -57,12 +57,12 @@ def main(argv=None) -> int:
     jax_log.setLevel(logging.WARNING)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        train.run(config, load_track(config.track).to_json(), args.out or f"{tmp}/run")
+        loop.run(config, load_track(config.track).to_json(), args.out or f"{tmp}/run")
     total = time.perf_counter() - t0
     jax.config.update("jax_log_compiles", False)
     jax_log.removeHandler(handler)
     jax_log.propagate = True
-    print(f"{args.run}: train.run took {total:.1f} s")
+    print(f"{args.run}: loop.run took {total:.1f} s")
     for kind, name, seconds in sorted(handler.rows, key=lambda r: -r[2]):
         print(f"  {seconds:7.2f} s  {kind:7s}  {name}")
     rate, _ = bench.env_rate("tiny", config.sensors, n_envs=64, n_steps=50, repeats=5)

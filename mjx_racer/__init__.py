@@ -24,7 +24,7 @@ __all__ = ["EnvConfig", "EnvConfigError", "RacerEnv", "SENSORS", "Track", "Track
 
 def load_policy(run_dir, seed=0, which="last"):
     """Loads a trained policy from a run directory: its last checkpoint or, with which="best",
-    its best training evaluation (see mjx_racer.policy.load_policy)."""
+    its best training evaluation (see mjx_racer.evaluation.policy.load_policy)."""
     from mjx_racer.evaluation.policy import load_policy as _load
 
     return _load(run_dir, seed, which)

@@ -164,11 +164,11 @@ def zeros_action():
 
 
 def train_run(tmp_path_factory, config, track_json, name: str) -> str:
-    """Trains `config` on `track_json` into a fresh folder (config.json written by train.run) and
+    """Trains `config` on `track_json` into a fresh folder (config.json written by loop.run) and
     returns the folder: the run that policy and evaluation tests load."""
-    from mjx_racer.training import config as config_lib, loop as train
+    from mjx_racer.training import config as config_lib, loop
 
     run_dir = str(tmp_path_factory.mktemp(name))
     record = config_lib.run_record(config, track_json, "smoke")
-    assert train.run(config, track_json, run_dir, record=record) == 0
+    assert loop.run(config, track_json, run_dir, record=record) == 0
     return run_dir

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.agents (DDPG, NAF, shared code) and the meta-controller."""
+"""Tests for mjx_racer.learn.agents (DDPG, NAF, shared code) and the meta-controller."""
 
 import dataclasses
 import functools

@@ -34,10 +34,10 @@ def test_bad_bench_options_fail_before_measuring(capsys):
 
 
 def test_step_breakdown_times_env_and_update_alone():
-    from mjx_racer.training import loop as train
+    from mjx_racer.bench import throughput
     from mjx_racer.bench.learn import step_breakdown
 
-    config = train.throughput_config("tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0,
+    config = throughput.throughput_config("tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0,
                                      hidden=16)
     assert config.warmup_steps == 2 and config.agent.aux_weight == 0 and config.agent.dropout == "sensor"
     parts = step_breakdown(config, repeats=1)  # physical only: the cheapest trainer to compile

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.checkpoint: exact round trip, atomic writes, damaged and foreign files."""
+"""Tests for mjx_racer.training.checkpoint: exact round trip, atomic writes, damaged and foreign files."""
 
 import os
 

@@ -1,4 +1,4 @@
-"""Tests of training on several devices and processes (train.make_mesh, `--devices`, jax.distributed).
+"""Tests of training on several devices and processes (sharding.make_mesh, `--devices`, jax.distributed).
 
 XLA_FLAGS must be set before JAX starts, so every run here is a subprocess: the CPU
 is split into 2 host devices (--xla_force_host_platform_device_count=2), or two
@@ -45,13 +45,13 @@ RTOL = 1e-4
 TRAIN = r"""
 import dataclasses, os, signal, sys
 from mjx_racer import cli
-from mjx_racer.training import config as config_lib, loop as train
+from mjx_racer.training import config as config_lib, loop
 # the smoke preset with a metrics row after every chunk and no evaluation episode (its compile is slow)
 config_lib.PRESETS["smoke"] = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0)
 stop = int(os.environ.get("CTRL_C_AFTER_CHUNK", 0))  # as if Ctrl-C came then: checkpoint and exit 130
 if stop:
-  run = train.run
-  train.run = lambda *a, **kw: run(*a, on_chunk=lambda c: c == stop and signal.raise_signal(signal.SIGINT), **kw)
+  run = loop.run
+  loop.run = lambda *a, **kw: run(*a, on_chunk=lambda c: c == stop and signal.raise_signal(signal.SIGINT), **kw)
 sys.exit(cli.main(["train"] + sys.argv[1:]))
 """
 SMOKE = ["--config", "smoke", "--track", "tiny", "--sensors", "physical"]
@@ -60,11 +60,12 @@ LAYOUT = r"""
 import dataclasses, json, re
 import jax
 import numpy as np
-from mjx_racer.training import config as config_lib, loop as train
 from mjx_racer.sim.track import load_track
+from mjx_racer.training import config as config_lib, trainer as trainer_lib
+from mjx_racer.training.carry import seed_keys
 config = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0, start_speed_max=10.0, start_history=True)
-trainer = train.make_trainer(config, json.dumps(load_track("tiny").to_json(), sort_keys=True), 2)
-carry = trainer.init(np.asarray(train.seed_keys(config)))
+trainer = trainer_lib.make_trainer(config, json.dumps(load_track("tiny").to_json(), sort_keys=True), 2)
+carry = trainer.init(np.asarray(seed_keys(config)))
 shapes = lambda x: sorted({s.data.shape for s in x.addressable_shards})
 print(json.dumps(dict(
     devices=trainer.layout.mesh.size,

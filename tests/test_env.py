@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.env: shapes per sensor subset, jit/vmap/brax wrappers, no retracing,
+"""Tests for mjx_racer.sim.env: shapes per sensor subset, jit/vmap/brax wrappers, no retracing,
 determinism, reward terms, each termination, action sanitising, laps."""
 
 import dataclasses

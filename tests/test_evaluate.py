@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.evaluate (`mjx-racer eval`) and mjx_racer.render (`mjx-racer render`).
+"""Tests for mjx_racer.evaluation.sweep (`mjx-racer eval`) and mjx_racer.evaluation.render (`mjx-racer render`).
 
 One tiny physical+laser run (2 seeds) is trained per module. Every sweep below has
 the same shapes (2 seeds x 12 episodes of 15 steps), so the sweep compiles once.

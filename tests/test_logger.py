@@ -1,4 +1,4 @@
-"""The progress line of mjx_racer.logger (host code only, nothing compiled)."""
+"""The progress line of mjx_racer.training.logger (host code only, nothing compiled)."""
 
 import re
 

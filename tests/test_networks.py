@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.networks: shapes, conv vs NumPy, batch norm, masks, dropout."""
+"""Tests for mjx_racer.learn.networks: shapes, conv vs NumPy, batch norm, masks, dropout."""
 
 import dataclasses
 import itertools

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.optim: Adam vs optax.adam, clipping vs optax, Polyak exactness."""
+"""Tests for mjx_racer.learn.optim: Adam vs optax.adam, clipping vs optax, Polyak exactness."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.physics: the lean step equals mjx.step on the car, and refuses models that
+"""Tests for mjx_racer.sim.physics: the lean step equals mjx.step on the car, and refuses models that
 need a stage it skips."""
 
 import jax

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.policy: a trained run loads back as a jittable deterministic policy."""
+"""Tests for mjx_racer.evaluation.policy: a trained run loads back as a jittable deterministic policy."""
 
 import dataclasses
 import os

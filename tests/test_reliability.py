@@ -27,7 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer.training import checkpoint, config as config_lib, loop as train
+from mjx_racer.training import checkpoint, config as config_lib, loop, run_folder
+from mjx_racer.training import trainer as trainer_lib
+from mjx_racer.training.carry import seed_keys
 from mjx_racer import cli
 from mjx_racer.learn import replay
 from mjx_racer.training.logger import Logger
@@ -68,7 +70,7 @@ def reference(tmp_path_factory):
   """An uninterrupted EVERY_CHUNK run written as the CLI writes it (config.json included)."""
   run_dir = str(tmp_path_factory.mktemp("reference") / "run")
   record = config_lib.run_record(EVERY_CHUNK, TRACK, "smoke")
-  assert train.run(EVERY_CHUNK, TRACK, run_dir, record=record) == 0
+  assert loop.run(EVERY_CHUNK, TRACK, run_dir, record=record) == 0
   return run_dir
 
 
@@ -165,7 +167,7 @@ def _garbage_config(run_dir):
 
 def _record_with(run_dir, **changes):
   """Rewrites config.json as if the run had other settings (TrainConfig or AgentConfig fields)."""
-  config, track_json, _ = train.read_run(run_dir)
+  config, track_json, _ = run_folder.read_run(run_dir)
   agent = {k: v for k, v in changes.items() if k in config_lib.AGENT_FIELDS}
   config = dataclasses.replace(config, agent=dataclasses.replace(config.agent, **agent),
                                **{k: v for k, v in changes.items() if k not in agent}).validate()
@@ -212,8 +214,8 @@ def test_bad_resume_one_line_exit_2_and_nothing_written(case, reference, tmp_pat
   assert _snapshot(run_dir) == before
   if not argv:  # the Python API says the same
     with pytest.raises(ValueError) as api:
-      config, track_json, _ = train.read_run(run_dir)
-      train.run(config, track_json, run_dir, resume=True)
+      config, track_json, _ = run_folder.read_run(run_dir)
+      loop.run(config, track_json, run_dir, resume=True)
     assert str(api.value) == message
     assert _snapshot(run_dir) == before
 
@@ -256,8 +258,8 @@ def _poison(tree, where: str, row=None):
 
 
 def test_nonfinite_physics_resets_only_that_env_and_is_never_learned_from(tmp_path):
-  trainer = train.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
-  carry, _ = trainer.chunk(trainer.init(train.seed_keys(SHORT)), jnp.int32(0))
+  trainer = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
+  carry, _ = trainer.chunk(trainer.init(seed_keys(SHORT)), jnp.int32(0))
   host = jax.device_get(carry)
   # chunk 1 (steps 100..199) is still warm-up: actions do not depend on what env 0 does
   clean, clean_summary = jax.device_get(trainer.chunk(jax.device_put(host), jnp.int32(1)))
@@ -287,7 +289,7 @@ def test_nonfinite_physics_resets_only_that_env_and_is_never_learned_from(tmp_pa
 
 
 def test_nonfinite_parameters_stop_training_and_keep_the_last_checkpoint(tmp_path, capsys, monkeypatch):
-  real_make_trainer, kept = train.make_trainer, {}
+  real_make_trainer, kept = trainer_lib.make_trainer, {}
   ckpt = tmp_path / "run" / checkpoint.FILENAME
 
   def make_diverging_trainer(config, track_json):
@@ -301,10 +303,10 @@ def test_nonfinite_parameters_stop_training_and_keep_the_last_checkpoint(tmp_pat
 
     return dataclasses.replace(trainer, chunk=chunk)
 
-  monkeypatch.setattr(train, "make_trainer", make_diverging_trainer)
+  monkeypatch.setattr(trainer_lib, "make_trainer", make_diverging_trainer)
   monkeypatch.setitem(config_lib.PRESETS, "smoke", dataclasses.replace(SHORT, steps=config_lib.SMOKE.steps))
   code, lines = _cli(capsys, "--config", "smoke", "--steps", 3200, "--out", tmp_path / "run")
-  assert code == train.DIVERGED, lines
+  assert code == loop.DIVERGED, lines
   assert "training diverged: non-finite parameters" in lines[-1] and "1600-2400" in lines[-1], lines
   assert "last good checkpoint" in lines[-1] and "1600 env steps) is kept" in lines[-1], lines
   assert ckpt.read_bytes() == kept["bytes"] and ckpt.stat().st_mtime_ns == kept["mtime"]

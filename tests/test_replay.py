@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.replay: wrap-around, stack rebuild, weights, dtypes, size."""
+"""Tests for mjx_racer.learn.replay: wrap-around, stack rebuild, weights, dtypes, size."""
 
 import dataclasses
 

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.scene: geom groups, a lean physics model with the full scene's body tree,
+"""Tests for mjx_racer.sim.scene: geom groups, a lean physics model with the full scene's body tree,
 walls that follow the track boundary, and the baked ground texture."""
 
 import mujoco

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.sensor_dropout: table, validation, sampling law, alpha."""
+"""Tests for mjx_racer.learn.sensor_dropout: table, validation, sampling law, alpha."""
 
 import itertools
 

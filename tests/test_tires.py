@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.tires: the generalized forces agree with MuJoCo's own Jacobians, the
+"""Tests for mjx_racer.sim.tires: the generalized forces agree with MuJoCo's own Jacobians, the
 NumPy and JAX versions agree, MJX integrates them like MuJoCo, and the car obeys its friction
 circle without oscillating."""
 

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.track: exact projection on a circle, projection round trips, loading,
+"""Tests for mjx_racer.sim.track: exact projection on a circle, projection round trips, loading,
 and a clear TrackError naming the file and the field for every kind of bad input."""
 
 import json

@@ -1,4 +1,4 @@
-"""Tests for mjx_racer.train / config / logger: learning, determinism, resume, seeds, CLI."""
+"""Tests for mjx_racer.training (loop, config, run folder, acting, evaluator) and `mjx-racer train`."""
 
 import csv
 import dataclasses
@@ -13,7 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer.training import config as config_lib, loop as train
+from mjx_racer.cli import train as train_cli
+from mjx_racer.training import acting, checkpoint, config as config_lib, evaluator, loop, run_folder
+from mjx_racer.training import trainer as trainer_lib
+from mjx_racer.training.carry import seed_keys
 from mjx_racer.sim.track import load_track
 
 TIMING = ("wall_time_s", "steps_per_s")
@@ -35,12 +38,12 @@ def _strip(rows):
 def _train(tmp_path, name, config=SHORT, **kw):
   run_dir = str(tmp_path / name)
   os.makedirs(run_dir, exist_ok=True)
-  return run_dir, train.run(config, TRACK, run_dir, **kw)
+  return run_dir, loop.run(config, TRACK, run_dir, **kw)
 
 
 def _random_eval_return(config, seed=0):
   """Return of the evaluation episode driven by uniform random actions (fixed key)."""
-  trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   env = trainer.eval_env
 
   def body(carry, key):
@@ -85,7 +88,7 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
       signal.raise_signal(signal.SIGINT)
 
   part, status = _train(tmp_path, "part", on_chunk=interrupt)
-  assert status == train.INTERRUPTED
+  assert status == loop.INTERRUPTED
   assert len(_rows(part)) == 1
   open(os.path.join(part, ".checkpoint-leftover.tmp"), "wb").write(b"half a checkpoint")
   _, status = _train(tmp_path, "part", resume=True)
@@ -102,25 +105,24 @@ def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, caps
   assert (best.evaluation["eval_return"], best.evaluation["env_steps"]) == pytest.approx(max(evals))
   said = capsys.readouterr().err.strip().splitlines()[-1]  # the run's last line names its best evaluation
   assert said.startswith("best evaluation of seed 0:") and f"score {max(evals)[0]:,.0f} at {max(evals)[1]:,}" in said
-  trainer = train.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
+  trainer = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
   stacked = jax.tree_util.tree_map(lambda x: x[None], best.train_state)
   again = jax.device_get(trainer.evaluate(stacked))
   np.testing.assert_allclose(again["eval_return"][0], best.evaluation["eval_return"], rtol=1e-5)
   with pytest.raises(ValueError, match="which"):
     load_policy(run_dir, which="first")
-  never = dataclasses.replace(SHORT, eval_every=0)  # and no record: train.run writes config.json itself
+  never = dataclasses.replace(SHORT, eval_every=0)  # and no record: loop.run writes config.json itself
   with pytest.raises(ValueError, match="best checkpoint"):
     load_policy(_train(tmp_path, "never", never)[0], which="best")
-  assert train.read_run(str(tmp_path / "never"))[:2] == (never, TRACK)
+  assert run_folder.read_run(str(tmp_path / "never"))[:2] == (never, TRACK)
 
 
 def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episode_lapped(tmp_path, monkeypatch,
                                                                                           capsys):
   """The real loop and trainer; only the evaluation's eval_lapped is set (the tiny track's short runs
   never lap): from the second evaluation on it reports every episode lapped, so the run stops there."""
-  from mjx_racer.training import checkpoint
   config = dataclasses.replace(SHORT, steps=4_800, stop_when_lapped=True)
-  real = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  real = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   calls = []
 
   def evaluate(state):
@@ -129,7 +131,7 @@ def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episo
     result["eval_lapped"] = jnp.full_like(result["eval_lapped"], 1.0 if len(calls) >= 2 else 0.0)
     return result
 
-  monkeypatch.setattr(train, "make_trainer", lambda *a, **k: dataclasses.replace(real, evaluate=evaluate))
+  monkeypatch.setattr(trainer_lib, "make_trainer", lambda *a, **k: dataclasses.replace(real, evaluate=evaluate))
   run_dir, status = _train(tmp_path, "stop", config)
   assert status == 0 and calls == [0.0, 0.0]  # stopped at the second of three evaluations
   rows = _rows(run_dir)
@@ -142,30 +144,30 @@ def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
   meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
   state = lambda a, b: {"w": np.array([[a, a], [b, b]], np.float32)}  # two seeds
   result = lambda a, b: {"eval_return": np.array([a, b]), "eval_laps": np.zeros(2)}
-  keeper = train._BestKeeper(str(tmp_path), meta, 2, resume=False)
+  keeper = run_folder.BestKeeper(str(tmp_path), meta, 2, resume=False)
   keeper.add(result(5.0, 1.0), state(10, 20), 100)
   keeper.add(result(4.0, 3.0), state(11, 21), 200)  # only seed 1 improves
   path = os.path.join(tmp_path, "best.npz")
-  tree, saved = train.checkpoint.load(path, state(0, 0))
+  tree, saved = checkpoint.load(path, state(0, 0))
   np.testing.assert_array_equal(tree["w"][:, 0], [10, 21])
   assert [b["env_steps"] for b in saved["best"]] == [100, 200]
-  resumed = train._BestKeeper(str(tmp_path), meta, 2, resume=True)
+  resumed = run_folder.BestKeeper(str(tmp_path), meta, 2, resume=True)
   resumed.add(result(6.0, 2.0), state(12, 22), 300)  # seed 0 improves; seed 1's best comes from the file
-  tree, saved = train.checkpoint.load(path, state(0, 0))
+  tree, saved = checkpoint.load(path, state(0, 0))
   np.testing.assert_array_equal(tree["w"][:, 0], [12, 21])
   assert [b["eval_return"] for b in saved["best"]] == [6.0, 3.0]
 
 
 def test_best_keeper_ranks_laps_before_return(tmp_path):
   meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
-  keeper = train._BestKeeper(str(tmp_path), meta, 1, resume=False)
+  keeper = run_folder.BestKeeper(str(tmp_path), meta, 1, resume=False)
   add = lambda ret, laps, w, steps: keeper.add({"eval_return": np.array([ret]), "eval_laps": np.array([laps])},
                                                {"w": np.array([[w]], np.float32)}, steps)
   add(9_000.0, 0.0, 1, 100)
   add(8_000.0, 1.0, 2, 200)  # a lap with a lower return wins
   add(9_500.0, 0.0, 3, 300)  # a higher return without a lap does not
   add(8_500.0, 1.0, 4, 400)  # the same laps and a higher return does
-  tree, saved = train.checkpoint.load(os.path.join(tmp_path, "best.npz"), {"w": np.zeros((1, 1), np.float32)})
+  tree, saved = checkpoint.load(os.path.join(tmp_path, "best.npz"), {"w": np.zeros((1, 1), np.float32)})
   assert float(tree["w"][0, 0]) == 4 and saved["best"][0]["env_steps"] == 400
 
 
@@ -173,14 +175,14 @@ def test_resume_refuses_a_checkpoint_of_another_sensor_set(tmp_path):
   run_dir, _ = _train(tmp_path, "run")
   other = dataclasses.replace(SHORT, sensors=("physical",))
   with pytest.raises(ValueError, match="sensor|architecture|configuration"):
-    train.run(other, TRACK, run_dir, resume=True)
+    loop.run(other, TRACK, run_dir, resume=True)
 
 
 def test_seeds_get_different_keys_params_and_masks():
   config = dataclasses.replace(SHORT, seeds=2)
-  keys = train.seed_keys(config)
+  keys = seed_keys(config)
   assert not np.array_equal(keys[0], keys[1])
-  trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   carry = trainer.init(keys)
   w = jax.tree_util.tree_leaves(carry.train_state.params)[0]
   assert w.shape[0] == 2 and not np.allclose(w[0], w[1])
@@ -189,17 +191,17 @@ def test_seeds_get_different_keys_params_and_masks():
 
 def test_brake_exploration_replaces_the_accelerator_at_its_rate():
   config = dataclasses.replace(SHORT, num_envs=4000, brake_prob=0.25)
-  draws = train.make_draws(config, jnp.zeros((4000, 2)), 1000, jax.random.PRNGKey(3))
+  draws = acting.make_draws(config, jnp.zeros((4000, 2)), 1000, jax.random.PRNGKey(3))
   brake = np.asarray(draws.brake)
   assert abs(brake.mean() - 0.25) < 0.03, brake.mean()
   policy = jnp.full((4000, 2), 0.9)
-  action = np.asarray(train.exploration_action(policy, draws, jnp.asarray(True)))
+  action = np.asarray(acting.exploration_action(policy, draws, jnp.asarray(True)))
   np.testing.assert_array_equal(action[brake, 1], np.asarray(draws.brake_level)[brake])
   assert action[brake, 1].max() <= 0.0 and action[brake, 1].min() >= -1.0 and action[brake, 1].std() > 0.2
   np.testing.assert_allclose(action[~brake], np.clip(0.9 + np.asarray(draws.noise)[~brake], -1, 1))
-  warmup = np.asarray(train.exploration_action(policy, draws, jnp.asarray(False)))
+  warmup = np.asarray(acting.exploration_action(policy, draws, jnp.asarray(False)))
   np.testing.assert_array_equal(warmup, np.asarray(draws.uniform))  # warm-up ignores brakes and policy
-  off = train.make_draws(SHORT, jnp.zeros((SHORT.num_envs, 2)), 1000, jax.random.PRNGKey(3))
+  off = acting.make_draws(SHORT, jnp.zeros((SHORT.num_envs, 2)), 1000, jax.random.PRNGKey(3))
   assert not np.asarray(off.brake).any()  # brake_prob 0 (the default) never brakes
 
 
@@ -208,10 +210,10 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
                                noise_end=0.0, noise_decay_steps=8000 * 100)
   zeros = jnp.zeros((8000, 2))
   for t, rate in ((0, 0.4), (50, 0.2), (100, 0.0), (150, 0.0)):  # scale 0.8, 0.4, 0, 0 (after the decay)
-    brake = np.asarray(train.make_draws(config, zeros, t, jax.random.PRNGKey(t)).brake)
+    brake = np.asarray(acting.make_draws(config, zeros, t, jax.random.PRNGKey(t)).brake)
     assert abs(brake.mean() - rate) < 0.02, (t, brake.mean())
   constant = dataclasses.replace(config, brake_anneal=False)
-  assert abs(np.asarray(train.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
+  assert abs(np.asarray(acting.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
 
 
 @pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8), ("lr_decay_updates", 500),
@@ -230,9 +232,9 @@ def test_later_fields_are_recorded_only_when_set(field, value):
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
   from mjx_racer.sim.env import make_env
   config = dataclasses.replace(SHORT, eval_episodes=3)
-  trainer = train.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   random_env = make_env(load_track(TRACK), config.sensors, **config_lib.eval_env_options(config, random_start=True))
-  evaluate = train.make_evaluate(config, trainer.agent, trainer.eval_env, random_env)
+  evaluate = evaluator.make_evaluate(config, trainer.agent, trainer.eval_env, random_env)
   starts = jax.jit(evaluate.starts)()
   xy, speed = np.asarray(starts.pipeline_state.data.qpos[:, :2]), np.asarray(starts.pipeline_state.data.qvel[:, :2])
   fixed = np.asarray(trainer.eval_env.reset(jax.random.PRNGKey(0)).pipeline_state.data.qpos[:2])
@@ -247,17 +249,17 @@ def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics()
     np.testing.assert_allclose(summary[name], np.mean(per_episode[name]), rtol=1e-5, err_msg=name)
   assert summary["eval_lapped"] == np.mean(per_episode["eval_lap_time"] > 0)  # what stop_when_lapped reads
   with pytest.raises(ValueError, match="random_env"):
-    train.make_evaluate(config, trainer.agent, trainer.eval_env)
+    evaluator.make_evaluate(config, trainer.agent, trainer.eval_env)
 
 
 def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
   out = dict(eval_return=jnp.array([1.0, 2.0, 6.0]), eval_laps=jnp.array([1.0, 0.0, 1.0]),
              eval_lap_time=jnp.array([150.0, 0.0, 170.0]))
-  means = jax.device_get(train.episode_means(out))
+  means = jax.device_get(evaluator.episode_means(out))
   assert means["eval_return"] == 3.0 and means["eval_laps"] == pytest.approx(2 / 3)
   assert means["eval_lap_time"] == 160.0
   none = dict(out, eval_lap_time=jnp.zeros(3))
-  assert float(train.episode_means(none)["eval_lap_time"]) == 0.0
+  assert float(evaluator.episode_means(none)["eval_lap_time"]) == 0.0
 
 
 @pytest.mark.parametrize("overrides, field", [
@@ -302,12 +304,12 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--twin-critic", "--target-noise", "0.2",
                                         "--target-batch-stats", "--asynchronous", "--brake-anneal",
                                         "--eval-episodes", "4", "--eval-every", "800", "--out", str(tmp_path / "r")])
-  config = train._resolve_args(args)[0]
+  config = train_cli.resolve_args(args)[0]
   assert config.eval_episodes == 4 and config.eval_every == 800
   assert config.agent.twin_critic is True and config.agent.target_noise == 0.2
   assert config.agent.target_batch_stats is True and config.asynchronous is True and config.brake_anneal is True
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--out", str(tmp_path / "r")])
-  assert train._resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
+  assert train_cli.resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
 
 
 @pytest.mark.parametrize("argv, needle", [

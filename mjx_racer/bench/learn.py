@@ -85,8 +85,8 @@ def step_breakdown(config, repeats: int = 5) -> dict:
     """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
     chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
     'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
+    from mjx_racer.bench.throughput import warm_trainer
     from mjx_racer.learn import replay
-    from mjx_racer.training.loop import warm_trainer
 
     trainer, carry = warm_trainer(config)
     one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
@@ -120,14 +120,15 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     """Rows for the all-sensor learner at a preset's settings (its envs, minibatch, updates per step,
     networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
     and the update each timed alone."""
-    from mjx_racer.training import config as config_lib, loop as train_lib
+    from mjx_racer.bench import throughput
+    from mjx_racer.training import config as config_lib
 
     base = config_lib.PRESETS[preset]
     n, batch, u = base.num_envs, base.agent.batch_size, base.updates_per_step
     options = dict(hidden=base.agent.hidden, preset=preset)
-    rate = train_lib.throughput(args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u,
-                                steps=n * 200, **options)
-    parts = step_breakdown(train_lib.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options),
+    rate = throughput.throughput(args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u,
+                                 steps=n * 200, **options)
+    parts = step_breakdown(throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options),
                            repeats=args.repeats)
     what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
     return [
@@ -140,14 +141,15 @@ def multimodal_rows(args, preset: str = "cpu-default"):
 
 def learn_rows(args):
     """Rows (key, value, goal, format, note) for the learner part of the bench."""
-    from mjx_racer.training import config as config_lib, loop as train_lib
+    from mjx_racer.bench import throughput
+    from mjx_racer.training import config as config_lib
 
     rows = []
     sensors, preset = spec.SENSORS, config_lib.PRESETS["cpu-default"]
     for key, config, note in (("replay_bytes_per_transition", preset, "all sensors, cpu-default"),
                               ("replay_bytes_per_transition_start_history",
                                dataclasses.replace(preset, start_history=True), "the same with --start-history")):
-        rows.append((key, train_lib.replay_bytes_per_transition(sensors, config), lambda v: v <= 13_000,
+        rows.append((key, throughput.replay_bytes_per_transition(sensors, config), lambda v: v <= 13_000,
                      "{:,.0f}", f"{note}; goal <= 13 KB"))
     num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
     two = jax.local_device_count() >= 2
@@ -164,14 +166,14 @@ def learn_rows(args):
     ours, sac = {name: 0.0 for name, *_ in loops}, dict.fromkeys(sac_devices, 0.0)
     for _ in range(LEARN_ROUNDS):  # in turns, so that a slow spell of the machine hits both sides
         for name, _, options, _ in loops:
-            ours[name] = max(ours[name], train_lib.throughput(
+            ours[name] = max(ours[name], throughput.throughput(
                 args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch, updates_per_step=updates,
                 steps=steps, hidden=256, **options))
         for d in sac_devices:
             sac[d] = max(sac[d], brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=d))
     rows += [(key, ours[name], None, "{:,.0f}", note) for name, key, _, note in loops]
-    parts = step_breakdown(train_lib.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
-                                                       hidden=256), repeats=args.repeats)
+    parts = step_breakdown(throughput.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
+                                                        hidden=256), repeats=args.repeats)
     rows.append(("train_step_ms", 1e3 * num_envs / ours["one-device"], None, "{:.2f}",
                  f"one training step of {num_envs} envs"))
     rows.append(("train_env_step_ms", parts["env"], None, "{:.2f}", f"of which: {num_envs} env steps alone"))

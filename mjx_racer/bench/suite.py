@@ -6,8 +6,8 @@ Every figure is measured in this process, now, on this machine:
 - camera frames/s and lidar scans/s on their own; the lidar's share of a step;
 - a plain Python loop over native MuJoCo on the same scene (mj_step substeps +
   19 mj_ray + mujoco.Renderer 64x64 per control step), as a user would write it;
-- physics alone: the env's MJX step (mjx_racer.physics, with the tire forces of
-  mjx_racer.tires) vs mujoco.rollout
+- physics alone: the env's MJX step (mjx_racer.sim.physics, with the tire forces of
+  mjx_racer.sim.tires) vs mujoco.rollout
   on 2 threads stepping the same MjModel (native C cannot call our tire model, so
   rollout runs without it: a lower bound on the native cost), timed in turns;
 - compile time of jitted reset plus step (compilation cache off).

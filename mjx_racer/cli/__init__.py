@@ -13,7 +13,6 @@ exits with status 2, with no traceback.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -45,24 +44,6 @@ def _bench(args) -> int:
     return run_bench(args)
 
 
-def _train(args) -> int:
-    from mjx_racer.training.loop import main as train_main
-
-    return train_main(args)
-
-
-def _eval(args) -> int:
-    from mjx_racer.evaluation.sweep import main as eval_main
-
-    return eval_main(args)
-
-
-def _render(args) -> int:
-    from mjx_racer.evaluation.render import main as render_main
-
-    return render_main(args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mjx-racer", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -77,22 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench_args(bench)
     bench.set_defaults(func=_bench)
-    try:
-        from mjx_racer.training.loop import add_arguments as train_args
-    except ImportError:  # the training module is optional while it is being written
-        train_args = None
-    if train_args is not None:
-        train = sub.add_parser("train", help="train a DDPG or NAF policy")
-        train_args(train)
-        train.set_defaults(func=_train)
-    from mjx_racer.evaluation import sweep as evaluate, render
+    from mjx_racer.cli import evaluate, render, train
 
+    train_parser = sub.add_parser("train", help="train a DDPG or NAF policy")
+    train.add_arguments(train_parser)
+    train_parser.set_defaults(func=train.main)
     evaluate_parser = sub.add_parser("eval", help="evaluate a trained policy over sensor subsets, noise and tracks")
     evaluate.add_arguments(evaluate_parser)
-    evaluate_parser.set_defaults(func=_eval)
+    evaluate_parser.set_defaults(func=evaluate.main)
     render_parser = sub.add_parser("render", help="video of a deterministic episode beside the policy's inputs")
     render.add_arguments(render_parser)
-    render_parser.set_defaults(func=_render)
+    render_parser.set_defaults(func=render.main)
     return parser
 
 
@@ -110,11 +86,10 @@ def _asynchronous_training(args) -> bool:
         return False
     if args.asynchronous:
         return True
-    from mjx_racer.training import config as config_lib  # parsing and importing start no JAX backend
+    from mjx_racer.training import config as config_lib, run_folder  # importing starts no JAX backend
     if args.resume:
         try:
-            with open(os.path.join(args.resume, "config.json")) as f:
-                return json.load(f).get("asynchronous") is True
+            return run_folder.read_record(args.resume).get("asynchronous") is True
         except (OSError, ValueError, AttributeError):
             return False  # `train` says what is wrong with the folder
     preset = config_lib.PRESETS.get(args.config)

@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from typing import Callable
 
@@ -19,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_racer.learn import agents
-from mjx_racer.training import checkpoint, config as config_lib
+from mjx_racer.training import checkpoint, config as config_lib, run_folder
 from mjx_racer.sim.env import make_env as make_racer_env
 from mjx_racer.sim.track import load_track
 
@@ -65,11 +64,7 @@ def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
   """
   if which not in WHICH:
     raise ValueError(f"which must be 'last' or 'best', got {which!r}")
-  path = os.path.join(run_dir, "config.json")
-  if not os.path.isfile(path):
-    raise ValueError(f"{run_dir}: no config.json (not a training run)")
-  with open(path) as f:
-    config, track_json = config_lib.from_record(json.load(f))
+  config, track_json, _ = run_folder.read_run(run_dir)
   if not 0 <= int(seed) < config.seeds:
     raise ValueError(f"seed must be in [0, {config.seeds}) for this run, got {seed}")
   agent = agents.make_agent(config.agent, config.sensors)

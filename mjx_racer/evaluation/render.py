@@ -12,7 +12,6 @@ zeros, exactly as the policy gets them, and are labelled off.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -23,7 +22,7 @@ import jax
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mjx_racer.evaluation.policy import WHICH, Policy, load_policy
+from mjx_racer.evaluation.policy import Policy
 from mjx_racer.sim import spec
 from mjx_racer.sim.wrappers import SensorFailure
 
@@ -159,26 +158,3 @@ def write_video(frames: Sequence[Image.Image], path: str, fps: float) -> None:
     for f in frames:
         writer.send(np.ascontiguousarray(np.asarray(f.convert("RGB"))))
     writer.close()
-
-
-# --- the `mjx-racer render` command (host code) -------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of `mjx-racer render`."""
-    parser.add_argument("run", help="run folder written by `mjx-racer train`")
-    parser.add_argument("--track", help="track to drive (default: the run's track)")
-    parser.add_argument("--sensors", help="comma-separated working sensors (default: all of the policy's)")
-    parser.add_argument("--seed", type=int, default=0, help="which of the run's seeds drives")
-    parser.add_argument("--checkpoint", choices=WHICH, default="last",
-                        help="the run's last checkpoint or the seed's best training evaluation")
-    parser.add_argument("--steps", type=int, default=300, help="at most this many control steps")
-    parser.add_argument("--out", required=True, help="video file: .gif, or .mp4 with imageio-ffmpeg")
-
-
-def main(args) -> int:
-    """`mjx-racer render`: writes --out; ValueError on bad input."""
-    check_video_path(args.out)  # before the slow part
-    policy = load_policy(args.run, args.seed, args.checkpoint)
-    frames, dt = rollout_frames(policy, args.track, args.sensors, args.steps)
-    write_video(frames, args.out, 1.0 / dt)
-    print(f"wrote {args.out}: {len(frames)} frames at {1.0 / dt:g} frames/s (real time)", file=sys.stderr)
-    return 0

@@ -1,2 +1,1 @@
-"""The learners: multimodal networks, Sensor Dropout, the replay buffer, Adam, exploration noise
-and the DDPG / NAF agents (pure JAX)."""
+"""The learners in pure JAX: networks, Sensor Dropout, replay, Adam, exploration noise, DDPG and NAF."""

@@ -1,2 +1,1 @@
-"""The simulator: tracks, the MuJoCo scene, tire forces, the MJX physics step, ray-cast sensors,
-the brax env and its wrappers."""
+"""The simulator: tracks, scene, tire forces, MJX physics, ray-cast sensors, the brax env and its wrappers."""

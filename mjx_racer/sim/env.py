@@ -4,8 +4,8 @@
     state = env.step(state, action)  # action [steer, accel] in [-1, 1]^2
 
 Each control step runs `substeps` MJX physics steps (env.dt = substeps * timestep;
-mjx_racer.physics: MJX's pipeline without the stages the car never uses)
-of a planar car pushed by the tire forces of mjx_racer.tires, then the selected sensors from the new pose, the reward of the paper's
+mjx_racer.sim.physics: MJX's pipeline without the stages the car never uses)
+of a planar car pushed by the tire forces of mjx_racer.sim.tires, then the selected sensors from the new pose, the reward of the paper's
 supplementary (Lau's TORCS reward with the side-drift penalty) and the
 termination tests. Everything the episode needs lives in `pipeline_state` (a
 RacerState), so brax's AutoResetWrapper resets it whole.

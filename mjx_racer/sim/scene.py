@@ -3,7 +3,7 @@
 Two models share the car body tree, so a state of one is a state of the other:
 - the physics model: the car alone, on a planar chassis (slide x, slide y, hinge
   yaw) with steered and spinning wheels. Nothing collides: the tire forces of
-  mjx_racer.tires act on the ground plane z = 0, and walls need no collision
+  mjx_racer.sim.tires act on the ground plane z = 0, and walls need no collision
   because leaving the track ends the episode (MJX on the CPU slows down with
   every geom and contact);
 - the full scene: the ground with a baked track texture (geom group 0), wall
@@ -190,7 +190,7 @@ ACTUATORS = """
 
 
 def _option_xml(timestep: float) -> str:
-    # No contacts and no constraints: the chassis is planar and the tire forces are ours (mjx_racer.tires).
+    # No contacts and no constraints: the chassis is planar and the tire forces are ours (mjx_racer.sim.tires).
     return (f'<option timestep="{timestep}" integrator="implicitfast">'
             '<flag contact="disable" constraint="disable" eulerdamp="disable"/></option>')
 

@@ -1,6 +1,6 @@
 """Tire forces for the planar car: the ground's grip, as generalized forces for MuJoCo.
 
-The physics model has no contacts (see mjx_racer.scene). Each physics step, the
+The physics model has no contacts (see mjx_racer.sim.scene). Each physics step, the
 four tires push on the car with a combined-slip friction model:
 
     slip   = (v_long - omega * R, v_lat) / max(|v_long|, |omega * R|, min_speed)
@@ -129,7 +129,7 @@ def make_tire_forces(model: mujoco.MjModel, params: TireParams = TireParams(), x
     contact forces of make_contact_forces and the aerodynamic drag, as generalized forces.
 
     Args:
-      model: the physics MjModel (planar chassis; see mjx_racer.scene).
+      model: the physics MjModel (planar chassis; see mjx_racer.sim.scene).
       params: tire grip and drag.
       xp: jax.numpy (default, jittable) or numpy.
     """

@@ -37,7 +37,7 @@ import numpy as np
 FORMAT = "mjx_racer.checkpoint/1"
 FILENAME = "checkpoint.npz"
 BEST_FILENAME = "best.npz"
-"""The train state of each seed's best evaluation so far (mjx_racer.train keeps it)."""
+"""The train state of each seed's best evaluation so far (run_folder.BestKeeper keeps it)."""
 MANIFEST = "__manifest__"
 
 

@@ -72,7 +72,7 @@ class TrainConfig:
   chunk_steps: int = 100
   """Vectorized steps per jitted lax.scan chunk (Python runs only between chunks)."""
   asynchronous: bool = False
-  """Beyond the paper: act and learn at the same time on two devices (train.py, "Asynchronous").
+  """Beyond the paper: act and learn at the same time on two devices (training/asynchronous.py).
   The actor steps a chunk with the parameters the learner had at the chunk's start, while the
   learner makes the chunk's updates on the replay holding every earlier chunk; so the acting
   policy is one chunk (chunk_steps updates) older than in the synchronous loop. Needs 2 local

@@ -1,0 +1,91 @@
+"""Builds a run's jitted pieces (init, chunk, evaluate) for a config, a track and a device mesh."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from mjx_racer.learn import agents
+from mjx_racer.sim.env import make_env
+from mjx_racer.sim.track import load_track
+from mjx_racer.training import asynchronous, config as config_lib
+from mjx_racer.training.carry import make_init
+from mjx_racer.training.evaluator import make_evaluate
+from mjx_racer.training.sharding import AXIS, Layout, leaf_spec, make_mesh, over_seeds
+from mjx_racer.training.step import make_train_chunk
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+  """Jitted pieces of a run, all over a leading seed axis K.
+
+  Attributes:
+    init: keys (K, 2) -> Carry with leading K, laid out on the mesh.
+    chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
+    evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps,
+      eval_lapped}: (K,) (make_evaluate).
+    agent, env, eval_env: the built objects.
+    layout: the device mesh and where each Carry leaf lies on it (asynchronous: the learner's device).
+    pipeline: the asynchronous run's pieces (config.asynchronous), else None.
+  """
+
+  init: Callable
+  chunk: Callable
+  evaluate: Callable
+  agent: agents.Agent
+  env: object
+  eval_env: object
+  layout: Layout
+  pipeline: asynchronous.Pipeline | None = None
+
+
+def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int | None = None) -> Trainer:
+  """Builds env, agent, the device mesh and the jitted init / chunk / evaluate.
+
+  Cached per device-side configuration, track and mesh: host-only fields (steps and
+  the log / eval / checkpoint intervals) do not rebuild or recompile anything.
+
+  Args:
+    config: validated TrainConfig.
+    track_json: the track's JSON dict as a string (json.dumps(..., sort_keys=True)).
+    devices: D devices of the mesh (make_mesh; None = all); ValueError when N or B cannot be split.
+      An asynchronous config takes none (it uses asynchronous.async_devices).
+  """
+  host_only = dict(steps=0, log_every=0, eval_every=0, checkpoint_every=0)
+  config = dataclasses.replace(config, **host_only)
+  if config.asynchronous:
+    if devices is not None:
+      raise ValueError(f"--devices does not apply to an asynchronous run (it acts on one device and learns on "
+                       f"another), got --devices {devices}")
+    return _make_trainer(config, track_json, Mesh(np.array([asynchronous.async_devices(config)[1]]), (AXIS,)))
+  return _make_trainer(config, track_json, make_mesh(config, devices))
+
+
+@functools.lru_cache(maxsize=8)
+def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -> Trainer:
+  track = load_track(json.loads(track_json))
+  env = make_env(track, config.sensors, **config_lib.env_options(config))
+  eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
+  random_env = (make_env(track, config.sensors, **config_lib.eval_env_options(config, random_start=True))
+                if config.eval_episodes > 1 else None)
+  agent = agents.make_agent(config.agent, config.sensors)
+  init_one = make_init(config, agent, env)
+  template = jax.eval_shape(init_one, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  layout = Layout(mesh=mesh, specs=jax.tree_util.tree_map_with_path(leaf_spec, template))
+  init = over_seeds(init_one, config.seeds)
+  chunk = over_seeds(make_train_chunk(config, agent, env, layout), config.seeds, extra_args=1)
+  evaluate = over_seeds(make_evaluate(config, agent, eval_env, random_env), config.seeds)
+  carry, replicated = layout.shardings(), NamedSharding(mesh, P())
+  pipeline = (asynchronous.make_pipeline(config, agent, env, asynchronous.async_devices(config))
+              if config.asynchronous else None)
+  return Trainer(init=jax.jit(init, out_shardings=carry),
+                 chunk=jax.jit(chunk, donate_argnums=0, out_shardings=(carry, replicated)),
+                 evaluate=jax.jit(evaluate, out_shardings=replicated), agent=agent, env=env, eval_env=eval_env,
+                 layout=layout, pipeline=pipeline)
