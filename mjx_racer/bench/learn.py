@@ -95,7 +95,8 @@ def step_breakdown(config, repeats: int = 5) -> dict:
 
     def env_steps(state, key):
         def env_step(s, k):
-            return jax.vmap(trainer.env.step)(s, jax.random.uniform(k, (n, 2), minval=-1.0, maxval=1.0)), None
+            actions = jax.random.uniform(k, (n, spec.ACTION_SIZE), minval=-1.0, maxval=1.0)
+            return jax.vmap(trainer.env.step)(s, actions), None
         return jax.lax.scan(env_step, state, jax.random.split(key, length))[0]
 
     def updates(train_state, key):

@@ -166,9 +166,9 @@ def _native_loop_rate(env, n_steps, repeats=3):
     d.qpos[:3] = p[0], p[1], h
     mujoco.mj_forward(m, d)
     tire_forces = tires.make_tire_forces(env.scene.physics, xp=np)
-    renderer = mujoco.Renderer(m, 64, 64)
+    renderer = mujoco.Renderer(m, spec.IMAGE_SIZE, spec.IMAGE_SIZE)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
-    angles = np.radians(np.linspace(-90, 90, 19))
+    angles = np.radians(np.linspace(-90, 90, spec.LASER_BEAMS))
     group = np.array([0, 1, 0, 0, 0, 0], np.uint8)
     gid = np.zeros(1, np.int32)
     rng = np.random.default_rng(0)
@@ -203,7 +203,7 @@ def _compile_time(track):
     key = jax.random.PRNGKey(0)
     reset = jax.jit(env.reset).lower(key).compile()
     state = reset(key)
-    jax.jit(env.step).lower(state, np.zeros(2, np.float32)).compile()
+    jax.jit(env.step).lower(state, np.zeros(spec.ACTION_SIZE, np.float32)).compile()
     return time.perf_counter() - t
 
 
