@@ -24,7 +24,7 @@ import numpy as np
 
 from mjx_racer.learn import agents, meta_controller, optim, sensor_dropout
 from mjx_racer.training import config as config_lib
-from mjx_racer.evaluation import sweep as ev
+from mjx_racer.evaluation import rollout as rollout_lib, sweep as ev
 from mjx_racer.sim import scene, spec
 from mjx_racer.learn.agents import common as agent_common
 from mjx_racer.sim.env import make_env
@@ -62,19 +62,16 @@ def driver_action(obs: dict, curvature: jax.Array, speed: float = DRIVER_SPEED) 
 def make_reference_rollout(env, steps: int) -> Callable:
     """key -> (obs (T, ...), alive (T,), curvature (T,)) of one scripted episode (done-masked)."""
     kappa = jnp.asarray(env.track.curvature, jnp.float32)
+    curvature = lambda state: kappa[state.pipeline_state.track_index]
+    episode = rollout_lib.make_rollout(
+        env, lambda _, state: driver_action(state.obs, curvature(state)),
+        record=lambda _, before, nxt: (before.state.obs, before.alive, curvature(before.state)))
 
-    def reference_step(carry, _):
-        state, alive = carry
-        k = kappa[state.pipeline_state.track_index]
-        nxt = env.step(state, driver_action(state.obs, k))
-        return (nxt, alive & (nxt.done == 0)), (state.obs, alive, k)
-
-    def rollout(key):
-        carry = (env.reset(key), jnp.ones((), bool))
-        _, (obs, alive, k) = jax.lax.scan(reference_step, carry, None, length=steps)
+    def reference_rollout(key):
+        _, (obs, alive, k) = rollout_lib.run(episode.step, None, episode.start(env.reset(key)), steps)
         return obs, alive, k
 
-    return rollout
+    return reference_rollout
 
 
 @functools.lru_cache(maxsize=4)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from mjx_racer.cli import train as train_cli
+from mjx_racer.evaluation import rollout
 from mjx_racer.training import acting, checkpoint, config as config_lib, evaluator, loop, run_folder
 from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
@@ -42,18 +43,15 @@ def _train(tmp_path, name, config=SHORT, **kw):
 
 
 def _random_eval_return(config, seed=0):
-  """Return of the evaluation episode driven by uniform random actions (fixed key)."""
+  """Return of the evaluation episode driven by uniform random actions (step t's from fold_in(key, t))."""
   trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   env = trainer.eval_env
-
-  def body(carry, key):
-    state, alive, ret = carry
-    nxt = env.step(state, jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0))
-    return (nxt, alive & (nxt.done == 0), ret + jnp.where(alive, nxt.reward, 0.0)), None
-
-  keys = jax.random.split(jax.random.PRNGKey(seed), config.eval_max_steps)
-  init = (env.reset(jax.random.PRNGKey(0)), jnp.ones((), bool), jnp.zeros(()))
-  return float(jax.jit(lambda: jax.lax.scan(body, init, keys)[0][2])())
+  act = lambda key, state: jax.random.uniform(jax.random.fold_in(key, state.pipeline_state.steps), (2,),
+                                              minval=-1.0, maxval=1.0)
+  episode = rollout.make_rollout(env, act)
+  final = lambda: rollout.run(episode.step, jax.random.PRNGKey(seed), episode.start(env.reset(jax.random.PRNGKey(0))),
+                              config.eval_max_steps)[0]
+  return float(jax.jit(final)().ret)
 
 
 def test_smoke_preset_learns_better_than_random(tmp_path):

@@ -7,9 +7,9 @@
 
 The sweep of one track is a single compiled program:
 
-  lax.scan over control steps (eval_step)           # the episode, max_steps long, done-masked
+  lax.scan over control steps (rollout.run)         # the episode, max_steps long, done-masked
     vmap over the run's seeds (their train states)
-      vmap over configurations x noise levels x episodes (eval_step_one)
+      vmap over configurations x noise levels x episodes (rollout's episode_step)
         act -> env.step -> add_noise -> fail_sensors
 
 Episodes are deterministic (no exploration noise): they differ by their start
@@ -23,7 +23,6 @@ in Sensor Dropout at test time: its observation reads zeros
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import sys
@@ -33,10 +32,10 @@ from typing import Callable, Dict, Mapping, Optional, Sequence, Union
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import State
 
 from mjx_racer.learn import agents, sensor_dropout
 from mjx_racer.sim import wrappers
+from mjx_racer.evaluation import rollout as rollout_lib
 from mjx_racer.evaluation.policy import Policy
 from mjx_racer.sim.track import load_track
 from mjx_racer.types import PRNGKey
@@ -117,21 +116,6 @@ def failure_masks(mode: str, sensors: Sequence[str], key: PRNGKey, episodes: int
     raise ValueError(f"failures must be one of {', '.join(FAILURE_MODES)}, got {mode!r}")
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class EpisodeCarry:
-    """One evaluation episode in flight (batched by the sweep)."""
-
-    state: State  # the env state; state.obs is what the policy sees (noisy, failed sensors zeroed)
-    noise_key: jax.Array  # split once per step for the sensor noise
-    alive: jax.Array  # bool: the episode has not ended yet
-    score: jax.Array  # return summed up to and including the done step
-    laps: jax.Array  # metrics at the last live step (frozen at the done step)
-    progress: jax.Array
-    off_track: jax.Array
-    steps: jax.Array  # control steps taken until done, int32
-
-
 def policy_obs(key: PRNGKey, obs: dict, sensors: Sequence[str], mask: jax.Array, sigma: jax.Array,
                noisy: Optional[Sequence[str]] = None) -> dict:
     """What the policy sees: SensorNoise's noise, then SensorFailure's zeros.
@@ -152,74 +136,40 @@ def policy_obs(key: PRNGKey, obs: dict, sensors: Sequence[str], mask: jax.Array,
     return wrappers.fail_sensors(obs, sensors, mask)
 
 
-def make_episode_fns(env, act: Callable, sensors: Sequence[str], noisy: Optional[Sequence[str]] = None):
-    """Pure per-episode reset and step of the sweep.
-
-    Args:
-      env: the racing env (max_steps = the sweep's scan length).
-      act: (train_state, obs, mask) -> (2,) deterministic action.
-      sensors: the M sensors, mask order.
-      noisy: the sensors that may get noise (static; None = all).
-    Returns:
-      (eval_reset_one(key, mask (M,), sigma (M,)) -> EpisodeCarry,
-       eval_step_one(train_state, carry, mask, sigma) -> EpisodeCarry).
-    """
-
-    def eval_reset_one(key: PRNGKey, mask, sigma) -> EpisodeCarry:
-        key_reset, key_noise, key_obs = jax.random.split(key, 3)
-        state = env.reset(key_reset)
-        state = state.replace(obs=policy_obs(key_obs, state.obs, sensors, mask, sigma, noisy))
-        zero = jnp.zeros((), jnp.float32)
-        return EpisodeCarry(state=state, noise_key=key_noise, alive=jnp.ones((), bool), score=zero, laps=zero,
-                            progress=zero, off_track=zero, steps=jnp.zeros((), jnp.int32))
-
-    def eval_step_one(train_state, carry: EpisodeCarry, mask, sigma) -> EpisodeCarry:
-        key_noise, key_obs = jax.random.split(carry.noise_key)
-        nxt = env.step(carry.state, act(train_state, carry.state.obs, mask))
-        nxt = nxt.replace(obs=policy_obs(key_obs, nxt.obs, sensors, mask, sigma, noisy))
-        live = lambda new, old: jnp.where(carry.alive, new, old)
-        return EpisodeCarry(
-            state=nxt, noise_key=key_noise, alive=carry.alive & (nxt.done == 0),
-            score=carry.score + jnp.where(carry.alive, nxt.reward, 0.0),
-            laps=live(nxt.metrics["laps"], carry.laps), progress=live(nxt.metrics["progress"], carry.progress),
-            off_track=live(nxt.metrics["off_track"], carry.off_track),
-            steps=carry.steps + carry.alive.astype(jnp.int32))
-
-    return eval_reset_one, eval_step_one
-
-
 def make_sweep(env, agent, sensors: Sequence[str], max_steps: int, progress: Optional[Callable] = None,
                noisy: Optional[Sequence[str]] = None) -> Callable:
     """The whole evaluation of one track as one pure function (jit it at the edge).
 
     Args:
       env: the racing env with max_steps = `max_steps` (so every episode is done by the end).
-      agent: agents.Agent; its deterministic `act` is used.
-      sensors: the M sensors.
+      agent: agents.Agent, or anything with its deterministic `act(train_state, obs, mask)`.
+      sensors: the M sensors, mask order.
       max_steps: scan length (Python int).
       progress: host callback(step) called about 10 times along the scan (jax.debug.callback), or None.
-      noisy: the sensors that may get noise (static; None = all).
+      noisy: the sensors that may get noise (static; None = all); skipping the rest saves the draws.
     Returns:
       sweep(train_states (K, ...), keys (B, 2), masks (B, M) bool, sigmas (B, M)) ->
         {score, laps, progress, off_track, steps}: (K, B) arrays at each episode's done step.
     """
-    eval_reset_one, eval_step_one = make_episode_fns(env, agent.act, sensors, noisy)
-    every = max(1, max_steps // 10)
+    # params of one episode: (train_state, mask (M,), sigma (M,))
+    act = lambda params, state: agent.act(params[0], state.obs, params[1])
+    observe = lambda params, key, obs: policy_obs(key, obs, sensors, params[1], params[2], noisy)
+    episode = rollout_lib.make_rollout(env, act, observe)
+
+    def eval_reset_one(key: PRNGKey, mask, sigma) -> rollout_lib.Episode:
+        key_reset, key_noise, key_obs = jax.random.split(key, 3)
+        state = env.reset(key_reset)
+        return episode.start(state.replace(obs=policy_obs(key_obs, state.obs, sensors, mask, sigma, noisy)), key_noise)
 
     def sweep(train_states, keys, masks, sigmas):
         num_seeds = jax.tree_util.tree_leaves(train_states)[0].shape[0]
         carry = jax.vmap(eval_reset_one)(keys, masks, sigmas)
         carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), carry)
-        step_batch = jax.vmap(eval_step_one, in_axes=(None, 0, 0, 0))
-        step_seeds = jax.vmap(step_batch, in_axes=(0, 0, None, None))
-
-        def eval_step(c: EpisodeCarry, t):
-            if progress is not None:
-                jax.lax.cond((t + 1) % every == 0, lambda: jax.debug.callback(progress, t + 1), lambda: None)
-            return step_seeds(train_states, c, masks, sigmas), None
-
-        final, _ = jax.lax.scan(eval_step, carry, jnp.arange(max_steps))
-        return {k: getattr(final, k) for k in _OUTCOMES}
+        step_batch = jax.vmap(episode.step, in_axes=((None, 0, 0), 0))
+        step_seeds = jax.vmap(step_batch, in_axes=((0, None, None), 0))
+        final, _ = rollout_lib.run(step_seeds, (train_states, masks, sigmas), carry, max_steps, progress)
+        return dict(score=final.ret, **{k: final.last[k] for k in ("laps", "progress", "off_track")},
+                    steps=final.steps)
 
     return sweep
 

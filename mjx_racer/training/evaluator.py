@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
+from mjx_racer.evaluation.rollout import make_rollout, run
 from mjx_racer.learn.agents import TrainState
 
 
@@ -30,22 +31,13 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   if extra and random_env is None:
     raise ValueError("eval_episodes > 1 needs random_env, an eval env with random starts")
 
-  def episode(train_state: TrainState, start: State) -> dict:
-    def eval_step(carry, _):
-      state, alive, ret, first_lap = carry
-      nxt = eval_env.step(state, agent.act(train_state, state.obs, full))
-      ret = ret + jnp.where(alive, nxt.reward, 0.0)
-      first_lap = jnp.where(alive & (nxt.metrics["laps"] >= 1) & (first_lap == 0), nxt.metrics["lap_time"],
-                            first_lap)
-      state = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), nxt, state)
-      return (state, alive & (nxt.done == 0), ret, first_lap), alive.astype(jnp.float32)
+  rollout = make_rollout(eval_env, lambda train_state, state: agent.act(train_state, state.obs, full))
 
-    zero = jnp.zeros((), jnp.float32)
-    init = (start, jnp.ones((), bool), zero, zero)
-    (state, _, ret, first_lap), alive = jax.lax.scan(eval_step, init, None, length=config.eval_max_steps)
-    return dict(eval_return=ret, eval_laps=state.pipeline_state.laps.astype(jnp.float32),
-                eval_lap_time=first_lap, eval_progress=state.pipeline_state.progress,
-                eval_steps=jnp.sum(alive), eval_lapped=(first_lap > 0).astype(jnp.float32))
+  def episode(train_state: TrainState, start: State) -> dict:
+    final, _ = run(rollout.step, train_state, rollout.start(start), config.eval_max_steps)
+    return dict(eval_return=final.ret, eval_laps=final.last["laps"], eval_lap_time=final.first_lap_time,
+                eval_progress=final.last["progress"], eval_steps=final.steps.astype(jnp.float32),
+                eval_lapped=(final.first_lap_time > 0).astype(jnp.float32))
 
   def starts() -> State:
     fixed = jax.tree_util.tree_map(lambda x: x[None], eval_env.reset(jax.random.PRNGKey(0)))

@@ -1,0 +1,45 @@
+"""Tests for mjx_racer.evaluation.rollout: the scanned, done-masked episode against a Python loop."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_racer.evaluation import rollout
+from mjx_racer.sim.env import make_env
+
+STEPS = 60
+
+
+def _act(params, state):
+  """Full throttle, steering `params`: the car leaves the tiny track before STEPS."""
+  return jnp.stack([params, jnp.ones(())])
+
+
+def test_scanned_rollout_matches_a_python_loop_masked_after_done():
+  env = make_env("tiny", ("physical",), max_steps=STEPS, random_start=False)
+  sigma = jnp.float32(0.3)
+  observe = lambda params, key, obs: dict(obs, physical=obs["physical"] + sigma * jax.random.normal(key, (10,)))
+  record = lambda params, before, nxt: (before.alive, nxt.reward)
+  episode = rollout.make_rollout(env, _act, observe, record)
+  key = jax.random.PRNGKey(3)
+  start = env.reset(jax.random.PRNGKey(0))
+  final, (alive, rewards) = jax.jit(lambda p: rollout.run(episode.step, p, episode.start(start, key), STEPS))(0.8)
+
+  step = jax.jit(env.step)
+  state, ret, steps, done_at, last = start, 0.0, 0, None, None
+  for t in range(STEPS):  # the same episode by hand: keys split as documented, nothing summed after done
+    key, key_obs = jax.random.split(key)
+    state = step(state, _act(0.8, state))
+    state = state.replace(obs=observe(None, key_obs, state.obs))
+    if done_at is None:
+      ret, steps, last = ret + float(state.reward), steps + 1, dict(state.metrics)
+      done_at = t if float(state.done) else None
+  assert done_at is not None and done_at < STEPS - 10, done_at  # the masking is exercised
+  assert int(final.steps) == steps == done_at + 1 and not bool(final.alive)
+  np.testing.assert_allclose(float(final.ret), ret, rtol=1e-5)
+  for name in rollout.EPISODE_METRICS:
+    assert float(final.last[name]) == float(last[name]), name
+  assert np.asarray(alive).sum() == steps and np.asarray(alive)[:steps].all()
+  np.testing.assert_allclose(np.asarray(rewards)[:steps].sum(), ret, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(final.state.obs["physical"]), np.asarray(state.obs["physical"]), rtol=1e-5)
+  assert float(final.first_lap_time) == 0.0
