@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test bench experiments experiments-quick bench-gpu track-previews clean
+.PHONY: setup train test lint format bench experiments experiments-quick bench-gpu track-previews clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -22,8 +22,18 @@ train: $(STAMP)
 # Two pytest-xdist workers, one test file at a time each: the suite is mostly XLA compilation,
 # which runs on one core per program. TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= 2
-test: $(STAMP)
+test: $(STAMP) lint
 	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
+# One code style (pyproject's [tool.ruff]): `make format` rewrites, `make lint` (part of `make test`) checks.
+LINT_PATHS := mjx_racer tests experiments
+lint: $(STAMP)
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(LINT_PATHS)
+
+format: $(STAMP)
+	$(BIN)/ruff format $(LINT_PATHS)
+	$(BIN)/ruff check --fix $(LINT_PATHS)
 
 bench: $(STAMP)
 	$(BIN)/mjx-racer bench --json results/bench.json

@@ -21,109 +21,155 @@ import jax.numpy as jnp
 import numpy as np
 
 if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from experiments import common, plots, probes  # noqa: E402
 
 STEM = "02_noise_robustness"
 TITLE = "Experiment 2 (Table 1): noise robustness, uni-modal + meta-controller vs multimodal with SD"
-PAPER = {"meta": {"clean": "1.51 ± 0.57", "noisy": "0.73 ± 0.40", "drop": 51.7},
-         "sd": {"clean": "2.54 ± 0.08", "noisy": "2.29 ± 0.60", "drop": 9.8}}
+PAPER = {
+  "meta": {"clean": "1.51 ± 0.57", "noisy": "0.73 ± 0.40", "drop": 51.7},
+  "sd": {"clean": "2.54 ± 0.08", "noisy": "2.29 ± 0.60", "drop": 9.8},
+}
 
 
 def train_meta(profile: common.Profile, uni_seeds: list, obs: dict) -> tuple:
-    """(meta, params stacked over seeds, losses (K, updates), choice fractions (K, 3))."""
-    inputs = [probes.meta_inputs([seeds[k] for seeds in uni_seeds], obs) for k in range(profile.seeds)]
-    states = jnp.asarray(np.stack([h for h, _, _ in inputs]))  # (K, N, 3H)
-    q = jnp.asarray(np.stack([q for _, q, _ in inputs]))  # (K, N, 3)
-    widths = [uni_seeds[i][0].config.agent.hidden for i in range(len(uni_seeds))]
-    meta, fit = probes.make_meta_training(widths, max(widths), profile.meta_updates, profile.meta_batch)
-    keys = jax.random.split(jax.random.PRNGKey(profile.eval_seed + 1), profile.seeds)
-    params, losses = jax.jit(jax.vmap(fit))(keys, states, q)
-    splits = np.cumsum(widths)[:-1]
-    choice = jax.vmap(lambda p, s: jnp.argmax(meta.apply(p, jnp.split(s, splits, -1)), -1))(params, states)
-    fractions = np.stack([np.mean(np.asarray(choice) == i, axis=1) for i in range(len(widths))], -1)
-    best = np.stack([np.mean(np.argmax(np.asarray(q), -1) == i, axis=1) for i in range(len(widths))], -1)
-    return meta, params, np.asarray(losses), fractions, best
+  """(meta, params stacked over seeds, losses (K, updates), choice fractions (K, 3))."""
+  inputs = [probes.meta_inputs([seeds[k] for seeds in uni_seeds], obs) for k in range(profile.seeds)]
+  states = jnp.asarray(np.stack([h for h, _, _ in inputs]))  # (K, N, 3H)
+  q = jnp.asarray(np.stack([q for _, q, _ in inputs]))  # (K, N, 3)
+  widths = [uni_seeds[i][0].config.agent.hidden for i in range(len(uni_seeds))]
+  meta, fit = probes.make_meta_training(widths, max(widths), profile.meta_updates, profile.meta_batch)
+  keys = jax.random.split(jax.random.PRNGKey(profile.eval_seed + 1), profile.seeds)
+  params, losses = jax.jit(jax.vmap(fit))(keys, states, q)
+  splits = np.cumsum(widths)[:-1]
+  choice = jax.vmap(lambda p, s: jnp.argmax(meta.apply(p, jnp.split(s, splits, -1)), -1))(params, states)
+  fractions = np.stack([np.mean(np.asarray(choice) == i, axis=1) for i in range(len(widths))], -1)
+  best = np.stack([np.mean(np.argmax(np.asarray(q), -1) == i, axis=1) for i in range(len(widths))], -1)
+  return meta, params, np.asarray(losses), fractions, best
 
 
 def drop_percent(clean: float, noisy: float) -> float:
-    """100 (clean - noisy) / clean; NaN unless the clean score is positive."""
-    return 100.0 * (clean - noisy) / clean if np.isfinite(clean) and clean > 0 else float("nan")
+  """100 (clean - noisy) / clean; NaN unless the clean score is positive."""
+  return 100.0 * (clean - noisy) / clean if np.isfinite(clean) and clean > 0 else float("nan")
 
 
 def compare(profile: common.Profile, results: str, algo: str) -> dict:
-    uni_seeds = [common.load_run(results, f"{algo}-{s}") for s in common.SENSORS]
-    obs, _ = probes.flat_states(probes.profile_reference(profile, "training"))
-    meta, params, losses, fractions, best = train_meta(profile, uni_seeds, obs)
-    levels = {k: common_noise(profile, v) for k, v in common.noise_levels(profile).items()}
-    meta_out = probes.sweep_meta(uni_seeds, meta, params, profile.track("training"), profile.eval_episodes,
-                                 profile.eval_max_steps, levels, profile.eval_seed)
-    cells = common.sweep(profile, results, common.group_runs(profile, algo), "training")[common.multi_name(algo, "sd")]
-    rows = {"meta": {lv: common.summarize({k: meta_out[lv][k] for k in ("score", "laps", "progress", "off_track")})
-                     for lv in levels},
-            "sd": {lv: cells[lv][common.FULL_SUBSET] for lv in levels}}
-    for r in rows.values():
-        r["drop"] = drop_percent(r["clean"]["score"]["mean"], r["noisy"]["score"]["mean"])
-    return dict(rows=rows, meta_loss_first=losses[:, :10].mean(), meta_loss_last=losses[:, -10:].mean(),
-                meta_choice=fractions.tolist(), best_by_q=best.tolist(), states=int(obs["physical"].shape[0]))
+  uni_seeds = [common.load_run(results, f"{algo}-{s}") for s in common.SENSORS]
+  obs, _ = probes.flat_states(probes.profile_reference(profile, "training"))
+  meta, params, losses, fractions, best = train_meta(profile, uni_seeds, obs)
+  levels = {k: common_noise(profile, v) for k, v in common.noise_levels(profile).items()}
+  meta_out = probes.sweep_meta(
+    uni_seeds,
+    meta,
+    params,
+    profile.track("training"),
+    profile.eval_episodes,
+    profile.eval_max_steps,
+    levels,
+    profile.eval_seed,
+  )
+  cells = common.sweep(profile, results, common.group_runs(profile, algo), "training")[common.multi_name(algo, "sd")]
+  rows = {
+    "meta": {
+      lv: common.summarize({k: meta_out[lv][k] for k in ("score", "laps", "progress", "off_track")}) for lv in levels
+    },
+    "sd": {lv: cells[lv][common.FULL_SUBSET] for lv in levels},
+  }
+  for r in rows.values():
+    r["drop"] = drop_percent(r["clean"]["score"]["mean"], r["noisy"]["score"]["mean"])
+  return dict(
+    rows=rows,
+    meta_loss_first=losses[:, :10].mean(),
+    meta_loss_last=losses[:, -10:].mean(),
+    meta_choice=fractions.tolist(),
+    best_by_q=best.tolist(),
+    states=int(obs["physical"].shape[0]),
+  )
 
 
 def common_noise(profile: common.Profile, level) -> dict:
-    """{sensor: sigma} of a noise level (0 = every sensor clean)."""
-    return {s: float(level.get(s, 0.0)) if isinstance(level, dict) else float(level) for s in common.SENSORS}
+  """{sensor: sigma} of a noise level (0 = every sensor clean)."""
+  return {s: float(level.get(s, 0.0)) if isinstance(level, dict) else float(level) for s in common.SENSORS}
 
 
 def claims_for(algo: str, rows: dict) -> list:
-    meta, sd = rows["meta"], rows["sd"]
-    score = lambda r, lv: r[lv]["score"]["mean"]
-    higher = score(sd, "clean") > score(meta, "clean") and score(sd, "noisy") > score(meta, "noisy")
-    return [
-        common.claim(f"{algo.upper()}: the multimodal SD policy scores higher than uni-modal + meta-controller, "
-                     "without and with noise", "2.54 vs 1.51 (clean), 2.29 vs 0.73 (noisy), x1e4",
-                     f"{common.fmt(score(sd, 'clean'))} vs {common.fmt(score(meta, 'clean'))} (clean), "
-                     f"{common.fmt(score(sd, 'noisy'))} vs {common.fmt(score(meta, 'noisy'))} (noisy)", higher),
-        common.claim(f"{algo.upper()}: noise costs the SD policy a much smaller share of its score",
-                     "drop 9.8% (SD) vs 51.7% (meta)",
-                     f"drop {common.fmt(sd['drop'], digits=1, unit='%')} (SD) vs "
-                     f"{common.fmt(meta['drop'], digits=1, unit='%')} (meta)",
-                     sd["drop"] < meta["drop"] if np.isfinite(sd["drop"]) and np.isfinite(meta["drop"]) else None),
-    ]
+  meta, sd = rows["meta"], rows["sd"]
+  score = lambda r, lv: r[lv]["score"]["mean"]
+  higher = score(sd, "clean") > score(meta, "clean") and score(sd, "noisy") > score(meta, "noisy")
+  return [
+    common.claim(
+      f"{algo.upper()}: the multimodal SD policy scores higher than uni-modal + meta-controller, "
+      "without and with noise",
+      "2.54 vs 1.51 (clean), 2.29 vs 0.73 (noisy), x1e4",
+      f"{common.fmt(score(sd, 'clean'))} vs {common.fmt(score(meta, 'clean'))} (clean), "
+      f"{common.fmt(score(sd, 'noisy'))} vs {common.fmt(score(meta, 'noisy'))} (noisy)",
+      higher,
+    ),
+    common.claim(
+      f"{algo.upper()}: noise costs the SD policy a much smaller share of its score",
+      "drop 9.8% (SD) vs 51.7% (meta)",
+      f"drop {common.fmt(sd['drop'], digits=1, unit='%')} (SD) vs "
+      f"{common.fmt(meta['drop'], digits=1, unit='%')} (meta)",
+      sd["drop"] < meta["drop"] if np.isfinite(sd["drop"]) and np.isfinite(meta["drop"]) else None,
+    ),
+  ]
 
 
 def main(profile: common.Profile, results: str) -> dict:
-    """Experiment 2: noise robustness (Table 1)."""
-    common.ensure_runs(profile, results)
-    algos = [a for a in profile.uni_algos if common.has_run(profile, common.multi_name(a, "sd"))]
-    per_algo, claims, table, panels = {}, [], [], []
-    for algo in algos:
-        per_algo[algo] = compare(profile, results, algo)
-        rows = per_algo[algo]["rows"]
-        claims += claims_for(algo, rows)
-        for key, name in (("meta", "uni-modal + meta-controller"), ("sd", "multimodal w/ SD")):
-            r = rows[key]
-            table.append([algo.upper(), name, common.fmt(r["clean"]["score"]["mean"], r["clean"]["score"]["std"]),
-                          common.fmt(r["noisy"]["score"]["mean"], r["noisy"]["score"]["std"]),
-                          common.fmt(r["drop"], digits=1, unit="%"), f"{PAPER[key]['clean']} / {PAPER[key]['noisy']} / "
-                          f"{PAPER[key]['drop']}%"])
-        panels.append({"title": algo.upper(), "groups": ["w/o noise", "w/ noise"], "series": [
-            {"label": lbl, "values": [rows[k][lv]["score"]["mean"] for lv in ("clean", "noisy")],
-             "errs": [rows[k][lv]["score"]["std"] for lv in ("clean", "noisy")]}
-            for k, lbl in (("meta", "uni + meta"), ("sd", "multi w/ SD"))]})
-    png = plots.bar_panels(os.path.join(results, f"{STEM}.png"), panels, "episode score", TITLE)
-    noise = ", ".join(f"{s} sigma {v:g}" for s, v in profile.noise)
-    body = (f"Noise: {noise} (physical in its raw units, laser in m, camera in 0-255 steps). Scores are episode "
-            f"returns over {profile.eval_episodes} episodes x {profile.seeds} seeds of at most "
-            f"{profile.eval_max_steps} steps on the training circuit; the paper's are x1e4 over TORCS laps.\n\n")
-    body += common.md_table(["algo", "policy", "w/o noise", "w/ noise", "drop", "paper (w/o / w/ / drop)"], table)
-    for algo, d in per_algo.items():
-        body += (f"\n\n{algo.upper()} meta-controller: {d['states']} training states, loss "
-                 f"{d['meta_loss_first']:.3f} -> {d['meta_loss_last']:.3f}; share of states where it picks "
-                 f"physical / laser / camera (mean over seeds): "
-                 f"{' / '.join(f'{x:.2f}' for x in np.mean(d['meta_choice'], 0))} "
-                 f"(the critics' argmax: {' / '.join(f'{x:.2f}' for x in np.mean(d['best_by_q'], 0))}).")
-    return common.finish(results, STEM, 2, TITLE, profile, body, claims, [png], paper=PAPER, noise=dict(profile.noise),
-                         results=per_algo)
+  """Experiment 2: noise robustness (Table 1)."""
+  common.ensure_runs(profile, results)
+  algos = [a for a in profile.uni_algos if common.has_run(profile, common.multi_name(a, "sd"))]
+  per_algo, claims, table, panels = {}, [], [], []
+  for algo in algos:
+    per_algo[algo] = compare(profile, results, algo)
+    rows = per_algo[algo]["rows"]
+    claims += claims_for(algo, rows)
+    for key, name in (("meta", "uni-modal + meta-controller"), ("sd", "multimodal w/ SD")):
+      r = rows[key]
+      table.append(
+        [
+          algo.upper(),
+          name,
+          common.fmt(r["clean"]["score"]["mean"], r["clean"]["score"]["std"]),
+          common.fmt(r["noisy"]["score"]["mean"], r["noisy"]["score"]["std"]),
+          common.fmt(r["drop"], digits=1, unit="%"),
+          f"{PAPER[key]['clean']} / {PAPER[key]['noisy']} / {PAPER[key]['drop']}%",
+        ]
+      )
+    panels.append(
+      {
+        "title": algo.upper(),
+        "groups": ["w/o noise", "w/ noise"],
+        "series": [
+          {
+            "label": lbl,
+            "values": [rows[k][lv]["score"]["mean"] for lv in ("clean", "noisy")],
+            "errs": [rows[k][lv]["score"]["std"] for lv in ("clean", "noisy")],
+          }
+          for k, lbl in (("meta", "uni + meta"), ("sd", "multi w/ SD"))
+        ],
+      }
+    )
+  png = plots.bar_panels(os.path.join(results, f"{STEM}.png"), panels, "episode score", TITLE)
+  noise = ", ".join(f"{s} sigma {v:g}" for s, v in profile.noise)
+  body = (
+    f"Noise: {noise} (physical in its raw units, laser in m, camera in 0-255 steps). Scores are episode "
+    f"returns over {profile.eval_episodes} episodes x {profile.seeds} seeds of at most "
+    f"{profile.eval_max_steps} steps on the training circuit; the paper's are x1e4 over TORCS laps.\n\n"
+  )
+  body += common.md_table(["algo", "policy", "w/o noise", "w/ noise", "drop", "paper (w/o / w/ / drop)"], table)
+  for algo, d in per_algo.items():
+    body += (
+      f"\n\n{algo.upper()} meta-controller: {d['states']} training states, loss "
+      f"{d['meta_loss_first']:.3f} -> {d['meta_loss_last']:.3f}; share of states where it picks "
+      f"physical / laser / camera (mean over seeds): "
+      f"{' / '.join(f'{x:.2f}' for x in np.mean(d['meta_choice'], 0))} "
+      f"(the critics' argmax: {' / '.join(f'{x:.2f}' for x in np.mean(d['best_by_q'], 0))})."
+    )
+  return common.finish(
+    results, STEM, 2, TITLE, profile, body, claims, [png], paper=PAPER, noise=dict(profile.noise), results=per_algo
+  )
 
 
 if __name__ == "__main__":
-    sys.exit(common.cli(main))
+  sys.exit(common.cli(main))

@@ -47,80 +47,117 @@ RESULTS_ENV = "MJX_RACER_RESULTS"
 TWO_BLOCK_PROBS = (0.0, 0.0, 1 / 3, 1 / 3, 0.0, 0.0, 1 / 3)
 """Sensor Dropout over two blocks only (Table 2): physical+laser, camera, or all on."""
 VARIANTS = {
-    "none": dict(dropout="none"),
-    "dropout": dict(dropout="standard"),
-    "sd": dict(dropout="sensor"),
-    "sd-aux": dict(dropout="sensor"),  # aux_weight comes from the profile
-    "sd2": dict(dropout="sensor", dropout_probs=TWO_BLOCK_PROBS),
+  "none": dict(dropout="none"),
+  "dropout": dict(dropout="standard"),
+  "sd": dict(dropout="sensor"),
+  "sd-aux": dict(dropout="sensor"),  # aux_weight comes from the profile
+  "sd2": dict(dropout="sensor", dropout_probs=TWO_BLOCK_PROBS),
 }
 LABELS = {"none": "w/o SD", "dropout": "Dropout", "sd": "w/ SD", "sd-aux": "w/ SD+aux", "sd2": "w/ SD (2 blocks)"}
 
 
 @dataclasses.dataclass(frozen=True)
 class Profile:
-    """Budgets of one pass over the experiments."""
+  """Budgets of one pass over the experiments."""
 
-    name: str
-    """'quick' or 'full'."""
-    tracks: tuple
-    """(("training", track), ("testing", track)): the circuits by role."""
-    preset: str
-    """config preset the training runs start from."""
-    train: tuple
-    """TrainConfig overrides as (field, value) pairs, applied to every run."""
-    seeds: int
-    """K seeds per run (vmapped in one jit)."""
-    uni_algos: tuple
-    """Algorithms that get the three uni-modal runs."""
-    multi_variants: tuple
-    """(algo, (variant, ...)) pairs of multimodal runs; variants are keys of VARIANTS."""
-    aux_weight: float
-    """lambda of the auxiliary loss of the sd-aux runs."""
-    eval_episodes: int
-    """Evaluation episodes per seed, sensor subset and noise level."""
-    eval_max_steps: int
-    """Control steps of an evaluation episode."""
-    noise: tuple
-    """(sensor, sigma) pairs of the 'mild' Gaussian noise of Table 1, in each sensor's units."""
-    reference_episodes: int
-    """Episodes of the scripted reference driver per circuit (states of experiments 2, 4-8)."""
-    reference_steps: int
-    """Control steps per reference episode."""
-    meta_updates: int
-    """Adam steps of the meta-controller."""
-    meta_batch: int
-    """Minibatch of the meta-controller."""
-    jobs: int
-    """Training processes run side by side (compilation is mostly single-threaded)."""
-    eval_seed: int = 0
-    """PRNG seed of the evaluation episodes (paired across every sweep)."""
-    naf_preset: Optional[str] = None
-    """config preset of the NAF runs (None: `preset`)."""
-    narrowed: str = ""
-    """What `narrow` changed ('' for the profile as shipped), shown beside the profile's name."""
+  name: str
+  """'quick' or 'full'."""
+  tracks: tuple
+  """(("training", track), ("testing", track)): the circuits by role."""
+  preset: str
+  """config preset the training runs start from."""
+  train: tuple
+  """TrainConfig overrides as (field, value) pairs, applied to every run."""
+  seeds: int
+  """K seeds per run (vmapped in one jit)."""
+  uni_algos: tuple
+  """Algorithms that get the three uni-modal runs."""
+  multi_variants: tuple
+  """(algo, (variant, ...)) pairs of multimodal runs; variants are keys of VARIANTS."""
+  aux_weight: float
+  """lambda of the auxiliary loss of the sd-aux runs."""
+  eval_episodes: int
+  """Evaluation episodes per seed, sensor subset and noise level."""
+  eval_max_steps: int
+  """Control steps of an evaluation episode."""
+  noise: tuple
+  """(sensor, sigma) pairs of the 'mild' Gaussian noise of Table 1, in each sensor's units."""
+  reference_episodes: int
+  """Episodes of the scripted reference driver per circuit (states of experiments 2, 4-8)."""
+  reference_steps: int
+  """Control steps per reference episode."""
+  meta_updates: int
+  """Adam steps of the meta-controller."""
+  meta_batch: int
+  """Minibatch of the meta-controller."""
+  jobs: int
+  """Training processes run side by side (compilation is mostly single-threaded)."""
+  eval_seed: int = 0
+  """PRNG seed of the evaluation episodes (paired across every sweep)."""
+  naf_preset: Optional[str] = None
+  """config preset of the NAF runs (None: `preset`)."""
+  narrowed: str = ""
+  """What `narrow` changed ('' for the profile as shipped), shown beside the profile's name."""
 
-    def track(self, role: str) -> str:
-        return dict(self.tracks)[role]
+  def track(self, role: str) -> str:
+    return dict(self.tracks)[role]
 
 
 QUICK = Profile(
-    name="quick", tracks=(("training", "tiny"), ("testing", "tiny")), preset="smoke",
-    train=(("track", "tiny"), ("num_envs", 4), ("chunk_steps", 25), ("steps", 400), ("max_steps", 100),
-           ("eval_max_steps", 100), ("warmup_steps", 100), ("buffer_capacity", 400), ("log_every", 100),
-           ("eval_every", 0), ("checkpoint_every", 400), ("batch_size", 8), ("hidden", 32), ("actor_lr", 1e-4),
-           ("updates_per_step", 1)),
-    seeds=2, uni_algos=("ddpg",),
-    multi_variants=(("ddpg", ("none", "dropout", "sd", "sd-aux")), ("naf", ("none", "sd"))),
-    aux_weight=0.1, eval_episodes=2, eval_max_steps=50, noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
-    reference_episodes=3, reference_steps=80, meta_updates=100, meta_batch=32, jobs=2)
+  name="quick",
+  tracks=(("training", "tiny"), ("testing", "tiny")),
+  preset="smoke",
+  train=(
+    ("track", "tiny"),
+    ("num_envs", 4),
+    ("chunk_steps", 25),
+    ("steps", 400),
+    ("max_steps", 100),
+    ("eval_max_steps", 100),
+    ("warmup_steps", 100),
+    ("buffer_capacity", 400),
+    ("log_every", 100),
+    ("eval_every", 0),
+    ("checkpoint_every", 400),
+    ("batch_size", 8),
+    ("hidden", 32),
+    ("actor_lr", 1e-4),
+    ("updates_per_step", 1),
+  ),
+  seeds=2,
+  uni_algos=("ddpg",),
+  multi_variants=(("ddpg", ("none", "dropout", "sd", "sd-aux")), ("naf", ("none", "sd"))),
+  aux_weight=0.1,
+  eval_episodes=2,
+  eval_max_steps=50,
+  noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
+  reference_episodes=3,
+  reference_steps=80,
+  meta_updates=100,
+  meta_batch=32,
+  jobs=2,
+)
 """Tiny budgets: one tiny track for both roles, a few hundred env steps. Its numbers mean nothing."""
 
 FULL = Profile(
-    name="full", tracks=(("training", "training"), ("testing", "testing")), preset="cpu-default",
-    naf_preset="cpu-naf", train=(("track", "training"),), seeds=3, uni_algos=("ddpg", "naf"),
-    multi_variants=tuple((algo, ("none", "dropout", "sd", "sd-aux", "sd2")) for algo in ("ddpg", "naf")),
-    aux_weight=0.1, eval_episodes=5, eval_max_steps=1500, noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
-    reference_episodes=6, reference_steps=400, meta_updates=3000, meta_batch=64, jobs=2)
+  name="full",
+  tracks=(("training", "training"), ("testing", "testing")),
+  preset="cpu-default",
+  naf_preset="cpu-naf",
+  train=(("track", "training"),),
+  seeds=3,
+  uni_algos=("ddpg", "naf"),
+  multi_variants=tuple((algo, ("none", "dropout", "sd", "sd-aux", "sd2")) for algo in ("ddpg", "naf")),
+  aux_weight=0.1,
+  eval_episodes=5,
+  eval_max_steps=1500,
+  noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
+  reference_episodes=6,
+  reference_steps=400,
+  meta_updates=3000,
+  meta_batch=64,
+  jobs=2,
+)
 """The training / testing circuits, 3 seeds, cpu-default budgets (hours on a 2-core CPU). Two runs train
 side by side, as in every full pass measured (2 cores, 23 GB of memory)."""
 
@@ -128,108 +165,109 @@ PROFILES = {"quick": QUICK, "full": FULL}
 
 
 def narrow(profile: Profile, seeds: Optional[int] = None, algos: Optional[Sequence[str]] = None) -> Profile:
-    """The profile with fewer seeds per run and / or only some algorithms' runs (for a first look
-    at the full budgets in less time; the experiments measure what the remaining runs allow).
+  """The profile with fewer seeds per run and / or only some algorithms' runs (for a first look
+  at the full budgets in less time; the experiments measure what the remaining runs allow).
 
-    Raises:
-      ValueError: seeds < 1, or an algorithm the profile does not train.
-    """
-    changes, notes = {}, []
-    if seeds is not None:
-        if seeds < 1:
-            raise ValueError(f"seeds must be >= 1, got {seeds}")
-        changes["seeds"] = seeds
-        notes.append(f"{seeds} seed(s)")
-    if algos is not None:
-        known = set(profile.uni_algos) | {a for a, _ in profile.multi_variants}
-        unknown = [a for a in algos if a not in known]
-        if unknown or not algos:
-            raise ValueError(f"algos must be a non-empty subset of {sorted(known)}, got {list(algos)}")
-        changes["uni_algos"] = tuple(a for a in profile.uni_algos if a in algos)
-        changes["multi_variants"] = tuple((a, v) for a, v in profile.multi_variants if a in algos)
-        notes.append("only " + ", ".join(a for a in sorted(known) if a in algos))
-    if not changes:
-        return profile
-    return dataclasses.replace(profile, narrowed="; ".join(filter(None, [profile.narrowed] + notes)), **changes)
+  Raises:
+    ValueError: seeds < 1, or an algorithm the profile does not train.
+  """
+  changes, notes = {}, []
+  if seeds is not None:
+    if seeds < 1:
+      raise ValueError(f"seeds must be >= 1, got {seeds}")
+    changes["seeds"] = seeds
+    notes.append(f"{seeds} seed(s)")
+  if algos is not None:
+    known = set(profile.uni_algos) | {a for a, _ in profile.multi_variants}
+    unknown = [a for a in algos if a not in known]
+    if unknown or not algos:
+      raise ValueError(f"algos must be a non-empty subset of {sorted(known)}, got {list(algos)}")
+    changes["uni_algos"] = tuple(a for a in profile.uni_algos if a in algos)
+    changes["multi_variants"] = tuple((a, v) for a, v in profile.multi_variants if a in algos)
+    notes.append("only " + ", ".join(a for a in sorted(known) if a in algos))
+  if not changes:
+    return profile
+  return dataclasses.replace(profile, narrowed="; ".join(filter(None, [profile.narrowed] + notes)), **changes)
 
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-    """One training run of the experiments."""
+  """One training run of the experiments."""
 
-    name: str
-    algo: str
-    sensors: tuple
-    variant: str  # 'uni' or a key of VARIANTS
+  name: str
+  algo: str
+  sensors: tuple
+  variant: str  # 'uni' or a key of VARIANTS
 
 
 def log(msg: str) -> None:
-    """Progress line on stdout (host only)."""
-    print(f"[experiments {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+  """Progress line on stdout (host only)."""
+  print(f"[experiments {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
 def results_dir(path: Optional[str] = None) -> str:
-    """The results folder: `path`, else $MJX_RACER_RESULTS, else `results`; created."""
-    path = path or os.environ.get(RESULTS_ENV) or "results"
-    os.makedirs(path, exist_ok=True)
-    return path
+  """The results folder: `path`, else $MJX_RACER_RESULTS, else `results`; created."""
+  path = path or os.environ.get(RESULTS_ENV) or "results"
+  os.makedirs(path, exist_ok=True)
+  return path
 
 
 # --- runs ----------------------------------------------------------------------------
 def run_specs(profile: Profile) -> Dict[str, RunSpec]:
-    """Every run the profile trains, by name."""
-    specs = {}
-    for algo in profile.uni_algos:
-        for sensor in SENSORS:
-            specs[f"{algo}-{sensor}"] = RunSpec(f"{algo}-{sensor}", algo, (sensor,), "uni")
-    for algo, variants in profile.multi_variants:
-        for variant in variants:
-            if variant not in VARIANTS:
-                raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
-            specs[f"{algo}-multi-{variant}"] = RunSpec(f"{algo}-multi-{variant}", algo, SENSORS, variant)
-    return specs
+  """Every run the profile trains, by name."""
+  specs = {}
+  for algo in profile.uni_algos:
+    for sensor in SENSORS:
+      specs[f"{algo}-{sensor}"] = RunSpec(f"{algo}-{sensor}", algo, (sensor,), "uni")
+  for algo, variants in profile.multi_variants:
+    for variant in variants:
+      if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+      specs[f"{algo}-multi-{variant}"] = RunSpec(f"{algo}-multi-{variant}", algo, SENSORS, variant)
+  return specs
 
 
 def multi_name(algo: str, variant: str) -> str:
-    return f"{algo}-multi-{variant}"
+  return f"{algo}-multi-{variant}"
 
 
 def has_run(profile: Profile, name: str) -> bool:
-    return name in run_specs(profile)
+  return name in run_specs(profile)
 
 
 def algos(profile: Profile) -> list:
-    return [algo for algo, _ in profile.multi_variants]
+  return [algo for algo, _ in profile.multi_variants]
 
 
 def variant_runs(profile: Profile, algo: str, variants: Sequence[str]) -> list:
-    """(variant, run name) of the profile's multimodal runs of `algo` among `variants` (in that order)."""
-    return [(v, multi_name(algo, v)) for v in variants if has_run(profile, multi_name(algo, v))]
+  """(variant, run name) of the profile's multimodal runs of `algo` among `variants` (in that order)."""
+  return [(v, multi_name(algo, v)) for v in variants if has_run(profile, multi_name(algo, v))]
 
 
 def group_runs(profile: Profile, algo: str, variants: Sequence[str] = ("none", "dropout", "sd", "sd-aux")) -> list:
-    """Names of the runs of variant_runs: the multimodal group that experiments 2, 3 and 7 sweep together."""
-    return [name for _, name in variant_runs(profile, algo, variants)]
+  """Names of the runs of variant_runs: the multimodal group that experiments 2, 3 and 7 sweep together."""
+  return [name for _, name in variant_runs(profile, algo, variants)]
 
 
 def variant_of(name: str) -> str:
-    """'sd-aux' of 'ddpg-multi-sd-aux'."""
-    return name.rsplit("-multi-", 1)[1]
+  """'sd-aux' of 'ddpg-multi-sd-aux'."""
+  return name.rsplit("-multi-", 1)[1]
 
 
 def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
-    """The validated TrainConfig of a run."""
-    overrides = dict(profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds,
-                     stop_when_lapped=False)  # the training curves cover the whole budget
-    overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
-    if spec.variant == "sd-aux":
-        overrides["aux_weight"] = profile.aux_weight
-    preset = profile.naf_preset if spec.algo == "naf" and profile.naf_preset else profile.preset
-    return config_lib.resolve(preset, **overrides)
+  """The validated TrainConfig of a run."""
+  overrides = dict(
+    profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds, stop_when_lapped=False
+  )  # the training curves cover the whole budget
+  overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
+  if spec.variant == "sd-aux":
+    overrides["aux_weight"] = profile.aux_weight
+  preset = profile.naf_preset if spec.algo == "naf" and profile.naf_preset else profile.preset
+  return config_lib.resolve(preset, **overrides)
 
 
 def run_dir(results: str, name: str) -> str:
-    return os.path.join(results, "runs", name)
+  return os.path.join(results, "runs", name)
 
 
 _ATTEMPTED: set = set()
@@ -237,312 +275,339 @@ _ATTEMPTED: set = set()
 
 
 def _run_state(path: str, record: dict, config) -> str:
-    """'done', 'partial' (same config, checkpoint before the end), 'stale' (other config) or 'missing'."""
-    cfg_path, ckpt = os.path.join(path, run_folder.CONFIG_FILENAME), os.path.join(path, checkpoint.FILENAME)
-    if not os.path.isfile(cfg_path):
-        return "stale" if os.path.exists(path) else "missing"
-    try:
-        same = run_folder.read_record(path) == json.loads(json.dumps(record))
-        done = checkpoint.read_manifest(ckpt)["meta"].get("chunks_done") if os.path.isfile(ckpt) else None
-    except (OSError, ValueError):
-        return "stale"
-    if not same:
-        return "stale"
-    return "done" if done == config_lib.num_chunks(config) else "partial"
+  """'done', 'partial' (same config, checkpoint before the end), 'stale' (other config) or 'missing'."""
+  cfg_path, ckpt = os.path.join(path, run_folder.CONFIG_FILENAME), os.path.join(path, checkpoint.FILENAME)
+  if not os.path.isfile(cfg_path):
+    return "stale" if os.path.exists(path) else "missing"
+  try:
+    same = run_folder.read_record(path) == json.loads(json.dumps(record))
+    done = checkpoint.read_manifest(ckpt)["meta"].get("chunks_done") if os.path.isfile(ckpt) else None
+  except (OSError, ValueError):
+    return "stale"
+  if not same:
+    return "stale"
+  return "done" if done == config_lib.num_chunks(config) else "partial"
 
 
 def _train_job(job: tuple) -> str:
-    """Trains one run (in a worker process or inline); returns its name."""
-    name, config, track_json, path, record, resume = job
-    status = loop.run(config, track_json, path, resume=resume, record=record)
-    if status != 0:
-        raise RuntimeError(f"training {name} stopped with status {status}")
-    return name
+  """Trains one run (in a worker process or inline); returns its name."""
+  name, config, track_json, path, record, resume = job
+  status = loop.run(config, track_json, path, resume=resume, record=record)
+  if status != 0:
+    raise RuntimeError(f"training {name} stopped with status {status}")
+  return name
 
 
-def ensure_runs(profile: Profile, results: str, names: Optional[Sequence[str]] = None,
-                jobs: Optional[int] = None) -> Dict[str, str]:
-    """Trains the runs that are missing or stale (resumes partial ones); returns {name: run dir}.
+def ensure_runs(
+  profile: Profile, results: str, names: Optional[Sequence[str]] = None, jobs: Optional[int] = None
+) -> Dict[str, str]:
+  """Trains the runs that are missing or stale (resumes partial ones); returns {name: run dir}.
 
-    A run is tried once per process: when its training failed, later calls leave it missing
-    (so the experiments that need it fail, and the others go on).
+  A run is tried once per process: when its training failed, later calls leave it missing
+  (so the experiments that need it fail, and the others go on).
 
-    Args:
-      profile: the budget profile.
-      results: the results folder (runs live in results/runs/<name>).
-      names: which runs (default: all of the profile's).
-      jobs: training processes side by side (default: profile.jobs).
-    Raises:
-      RuntimeError naming the runs whose training failed (after training all the others).
-    """
-    specs = run_specs(profile)
-    names = list(specs) if names is None else list(names)
-    jobs_todo = []
-    for name in names:
-        if (os.path.abspath(results), name) in _ATTEMPTED:
-            continue
-        _ATTEMPTED.add((os.path.abspath(results), name))
-        config = train_config(profile, specs[name])
-        track_json = load_track(config.track).to_json()
-        record = config_lib.run_record(config, track_json, profile.preset)
-        path = run_dir(results, name)
-        state = _run_state(path, record, config)
-        if state == "stale":
-            log(f"{name}: the cached run has another configuration; training it again")
-            shutil.rmtree(path)
-        if state != "done":
-            jobs_todo.append((name, config, track_json, path, record, state == "partial"))
-    if jobs_todo:
-        _train_all(jobs_todo, jobs or profile.jobs)
-    return {name: run_dir(results, name) for name in names}
+  Args:
+    profile: the budget profile.
+    results: the results folder (runs live in results/runs/<name>).
+    names: which runs (default: all of the profile's).
+    jobs: training processes side by side (default: profile.jobs).
+  Raises:
+    RuntimeError naming the runs whose training failed (after training all the others).
+  """
+  specs = run_specs(profile)
+  names = list(specs) if names is None else list(names)
+  jobs_todo = []
+  for name in names:
+    if (os.path.abspath(results), name) in _ATTEMPTED:
+      continue
+    _ATTEMPTED.add((os.path.abspath(results), name))
+    config = train_config(profile, specs[name])
+    track_json = load_track(config.track).to_json()
+    record = config_lib.run_record(config, track_json, profile.preset)
+    path = run_dir(results, name)
+    state = _run_state(path, record, config)
+    if state == "stale":
+      log(f"{name}: the cached run has another configuration; training it again")
+      shutil.rmtree(path)
+    if state != "done":
+      jobs_todo.append((name, config, track_json, path, record, state == "partial"))
+  if jobs_todo:
+    _train_all(jobs_todo, jobs or profile.jobs)
+  return {name: run_dir(results, name) for name in names}
 
 
 def _train_all(todo: list, jobs: int) -> None:
-    """Runs the training jobs, the camera ones first, `jobs` processes at a time."""
-    todo = sorted(todo, key=lambda j: -len(j[1].sensors) - 3 * ("camera" in j[1].sensors))
-    t0 = time.time()
-    log(f"training {len(todo)} run(s): {', '.join(j[0] for j in todo)} ({jobs} process(es))")
-    failed = []
-    if jobs <= 1 or len(todo) == 1:
-        for job in todo:
-            failed += _try(lambda: _train_job(job), job[0])
-    else:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_train_job, job): job[0] for job in todo}
-            for future in as_completed(futures):
-                failed += _try(future.result, futures[future])
-    log(f"training done in {time.time() - t0:.0f} s")
-    if failed:
-        raise RuntimeError(f"training failed for {', '.join(failed)}")
+  """Runs the training jobs, the camera ones first, `jobs` processes at a time."""
+  todo = sorted(todo, key=lambda j: -len(j[1].sensors) - 3 * ("camera" in j[1].sensors))
+  t0 = time.time()
+  log(f"training {len(todo)} run(s): {', '.join(j[0] for j in todo)} ({jobs} process(es))")
+  failed = []
+  if jobs <= 1 or len(todo) == 1:
+    for job in todo:
+      failed += _try(lambda: _train_job(job), job[0])
+  else:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+      futures = {pool.submit(_train_job, job): job[0] for job in todo}
+      for future in as_completed(futures):
+        failed += _try(future.result, futures[future])
+  log(f"training done in {time.time() - t0:.0f} s")
+  if failed:
+    raise RuntimeError(f"training failed for {', '.join(failed)}")
 
 
 def _try(train_one: Callable, name: str) -> list:
-    """[] when train_one() succeeds, else [name] (the error is logged)."""
-    try:
-        train_one()
-    except Exception as e:  # noqa: BLE001 - one failed run must not stop the others
-        log(f"training {name} FAILED: {type(e).__name__}: {e}")
-        return [name]
-    log(f"trained {name}")
-    return []
+  """[] when train_one() succeeds, else [name] (the error is logged)."""
+  try:
+    train_one()
+  except Exception as e:  # noqa: BLE001 - one failed run must not stop the others
+    log(f"training {name} FAILED: {type(e).__name__}: {e}")
+    return [name]
+  log(f"trained {name}")
+  return []
 
 
 def load_run(results: str, name: str) -> List[Policy]:
-    """All seeds of a trained run, as Policies."""
-    path = run_dir(results, name)
-    first = load_policy(path, 0)
-    return [first] + [load_policy(path, k) for k in range(1, first.config.seeds)]
+  """All seeds of a trained run, as Policies."""
+  path = run_dir(results, name)
+  first = load_policy(path, 0)
+  return [first] + [load_policy(path, k) for k in range(1, first.config.seeds)]
 
 
 def read_metrics(results: str, name: str) -> List[dict]:
-    """Rows of the run's metrics.csv with numbers as floats (NaN where empty)."""
-    with open(os.path.join(run_dir(results, name), "metrics.csv")) as f:
-        return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+  """Rows of the run's metrics.csv with numbers as floats (NaN where empty)."""
+  with open(os.path.join(run_dir(results, name), "metrics.csv")) as f:
+    return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def _number(text: str) -> float:
-    try:
-        return float(text)
-    except (TypeError, ValueError):
-        return math.nan
+  try:
+    return float(text)
+  except (TypeError, ValueError):
+    return math.nan
 
 
 # --- pooled evaluation sweeps ----------------------------------------------------------
 def act_config(config: config_lib.TrainConfig) -> config_lib.TrainConfig:
-    """The config with the training-only agent settings cleared: runs of the same algorithm,
-    sensors and sizes then share one deterministic `act` (dropout and aux only change updates)."""
-    agent = dataclasses.replace(config.agent, dropout="none", dropout_probs=None, aux_weight=0.0)
-    return dataclasses.replace(config, agent=agent)
+  """The config with the training-only agent settings cleared: runs of the same algorithm,
+  sensors and sizes then share one deterministic `act` (dropout and aux only change updates)."""
+  agent = dataclasses.replace(config.agent, dropout="none", dropout_probs=None, aux_weight=0.0)
+  return dataclasses.replace(config, agent=agent)
 
 
 def pool_policies(runs: Dict[str, List[Policy]]) -> tuple:
-    """(policies, owners): all seeds of all runs as 'seeds' of one architecture, and the
-    (run name, seed) of each. ValueError when the runs do not share an architecture."""
-    base = act_config(next(iter(runs.values()))[0].config)
-    pooled, owners = [], []
-    for name, seeds in runs.items():
-        for p in seeds:
-            if act_config(p.config) != base:
-                raise ValueError(f"run {name} has another architecture than {next(iter(runs))}; pool only "
-                                 "runs with the same algorithm, sensors and sizes")
-            pooled.append(dataclasses.replace(p, config=base, seed=len(pooled)))
-            owners.append((name, p.seed))
-    return pooled, owners
+  """(policies, owners): all seeds of all runs as 'seeds' of one architecture, and the
+  (run name, seed) of each. ValueError when the runs do not share an architecture."""
+  base = act_config(next(iter(runs.values()))[0].config)
+  pooled, owners = [], []
+  for name, seeds in runs.items():
+    for p in seeds:
+      if act_config(p.config) != base:
+        raise ValueError(
+          f"run {name} has another architecture than {next(iter(runs))}; pool only "
+          "runs with the same algorithm, sensors and sizes"
+        )
+      pooled.append(dataclasses.replace(p, config=base, seed=len(pooled)))
+      owners.append((name, p.seed))
+  return pooled, owners
 
 
 def noise_levels(profile: Profile) -> dict:
-    """{'clean': 0, 'noisy': {sensor: sigma}} as evaluate() takes them."""
-    return {"clean": 0.0, "noisy": dict(profile.noise)}
+  """{'clean': 0, 'noisy': {sensor: sigma}} as evaluate() takes them."""
+  return {"clean": 0.0, "noisy": dict(profile.noise)}
 
 
 def _sweep_key(profile: Profile, results: str, names: Sequence[str], role: str) -> str:
-    hashes = []
-    for name in names:
-        config, track_json, _ = run_folder.read_run(run_dir(results, name))
-        mtime = os.path.getmtime(os.path.join(run_dir(results, name), checkpoint.FILENAME))
-        hashes.append([name, config_lib.config_hash(config, track_json), config.steps, mtime])
-    settings = [profile.track(role), profile.eval_episodes, profile.eval_max_steps, list(profile.noise),
-                profile.eval_seed, hashes]
-    return hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:16]
+  hashes = []
+  for name in names:
+    config, track_json, _ = run_folder.read_run(run_dir(results, name))
+    mtime = os.path.getmtime(os.path.join(run_dir(results, name), checkpoint.FILENAME))
+    hashes.append([name, config_lib.config_hash(config, track_json), config.steps, mtime])
+  settings = [
+    profile.track(role),
+    profile.eval_episodes,
+    profile.eval_max_steps,
+    list(profile.noise),
+    profile.eval_seed,
+    hashes,
+  ]
+  return hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:16]
 
 
 def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> dict:
-    """All sensor subsets x {clean, noisy} of several runs of one architecture on a circuit.
+  """All sensor subsets x {clean, noisy} of several runs of one architecture on a circuit.
 
-    One evaluate() call (one compiled, vmapped sweep) pools the seeds of all runs;
-    the result is cached in results/runs/_sweeps/ and reused by experiments 2, 3 and 7.
+  One evaluate() call (one compiled, vmapped sweep) pools the seeds of all runs;
+  the result is cached in results/runs/_sweeps/ and reused by experiments 2, 3 and 7.
 
-    Returns:
-      {run name: {'clean'|'noisy': {subset name: cell}}}; a cell holds score / laps /
-      progress {'mean', 'std'} over seeds x episodes, 'off_track' (fraction), and
-      'seed_means' (mean score per seed).
-    """
-    names = list(names)
-    key = _sweep_key(profile, results, names, role)
-    path = os.path.join(results, "runs", "_sweeps", f"{names[0]}-{len(names)}-{profile.track(role)}-{key}.json")
-    if os.path.isfile(path):
-        with open(path) as f:
-            return json.load(f)
-    pooled, owners = pool_policies({name: load_run(results, name) for name in names})
-    levels = noise_levels(profile)
-    log(f"sweep {', '.join(names)} on {profile.track(role)} ({role})")
-    result = ev.evaluate(pooled, tracks=[profile.track(role)], episodes=profile.eval_episodes,
-                         noise=list(levels.values()), failures="all-subsets", key=profile.eval_seed,
-                         max_steps=profile.eval_max_steps, log=log)
-    table = next(iter(result["tracks"].values()))
-    out = split_pooled(table, owners, dict(zip(levels, table)))
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(out, f)
-    return out
+  Returns:
+    {run name: {'clean'|'noisy': {subset name: cell}}}; a cell holds score / laps /
+    progress {'mean', 'std'} over seeds x episodes, 'off_track' (fraction), and
+    'seed_means' (mean score per seed).
+  """
+  names = list(names)
+  key = _sweep_key(profile, results, names, role)
+  path = os.path.join(results, "runs", "_sweeps", f"{names[0]}-{len(names)}-{profile.track(role)}-{key}.json")
+  if os.path.isfile(path):
+    with open(path) as f:
+      return json.load(f)
+  pooled, owners = pool_policies({name: load_run(results, name) for name in names})
+  levels = noise_levels(profile)
+  log(f"sweep {', '.join(names)} on {profile.track(role)} ({role})")
+  result = ev.evaluate(
+    pooled,
+    tracks=[profile.track(role)],
+    episodes=profile.eval_episodes,
+    noise=list(levels.values()),
+    failures="all-subsets",
+    key=profile.eval_seed,
+    max_steps=profile.eval_max_steps,
+    log=log,
+  )
+  table = next(iter(result["tracks"].values()))
+  out = split_pooled(table, owners, dict(zip(levels, table)))
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(out, f)
+  return out
 
 
 def split_pooled(table: dict, owners: list, labels: dict) -> dict:
-    """Per-run cells from a pooled evaluate() table ({noise label: {subset: cell}})."""
-    out = {}
-    for level, label in labels.items():
-        for subset, cell in table[label].items():
-            raw = {k: np.asarray(cell["raw"][k], np.float64) for k in ("score", "laps", "progress", "off_track")}
-            for name in dict.fromkeys(n for n, _ in owners):
-                rows = [i for i, (n, _) in enumerate(owners) if n == name]
-                part = {k: v[rows] for k, v in raw.items()}
-                out.setdefault(name, {}).setdefault(level, {})[subset] = summarize(part)
-    return out
+  """Per-run cells from a pooled evaluate() table ({noise label: {subset: cell}})."""
+  out = {}
+  for level, label in labels.items():
+    for subset, cell in table[label].items():
+      raw = {k: np.asarray(cell["raw"][k], np.float64) for k in ("score", "laps", "progress", "off_track")}
+      for name in dict.fromkeys(n for n, _ in owners):
+        rows = [i for i, (n, _) in enumerate(owners) if n == name]
+        part = {k: v[rows] for k, v in raw.items()}
+        out.setdefault(name, {}).setdefault(level, {})[subset] = summarize(part)
+  return out
 
 
 def summarize(part: Dict[str, np.ndarray]) -> dict:
-    """Cell statistics from per-seed x per-episode outcome arrays (K, E)."""
-    cell = {k: {"mean": float(np.mean(part[k])), "std": float(np.std(part[k]))} for k in ("score", "laps", "progress")}
-    cell["off_track"] = float(np.mean(part["off_track"]))
-    cell["seed_means"] = [float(x) for x in np.mean(part["score"], axis=1)]
-    return cell
+  """Cell statistics from per-seed x per-episode outcome arrays (K, E)."""
+  cell = {k: {"mean": float(np.mean(part[k])), "std": float(np.std(part[k]))} for k in ("score", "laps", "progress")}
+  cell["off_track"] = float(np.mean(part["off_track"]))
+  cell["seed_means"] = [float(x) for x in np.mean(part["score"], axis=1)]
+  return cell
 
 
 # --- writing results -------------------------------------------------------------------
 def fmt(mean: float, std: Optional[float] = None, digits: int = 2, unit: str = "") -> str:
-    """'1.23 ± 0.45' (or '1.23', with `unit` after the mean); 'n/a' for None or NaN."""
-    if mean is None or not np.isfinite(mean):
-        return "n/a"
-    text = f"{mean:.{digits}f}{unit}"
-    return text if std is None or not np.isfinite(std) else f"{text} ± {std:.{digits}f}"
+  """'1.23 ± 0.45' (or '1.23', with `unit` after the mean); 'n/a' for None or NaN."""
+  if mean is None or not np.isfinite(mean):
+    return "n/a"
+  text = f"{mean:.{digits}f}{unit}"
+  return text if std is None or not np.isfinite(std) else f"{text} ± {std:.{digits}f}"
 
 
 def md_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
-    """A Markdown table."""
-    lines = ["| " + " | ".join(str(h) for h in headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
+  """A Markdown table."""
+  lines = ["| " + " | ".join(str(h) for h in headers) + " |", "|" + "---|" * len(headers)]
+  lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+  return "\n".join(lines)
 
 
 def claim(text: str, paper: str, ours: str, holds: Optional[bool]) -> dict:
-    """One claim of the paper next to our measurement; holds None = could not be measured."""
-    return dict(claim=text, paper=paper, ours=ours, holds=None if holds is None else bool(holds))
+  """One claim of the paper next to our measurement; holds None = could not be measured."""
+  return dict(claim=text, paper=paper, ours=ours, holds=None if holds is None else bool(holds))
 
 
 def verdict(holds: Optional[bool]) -> str:
-    return {True: "holds", False: "does NOT hold", None: "not measured"}[holds]
+  return {True: "holds", False: "does NOT hold", None: "not measured"}[holds]
 
 
 def stats(values: Sequence[float]) -> dict:
-    """{'mean', 'std', 'values'} of finite values (NaN mean when none)."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
-    mean = float(v.mean()) if v.size else math.nan
-    std = float(v.std()) if v.size else math.nan
-    return {"mean": mean, "std": std, "values": [float(x) for x in v]}
+  """{'mean', 'std', 'values'} of finite values (NaN mean when none)."""
+  v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
+  mean = float(v.mean()) if v.size else math.nan
+  std = float(v.std()) if v.size else math.nan
+  return {"mean": mean, "std": std, "values": [float(x) for x in v]}
 
 
 def ratio(a: float, b: float) -> float:
-    """a / b, NaN unless b > 0 (a normalised score needs a positive reference)."""
-    return float(a / b) if b is not None and np.isfinite(b) and b > 0 and np.isfinite(a) else math.nan
+  """a / b, NaN unless b > 0 (a normalised score needs a positive reference)."""
+  return float(a / b) if b is not None and np.isfinite(b) and b > 0 and np.isfinite(a) else math.nan
 
 
 def write_outputs(results: str, stem: str, data: dict, markdown: str) -> list:
-    """Writes results/<stem>.json and results/<stem>.md; returns the paths."""
-    data = dict(data, generated=time.strftime("%Y-%m-%d %H:%M:%S"))
-    paths = [os.path.join(results, f"{stem}.json"), os.path.join(results, f"{stem}.md")]
-    with open(paths[0], "w") as f:
-        json.dump(_plain(data), f, indent=1)
-    with open(paths[1], "w") as f:
-        f.write(markdown.rstrip() + "\n")
-    log(f"wrote {paths[0]}, {paths[1]}")
-    return paths
+  """Writes results/<stem>.json and results/<stem>.md; returns the paths."""
+  data = dict(data, generated=time.strftime("%Y-%m-%d %H:%M:%S"))
+  paths = [os.path.join(results, f"{stem}.json"), os.path.join(results, f"{stem}.md")]
+  with open(paths[0], "w") as f:
+    json.dump(_plain(data), f, indent=1)
+  with open(paths[1], "w") as f:
+    f.write(markdown.rstrip() + "\n")
+  log(f"wrote {paths[0]}, {paths[1]}")
+  return paths
 
 
 def _plain(x):
-    """JSON-safe copy: NumPy to Python, NaN / inf to None."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
+  """JSON-safe copy: NumPy to Python, NaN / inf to None."""
+  if isinstance(x, dict):
+    return {str(k): _plain(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_plain(v) for v in x]
+  if isinstance(x, np.ndarray):
+    return _plain(x.tolist())
+  if isinstance(x, (np.floating, float)):
+    return float(x) if np.isfinite(x) else None
+  if isinstance(x, np.integer):
+    return int(x)
+  return x
 
 
-def finish(folder: str, stem: str, number: int, title: str, profile: Profile, body: str, claims: list,
-           figures: Sequence[str], **data) -> dict:
-    """Writes an experiment's JSON (data + claims + figures) and its Markdown page into the results
-    folder; returns the data."""
-    figures = [os.path.basename(f) for f in figures]
-    body = body.rstrip() + "\n\n" + "\n\n".join(f"![{os.path.splitext(f)[0]}]({f})" for f in figures)
-    data = dict(experiment=number, title=title, profile=profile.name, **data, claims=claims, figures=figures)
-    write_outputs(folder, stem, data, experiment_markdown(title, profile, body, claims))
-    return data
+def finish(
+  folder: str,
+  stem: str,
+  number: int,
+  title: str,
+  profile: Profile,
+  body: str,
+  claims: list,
+  figures: Sequence[str],
+  **data,
+) -> dict:
+  """Writes an experiment's JSON (data + claims + figures) and its Markdown page into the results
+  folder; returns the data."""
+  figures = [os.path.basename(f) for f in figures]
+  body = body.rstrip() + "\n\n" + "\n\n".join(f"![{os.path.splitext(f)[0]}]({f})" for f in figures)
+  data = dict(experiment=number, title=title, profile=profile.name, **data, claims=claims, figures=figures)
+  write_outputs(folder, stem, data, experiment_markdown(title, profile, body, claims))
+  return data
 
 
 def experiment_markdown(title: str, profile: Profile, body: str, claims: Sequence[dict]) -> str:
-    """The Markdown page of one experiment: title, profile note, tables, claims."""
-    lines = [f"# {title}", "", profile_note(profile), "", body.rstrip(), "", "## Claims", ""]
-    lines.append(md_table(["claim", "paper", "ours", "verdict"],
-                          [[c["claim"], c["paper"], c["ours"], verdict(c["holds"])] for c in claims]))
-    return "\n".join(lines)
+  """The Markdown page of one experiment: title, profile note, tables, claims."""
+  lines = [f"# {title}", "", profile_note(profile), "", body.rstrip(), "", "## Claims", ""]
+  lines.append(
+    md_table(
+      ["claim", "paper", "ours", "verdict"], [[c["claim"], c["paper"], c["ours"], verdict(c["holds"])] for c in claims]
+    )
+  )
+  return "\n".join(lines)
 
 
 def profile_label(profile: Profile) -> str:
-    """The profile's name in backticks, with what `narrow` changed."""
-    return f"`{profile.name}`" + (f" (narrowed: {profile.narrowed})" if profile.narrowed else "")
+  """The profile's name in backticks, with what `narrow` changed."""
+  return f"`{profile.name}`" + (f" (narrowed: {profile.narrowed})" if profile.narrowed else "")
 
 
 def profile_note(profile: Profile, warn: bool = True) -> str:
-    """One line on the profile's budgets (with the quick profile's warning when `warn`)."""
-    steps = dict(profile.train).get("steps", config_lib.PRESETS[profile.preset].steps)
-    tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
-    text = f"Profile {profile_label(profile)}: {profile.seeds} seed(s) per run, {steps} env steps per seed, {tracks}."
-    if warn and profile.name == "quick":
-        text += " **Tiny budgets: these numbers only show that the pipeline runs; they mean nothing.**"
-    return text
+  """One line on the profile's budgets (with the quick profile's warning when `warn`)."""
+  steps = dict(profile.train).get("steps", config_lib.PRESETS[profile.preset].steps)
+  tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
+  text = f"Profile {profile_label(profile)}: {profile.seeds} seed(s) per run, {steps} env steps per seed, {tracks}."
+  if warn and profile.name == "quick":
+    text += " **Tiny budgets: these numbers only show that the pipeline runs; they mean nothing.**"
+  return text
 
 
 def cli(main: Callable, argv: Optional[Sequence[str]] = None) -> int:
-    """Command line of one experiment script: --profile quick|full, --results DIR."""
-    parser = argparse.ArgumentParser(description=(main.__doc__ or "").strip().splitlines()[0])
-    parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
-    parser.add_argument("--results", help=f"results folder (default ${RESULTS_ENV} or results)")
-    args = parser.parse_args(argv)
-    main(PROFILES[args.profile], results_dir(args.results))
-    return 0
-
+  """Command line of one experiment script: --profile quick|full, --results DIR."""
+  parser = argparse.ArgumentParser(description=(main.__doc__ or "").strip().splitlines()[0])
+  parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
+  parser.add_argument("--results", help=f"results folder (default ${RESULTS_ENV} or results)")
+  args = parser.parse_args(argv)
+  main(PROFILES[args.profile], results_dir(args.results))
+  return 0

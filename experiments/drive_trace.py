@@ -19,56 +19,63 @@ import jax.numpy as jnp
 import numpy as np
 
 if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from mjx_racer.evaluation.policy import WHICH, load_policy  # noqa: E402
 
 
 def trace(policy, steps: int) -> dict:
-    """Per-step arrays of one episode (fixed start, speed 0, all sensors), cut where it ended."""
-    env = policy.make_env(random_start=False, start_speed=0.0, max_steps=steps + 1)  # done = a real ending
-    full = jnp.ones(len(policy.sensors), bool)
+  """Per-step arrays of one episode (fixed start, speed 0, all sensors), cut where it ended."""
+  env = policy.make_env(random_start=False, start_speed=0.0, max_steps=steps + 1)  # done = a real ending
+  full = jnp.ones(len(policy.sensors), bool)
 
-    def drive_step(state, _):
-        action = policy.act(state.obs, full)
-        nxt = env.step(state, action)
-        return nxt, dict(physical=state.obs["physical"], action=action, progress=nxt.metrics["progress"],
-                         laps=nxt.metrics["laps"], done=nxt.done)
+  def drive_step(state, _):
+    action = policy.act(state.obs, full)
+    nxt = env.step(state, action)
+    return nxt, dict(
+      physical=state.obs["physical"],
+      action=action,
+      progress=nxt.metrics["progress"],
+      laps=nxt.metrics["laps"],
+      done=nxt.done,
+    )
 
-    _, out = jax.jit(lambda key: jax.lax.scan(drive_step, env.reset(key), None, length=steps))(jax.random.PRNGKey(0))
-    out = jax.device_get(out)
-    end = int(np.argmax(out["done"])) + 1 if np.any(out["done"]) else steps
-    return {k: np.asarray(v)[:end] for k, v in out.items()}
+  _, out = jax.jit(lambda key: jax.lax.scan(drive_step, env.reset(key), None, length=steps))(jax.random.PRNGKey(0))
+  out = jax.device_get(out)
+  end = int(np.argmax(out["done"])) + 1 if np.any(out["done"]) else steps
+  return {k: np.asarray(v)[:end] for k, v in out.items()}
 
 
 def summary(t: dict) -> str:
-    n, accel, vx = len(t["done"]), t["action"][:, 1], t["physical"][:, 0]
-    why = "the episode ended (off track, backwards, stalled or non-finite)" if t["done"][-1] else "reached the step limit"
-    return (f"{n} steps, {t['progress'][-1]:.0f} m, {int(t['laps'][-1])} laps; {why}\n"
-            f"braking steps (accel < 0): {int(np.sum(accel < 0))} of {n}; forward speed "
-            f"{vx.min():.1f}-{vx.max():.1f} m/s, mean accel {accel.mean():.2f}")
+  n, accel, vx = len(t["done"]), t["action"][:, 1], t["physical"][:, 0]
+  why = "the episode ended (off track, backwards, stalled or non-finite)" if t["done"][-1] else "reached the step limit"
+  return (
+    f"{n} steps, {t['progress'][-1]:.0f} m, {int(t['laps'][-1])} laps; {why}\n"
+    f"braking steps (accel < 0): {int(np.sum(accel < 0))} of {n}; forward speed "
+    f"{vx.min():.1f}-{vx.max():.1f} m/s, mean accel {accel.mean():.2f}"
+  )
 
 
 def table(t: dict, rows: int) -> str:
-    lines = ["step  progress_m   vx_m/s  trackPos  heading   steer   accel"]
-    for i in sorted(set(np.linspace(0, len(t["done"]) - 1, min(rows, len(t["done"]))).astype(int))):
-        p, a = t["physical"][i], t["action"][i]
-        lines.append(f"{i:4d} {t['progress'][i]:10.1f} {p[0]:8.2f} {p[3]:9.2f} {p[4]:8.2f} {a[0]:7.2f} {a[1]:7.2f}")
-    return "\n".join(lines)
+  lines = ["step  progress_m   vx_m/s  trackPos  heading   steer   accel"]
+  for i in sorted(set(np.linspace(0, len(t["done"]) - 1, min(rows, len(t["done"]))).astype(int))):
+    p, a = t["physical"][i], t["action"][i]
+    lines.append(f"{i:4d} {t['progress'][i]:10.1f} {p[0]:8.2f} {p[3]:9.2f} {p[4]:8.2f} {a[0]:7.2f} {a[1]:7.2f}")
+  return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("run", help="run folder written by `mjx-racer train`")
-    parser.add_argument("--checkpoint", choices=WHICH, default="last")
-    parser.add_argument("--seed", type=int, default=0, help="which of the run's seeds drives")
-    parser.add_argument("--steps", type=int, default=2500, help="episode limit in control steps")
-    parser.add_argument("--rows", type=int, default=40, help="rows of the printed trace")
-    args = parser.parse_args(argv)
-    t = trace(load_policy(args.run, args.seed, args.checkpoint), args.steps)
-    print(summary(t))
-    print(table(t, args.rows))
-    return 0
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("run", help="run folder written by `mjx-racer train`")
+  parser.add_argument("--checkpoint", choices=WHICH, default="last")
+  parser.add_argument("--seed", type=int, default=0, help="which of the run's seeds drives")
+  parser.add_argument("--steps", type=int, default=2500, help="episode limit in control steps")
+  parser.add_argument("--rows", type=int, default=40, help="rows of the printed trace")
+  args = parser.parse_args(argv)
+  t = trace(load_policy(args.run, args.seed, args.checkpoint), args.steps)
+  print(summary(t))
+  print(table(t, args.rows))
+  return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+  sys.exit(main())

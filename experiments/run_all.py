@@ -23,18 +23,18 @@ import time
 import traceback
 
 if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from experiments import common, plots  # noqa: E402
 
 EXPERIMENTS = (
-    (1, "01_training_curves", ("01_training_curves.png",)),
-    (2, "02_noise_robustness", ("02_noise_robustness.png",)),
-    (3, "03_sensor_failure", ("03_sensor_failure.png",)),
-    (4, "04_sensitivity", ("04_sensitivity.png",)),
-    (5, "05_latent_pca", ("05_latent_pca.png",)),
-    (6, "06_action_variance", ("06_action_variance.png",)),
-    (7, "07_sub_policies", ("07_sub_policies.png",)),
-    (8, "08_saliency", ("08_saliency_laser.png", "08_saliency_camera.png")),
+  (1, "01_training_curves", ("01_training_curves.png",)),
+  (2, "02_noise_robustness", ("02_noise_robustness.png",)),
+  (3, "03_sensor_failure", ("03_sensor_failure.png",)),
+  (4, "04_sensitivity", ("04_sensitivity.png",)),
+  (5, "05_latent_pca", ("05_latent_pca.png",)),
+  (6, "06_action_variance", ("06_action_variance.png",)),
+  (7, "07_sub_policies", ("07_sub_policies.png",)),
+  (8, "08_saliency", ("08_saliency_laser.png", "08_saliency_camera.png")),
 )
 """(number, module / output stem, figures) of every experiment."""
 
@@ -56,137 +56,162 @@ DIFFERENCES = """\
 
 
 def run_experiment(module: str, profile: common.Profile, results: str) -> dict:
-    """Imports experiments.<module> and runs its main; returns {'ok', 'wall_s', 'error'}."""
-    t0 = time.time()
-    try:
-        importlib.import_module(f"experiments.{module}").main(profile, results)
-        return {"ok": True, "wall_s": time.time() - t0, "error": None}
-    except Exception:  # noqa: BLE001 - report it and go on with the next experiment
-        traceback.print_exc()
-        return {"ok": False, "wall_s": time.time() - t0, "error": traceback.format_exc(limit=4)}
+  """Imports experiments.<module> and runs its main; returns {'ok', 'wall_s', 'error'}."""
+  t0 = time.time()
+  try:
+    importlib.import_module(f"experiments.{module}").main(profile, results)
+    return {"ok": True, "wall_s": time.time() - t0, "error": None}
+  except Exception:  # noqa: BLE001 - report it and go on with the next experiment
+    traceback.print_exc()
+    return {"ok": False, "wall_s": time.time() - t0, "error": traceback.format_exc(limit=4)}
 
 
 def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=os.path.dirname(os.path.abspath(__file__)))
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+  try:
+    out = subprocess.run(
+      ["git", "rev-parse", "--short", "HEAD"],
+      capture_output=True,
+      text=True,
+      timeout=10,
+      cwd=os.path.dirname(os.path.abspath(__file__)),
+    )
+    return out.stdout.strip() or "unknown"
+  except (OSError, subprocess.SubprocessError):
+    return "unknown"
 
 
 def _load(results: str, stem: str):
-    path = os.path.join(results, f"{stem}.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
+  path = os.path.join(results, f"{stem}.json")
+  if not os.path.isfile(path):
+    return None
+  with open(path) as f:
+    return json.load(f)
 
 
 def _demote(markdown: str) -> str:
-    """An experiment page without its title and with headings one level down."""
-    lines = markdown.splitlines()[1:]
-    return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
+  """An experiment page without its title and with headings one level down."""
+  lines = markdown.splitlines()[1:]
+  return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
 
 
 def training_seconds(profile: common.Profile, results: str) -> tuple:
-    """(seconds, runs): the summed training wall time of the profile's runs that have a metrics.csv,
-    each run's last `wall_time_s` (it counts on across resumes), whichever pass trained them."""
-    total, runs = 0.0, 0
-    for name in common.run_specs(profile):
-        if os.path.isfile(os.path.join(common.run_dir(results, name), "metrics.csv")):
-            times = [r["wall_time_s"] for r in common.read_metrics(results, name) if math.isfinite(r["wall_time_s"])]
-            total, runs = total + (times[-1] if times else 0.0), runs + 1
-    return total, runs
+  """(seconds, runs): the summed training wall time of the profile's runs that have a metrics.csv,
+  each run's last `wall_time_s` (it counts on across resumes), whichever pass trained them."""
+  total, runs = 0.0, 0
+  for name in common.run_specs(profile):
+    if os.path.isfile(os.path.join(common.run_dir(results, name), "metrics.csv")):
+      times = [r["wall_time_s"] for r in common.read_metrics(results, name) if math.isfinite(r["wall_time_s"])]
+      total, runs = total + (times[-1] if times else 0.0), runs + 1
+  return total, runs
 
 
 def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
-    """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
-    trained_s, runs = training_seconds(profile, results)
-    lines = ["# Sensor Dropout experiments: our numbers beside the paper's", "",
-             f"Profile {common.profile_label(profile)}, commit `{_commit()}`, "
-             f"written {time.strftime('%Y-%m-%d %H:%M')}, "
-             f"{wall_s / 60:.1f} min for this pass (a pass trains only the runs it does not find, and "
-             "reuses cached sweeps); "
-             f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
-             "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
-             "side with `--jobs` overlap in time).", ""]
-    if profile.name == "quick":
-        lines += ["> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
-                  "circuits). These numbers only show that the pipeline works end to end; they mean nothing "
-                  "about the paper's claims. Run `make experiments` for the full profile.**", ""]
-    lines += [common.profile_note(profile, warn=False), "", "## Where we differ from the paper", "", DIFFERENCES, "",
-              "## Claims", ""]
-    rows, sections = [], []
-    if status.get(0):
-        rows.append(["-", "training", "", "", "FAILED: " + status[0]["error"]])
-    for number, stem, figures in EXPERIMENTS:
-        data, st = _load(results, stem), status.get(number)
-        if st is not None and not st["ok"]:
-            rows.append([f"{number}", "experiment failed", "", "", "see below"])
-            sections.append(f"## Experiment {number}: FAILED\n\n```\n{st['error']}\n```")
-            continue
-        if data is None:
-            rows.append([f"{number}", "not run", "", "", ""])
-            sections.append(f"## Experiment {number}: not run")
-            continue
-        for c in data["claims"]:
-            rows.append([f"{number}", c["claim"], c["paper"], c["ours"], common.verdict(c["holds"])])
-        if not data["claims"]:
-            rows.append([f"{number}", "no claim measurable with this profile's runs", "", "", "not measured"])
-        with open(os.path.join(results, f"{stem}.md")) as f:
-            page = _demote(f.read())
-        took = f" ({st['wall_s']:.0f} s)" if st else ""
-        sections.append(f"## {data['title']}{took}\n\nFiles: `{stem}.json`, `{stem}.md`, "
-                        f"{', '.join(f'`{x}`' for x in figures)}.\n\n{page}")
-    lines.append(common.md_table(["exp", "claim", "paper", "ours", "verdict"], rows))
-    held = sum(r[4] == "holds" for r in rows)
-    failed = sum(r[4] == "does NOT hold" for r in rows)
-    lines += ["", f"{held} claim(s) hold, {failed} do not, {len(rows) - held - failed} not measured "
-              "in this pass.", ""] + sections
-    path = os.path.join(results, "REPORT.md")
-    with open(path, "w") as f:
-        f.write("\n".join(lines).rstrip() + "\n")
-    common.log(f"wrote {path}")
-    return path
+  """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
+  trained_s, runs = training_seconds(profile, results)
+  lines = [
+    "# Sensor Dropout experiments: our numbers beside the paper's",
+    "",
+    f"Profile {common.profile_label(profile)}, commit `{_commit()}`, "
+    f"written {time.strftime('%Y-%m-%d %H:%M')}, "
+    f"{wall_s / 60:.1f} min for this pass (a pass trains only the runs it does not find, and "
+    "reuses cached sweeps); "
+    f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
+    "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
+    "side with `--jobs` overlap in time).",
+    "",
+  ]
+  if profile.name == "quick":
+    lines += [
+      "> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
+      "circuits). These numbers only show that the pipeline works end to end; they mean nothing "
+      "about the paper's claims. Run `make experiments` for the full profile.**",
+      "",
+    ]
+  lines += [
+    common.profile_note(profile, warn=False),
+    "",
+    "## Where we differ from the paper",
+    "",
+    DIFFERENCES,
+    "",
+    "## Claims",
+    "",
+  ]
+  rows, sections = [], []
+  if status.get(0):
+    rows.append(["-", "training", "", "", "FAILED: " + status[0]["error"]])
+  for number, stem, figures in EXPERIMENTS:
+    data, st = _load(results, stem), status.get(number)
+    if st is not None and not st["ok"]:
+      rows.append([f"{number}", "experiment failed", "", "", "see below"])
+      sections.append(f"## Experiment {number}: FAILED\n\n```\n{st['error']}\n```")
+      continue
+    if data is None:
+      rows.append([f"{number}", "not run", "", "", ""])
+      sections.append(f"## Experiment {number}: not run")
+      continue
+    for c in data["claims"]:
+      rows.append([f"{number}", c["claim"], c["paper"], c["ours"], common.verdict(c["holds"])])
+    if not data["claims"]:
+      rows.append([f"{number}", "no claim measurable with this profile's runs", "", "", "not measured"])
+    with open(os.path.join(results, f"{stem}.md")) as f:
+      page = _demote(f.read())
+    took = f" ({st['wall_s']:.0f} s)" if st else ""
+    sections.append(
+      f"## {data['title']}{took}\n\nFiles: `{stem}.json`, `{stem}.md`, "
+      f"{', '.join(f'`{x}`' for x in figures)}.\n\n{page}"
+    )
+  lines.append(common.md_table(["exp", "claim", "paper", "ours", "verdict"], rows))
+  held = sum(r[4] == "holds" for r in rows)
+  failed = sum(r[4] == "does NOT hold" for r in rows)
+  lines += [
+    "",
+    f"{held} claim(s) hold, {failed} do not, {len(rows) - held - failed} not measured in this pass.",
+    "",
+  ] + sections
+  path = os.path.join(results, "REPORT.md")
+  with open(path, "w") as f:
+    f.write("\n".join(lines).rstrip() + "\n")
+  common.log(f"wrote {path}")
+  return path
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Run the paper's experiments and write results/REPORT.md")
-    parser.add_argument("--profile", choices=sorted(common.PROFILES), default="quick")
-    parser.add_argument("--results", help=f"results folder (default ${common.RESULTS_ENV} or results)")
-    parser.add_argument("--only", type=int, nargs="+", help="experiment numbers to run (default: all)")
-    parser.add_argument("--jobs", type=int, help="training processes side by side (default: the profile's)")
-    parser.add_argument("--seeds", type=int, help="seeds per run (default: the profile's)")
-    parser.add_argument("--algos", help="comma list: train and analyse only these algorithms' runs (ddpg,naf)")
-    parser.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the JSON files")
-    args = parser.parse_args(argv)
-    if args.jobs is not None and args.jobs < 1:
-        raise SystemExit("--jobs must be >= 1")
+  parser = argparse.ArgumentParser(description="Run the paper's experiments and write results/REPORT.md")
+  parser.add_argument("--profile", choices=sorted(common.PROFILES), default="quick")
+  parser.add_argument("--results", help=f"results folder (default ${common.RESULTS_ENV} or results)")
+  parser.add_argument("--only", type=int, nargs="+", help="experiment numbers to run (default: all)")
+  parser.add_argument("--jobs", type=int, help="training processes side by side (default: the profile's)")
+  parser.add_argument("--seeds", type=int, help="seeds per run (default: the profile's)")
+  parser.add_argument("--algos", help="comma list: train and analyse only these algorithms' runs (ddpg,naf)")
+  parser.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the JSON files")
+  args = parser.parse_args(argv)
+  if args.jobs is not None and args.jobs < 1:
+    raise SystemExit("--jobs must be >= 1")
+  try:
+    profile = common.narrow(common.PROFILES[args.profile], args.seeds, args.algos.split(",") if args.algos else None)
+  except ValueError as e:
+    raise SystemExit(f"run_all: {e}")
+  results = common.results_dir(args.results)
+  t0, status = time.time(), {}
+  if not args.report_only:
     try:
-        profile = common.narrow(common.PROFILES[args.profile], args.seeds,
-                                args.algos.split(",") if args.algos else None)
-    except ValueError as e:
-        raise SystemExit(f"run_all: {e}")
-    results = common.results_dir(args.results)
-    t0, status = time.time(), {}
-    if not args.report_only:
-        try:
-            common.ensure_runs(profile, results, jobs=args.jobs)
-        except RuntimeError as e:  # the experiments that need the failed runs fail below; the others run
-            common.log(str(e))
-            status[0] = {"ok": False, "wall_s": time.time() - t0, "error": str(e)}
-        for number, stem, _ in EXPERIMENTS:
-            if args.only and number not in args.only:
-                continue
-            common.log(f"experiment {number}: {stem}")
-            status[number] = run_experiment(stem, profile, results)
-            common.log(f"experiment {number} {'done' if status[number]['ok'] else 'FAILED'} in "
-                       f"{status[number]['wall_s']:.0f} s")
-    report(profile, results, status, time.time() - t0)
-    common.log(f"all done in {time.time() - t0:.0f} s")
-    return 0 if all(s["ok"] for s in status.values()) else 1
+      common.ensure_runs(profile, results, jobs=args.jobs)
+    except RuntimeError as e:  # the experiments that need the failed runs fail below; the others run
+      common.log(str(e))
+      status[0] = {"ok": False, "wall_s": time.time() - t0, "error": str(e)}
+    for number, stem, _ in EXPERIMENTS:
+      if args.only and number not in args.only:
+        continue
+      common.log(f"experiment {number}: {stem}")
+      status[number] = run_experiment(stem, profile, results)
+      common.log(
+        f"experiment {number} {'done' if status[number]['ok'] else 'FAILED'} in {status[number]['wall_s']:.0f} s"
+      )
+  report(profile, results, status, time.time() - t0)
+  common.log(f"all done in {time.time() - t0:.0f} s")
+  return 0 if all(s["ok"] for s in status.values()) else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+  sys.exit(main())

@@ -17,19 +17,24 @@ SMALL = dict(hidden=16)
 
 def _obs(seed, batch, sensors=("physical", "laser")):
   rng = np.random.default_rng(seed)
-  full = dict(physical=rng.uniform(-50, 200, (batch, 10)).astype(np.float32),
-              laser=rng.uniform(0, 100, (batch, 4, 19)).astype(np.float32),
-              camera=rng.integers(0, 256, (batch, 4, 64, 64, 3)).astype(np.uint8))
+  full = dict(
+    physical=rng.uniform(-50, 200, (batch, 10)).astype(np.float32),
+    laser=rng.uniform(0, 100, (batch, 4, 19)).astype(np.float32),
+    camera=rng.integers(0, 256, (batch, 4, 64, 64, 3)).astype(np.uint8),
+  )
   return {s: full[s] for s in sensors}
 
 
 def _batch(seed, batch=8, sensors=("physical", "laser"), reward=1.0, discount=0.99):
   rng = np.random.default_rng(seed + 100)
   return replay.Transition(
-      obs=_obs(seed, batch, sensors),
-      action=rng.uniform(-1, 1, (batch, 2)).astype(np.float32),
-      reward=np.full(batch, reward, np.float32), discount=np.full(batch, discount, np.float32),
-      next_obs=_obs(seed + 1, batch, sensors), weight=np.ones(batch, np.float32))
+    obs=_obs(seed, batch, sensors),
+    action=rng.uniform(-1, 1, (batch, 2)).astype(np.float32),
+    reward=np.full(batch, reward, np.float32),
+    discount=np.full(batch, discount, np.float32),
+    next_obs=_obs(seed + 1, batch, sensors),
+    weight=np.ones(batch, np.float32),
+  )
 
 
 SD = dict(dropout="sensor", aux_weight=0.3, head_init_scale=1.0, hidden=16)
@@ -46,14 +51,12 @@ def _compiled(config, sensors=("physical", "laser")):
 def _leaves_close(a, b):
   """All leaves allclose, compared on the host (eager jnp ops compile per shape)."""
   a, b = jax.device_get((a, b))
-  return all(np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
-                                                jax.tree_util.tree_leaves(b)))
+  return all(np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
 def _leaves_equal(a, b):
   a, b = jax.device_get((a, b))
-  return all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
-                                                  jax.tree_util.tree_leaves(b)))
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
 def test_naf_p_positive_definite_and_advantage_peaks_at_mu():
@@ -92,8 +95,8 @@ def test_agent_q_is_max_at_policy_for_naf_and_shapes(algo):
 def _train(agent, state, batch, steps):
   def body(carry, key):
     return agent.update(carry, batch, key)
-  return jax.jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, steps)))(
-      state, jax.random.key(7))
+
+  return jax.jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, steps)))(state, jax.random.key(7))
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -133,10 +136,12 @@ def test_two_seeds_differ_and_update_deterministic(algo):
 
 def _zero_policy_fc0(state, name):
   """Policy output independent of features -> every sub-policy agrees."""
+
   def zero(params):
     net = dict(params[name])
     net["fc0"] = dict(net["fc0"], w=jnp.zeros_like(net["fc0"]["w"]))
     return dict(params, **{name: net})
+
   return dataclasses.replace(state, params=zero(state.params), target_params=zero(state.target_params))
 
 
@@ -158,8 +163,7 @@ def test_ddpg_actor_loss_gradient_does_not_touch_critic():
   agent = agents.make_agent(config, ("physical", "laser"))
   state = agent.init(jax.random.key(0))
   batch, mask = _batch(4), np.array([[True, False]] * 4 + [[True, True]] * 4)
-  grads = jax.jit(jax.grad(lambda p: agent.loss_fns["actor"](p, state, batch, mask, None)[0]))(
-      state.params)
+  grads = jax.jit(jax.grad(lambda p: agent.loss_fns["actor"](p, state, batch, mask, None)[0]))(state.params)
   assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["critic"]))
   assert float(jnp.abs(grads["actor"]["fc0"]["w"]).max()) > 0.0
 
@@ -169,8 +173,15 @@ def test_all_configurations_objective_is_the_expectation_of_the_sampled_one(crit
   """sd_objective='all' = sum_j p_j (the sampled loss with every sample on configuration c_j), and its
   gradient reaches every sub-policy from every sample."""
   probs = (0.5, 0.3, 0.2)
-  base = dict(dropout="sensor", dropout_probs=probs, aux_weight=0.3, head_init_scale=1.0, preact_reg=0.1,
-              critic_dropout=critic_dropout, **SMALL)
+  base = dict(
+    dropout="sensor",
+    dropout_probs=probs,
+    aux_weight=0.3,
+    head_init_scale=1.0,
+    preact_reg=0.1,
+    critic_dropout=critic_dropout,
+    **SMALL,
+  )
   sampled = agents.make_agent(agents.AgentConfig(**base), ("physical", "laser"))
   every = agents.make_agent(agents.AgentConfig(sd_objective="all", **base), ("physical", "laser"))
   state, batch = sampled.init(jax.random.key(5)), _batch(5)
@@ -184,8 +195,9 @@ def test_all_configurations_objective_is_the_expectation_of_the_sampled_one(crit
 
 
 def _laser_swapped(batch):
-  return dataclasses.replace(batch, obs=dict(batch.obs, laser=_obs(9, 8)["laser"]),
-                             next_obs=dict(batch.next_obs, laser=_obs(10, 8)["laser"]))
+  return dataclasses.replace(
+    batch, obs=dict(batch.obs, laser=_obs(9, 8)["laser"]), next_obs=dict(batch.next_obs, laser=_obs(10, 8)["laser"])
+  )
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -219,8 +231,9 @@ def test_critic_sees_every_sensor_by_default(algo):
   batch = _batch(5)
   other = _laser_swapped(batch)
   physical = np.array([[True, False]] * 8)
-  np.testing.assert_allclose(agent.act_batch(state, batch.obs, physical),
-                             agent.act_batch(state, other.obs, physical), rtol=1e-6)
+  np.testing.assert_allclose(
+    agent.act_batch(state, batch.obs, physical), agent.act_batch(state, other.obs, physical), rtol=1e-6
+  )
   (s1, m1), (s2, m2) = update(state, batch, jax.random.key(1)), update(state, other, jax.random.key(1))
   critic = "critic" if algo == "ddpg" else "value"
   assert not np.allclose(m1["critic_loss"], m2["critic_loss"])
@@ -256,17 +269,28 @@ def test_standard_dropout_uses_key_and_all_sensors():
   assert float(metrics["aux_loss"]) == 0.0 and int(metrics["best_config"]) == -1
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(algo="sac"), "algo"), (dict(dropout="block"), "dropout"), (dict(tau=2.0), "tau"),
-    (dict(aux_weight=0.1), "aux_weight"), (dict(dropout="sensor", dropout_probs=(0.5, 0.5)), "entries"),
-    (dict(actor_lr=0.0), "actor_lr"), (dict(standard_dropout_rate=1.0), "standard_dropout_rate"),
-    (dict(critic_dropout=1), "critic_dropout"), (dict(twin_critic=1), "twin_critic"),
+@pytest.mark.parametrize(
+  "kwargs,match",
+  [
+    (dict(algo="sac"), "algo"),
+    (dict(dropout="block"), "dropout"),
+    (dict(tau=2.0), "tau"),
+    (dict(aux_weight=0.1), "aux_weight"),
+    (dict(dropout="sensor", dropout_probs=(0.5, 0.5)), "entries"),
+    (dict(actor_lr=0.0), "actor_lr"),
+    (dict(standard_dropout_rate=1.0), "standard_dropout_rate"),
+    (dict(critic_dropout=1), "critic_dropout"),
+    (dict(twin_critic=1), "twin_critic"),
     (dict(target_batch_stats=1), "target_batch_stats"),
-    (dict(target_noise=-0.1), "target_noise"), (dict(target_noise_clip=0.0), "target_noise_clip"),
-    (dict(sd_objective="every"), "sd_objective"), (dict(sd_objective="all"), "dropout='sensor'"),
+    (dict(target_noise=-0.1), "target_noise"),
+    (dict(target_noise_clip=0.0), "target_noise_clip"),
+    (dict(sd_objective="every"), "sd_objective"),
+    (dict(sd_objective="all"), "dropout='sensor'"),
     (dict(algo="naf", dropout="sensor", sd_objective="all"), "algo='ddpg'"),
-    (dict(algo="naf", twin_critic=True), "DDPG options"), (dict(algo="naf", target_noise=0.2), "DDPG options"),
-])
+    (dict(algo="naf", twin_critic=True), "DDPG options"),
+    (dict(algo="naf", target_noise=0.2), "DDPG options"),
+  ],
+)
 def test_config_validation(kwargs, match):
   with pytest.raises(ValueError, match=match):
     agents.make_agent(agents.AgentConfig(**kwargs))
@@ -274,14 +298,15 @@ def test_config_validation(kwargs, match):
 
 def test_ou_noise_statistics_and_seeds():
   theta, sigma, envs = 0.15, 0.2, 256
+
   def body(x, key):
     x, noise = exploration.ou_step(x, key, theta, sigma, scale=2.0)
     return x, (x, noise)
+
   init = jnp.broadcast_to(exploration.ou_init(), (envs, 2))
-  _, (xs, noise) = jax.jit(lambda k: jax.lax.scan(body, init, jax.random.split(k, 300)))(
-      jax.random.key(0))
+  _, (xs, noise) = jax.jit(lambda k: jax.lax.scan(body, init, jax.random.split(k, 300)))(jax.random.key(0))
   np.testing.assert_allclose(noise, 2.0 * xs, rtol=1e-6)
-  stationary = sigma ** 2 / (1 - (1 - theta) ** 2)
+  stationary = sigma**2 / (1 - (1 - theta) ** 2)
   assert abs(float(jnp.var(xs[100:])) / stationary - 1) < 0.1
   lag1 = float(jnp.mean(xs[101:] * xs[100:-1]) / jnp.mean(xs[100:] ** 2))
   assert abs(lag1 - (1 - theta)) < 0.03
@@ -312,12 +337,14 @@ def test_meta_controller_shapes_gradients_and_objective():
 
   def body(p, _):
     return jax.tree_util.tree_map(lambda a, b: a - 0.5 * b, p, grad(p)), None
+
   trained, _ = jax.jit(lambda p: jax.lax.scan(body, p, None, 1000))(params)
   chosen = np.argmax(jax.jit(meta.apply)(trained, states), axis=-1)
   np.testing.assert_array_equal(chosen, np.argmax(q, axis=-1))
   actions = rng.uniform(-1, 1, (10, 3, 2)).astype(np.float32)
-  np.testing.assert_array_equal(jax.jit(meta_controller.meta_select)(logits, actions),
-                                actions[np.arange(10), np.argmax(logits, -1)])
+  np.testing.assert_array_equal(
+    jax.jit(meta_controller.meta_select)(logits, actions), actions[np.arange(10), np.argmax(logits, -1)]
+  )
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -348,6 +375,7 @@ def test_preact_penalty_pulls_a_saturated_policy_back(algo):
 
 def test_adam_step_clips_and_returns_the_unclipped_norm():
   from mjx_racer.learn import optim
+
   params, grads = {"w": jnp.zeros(4)}, {"w": jnp.array([3.0, 4.0, 0.0, 0.0])}  # norm 5
   state = optim.adam(0.1).init(params)
   clipped, _, norm = common.adam_step(params, grads, state, 0.1, clip=1.0)
@@ -364,8 +392,9 @@ def test_adam_step_clips_and_returns_the_unclipped_norm():
 def test_adam_step_decays_the_rate_linearly_to_zero():
   """lr_decay_updates=4: updates 1..6 are Adam's scaled by 1, 3/4, 1/2, 1/4, 0, 0."""
   from mjx_racer.learn import optim
+
   params, state = {"w": jnp.ones(3)}, optim.adam(0.1).init({"w": jnp.ones(3)})
-  free_params, free_state = params, state
+  free_state = state
   for t, scale in enumerate((1.0, 0.75, 0.5, 0.25, 0.0, 0.0)):
     grads = {"w": jnp.array([1.0, -2.0, 0.5]) * (t + 1)}
     new, state, _ = common.adam_step(params, grads, state, 0.1, decay_updates=4)
@@ -400,8 +429,13 @@ def test_simultaneous_updates_take_the_actor_step_from_the_critic_before_its_ste
   state, batch, key = init(jax.random.PRNGKey(0)), _batch(4), jax.random.PRNGKey(5)
   first, _ = update(state, batch, key)
   critic_opt = state.opt_state["critic"]
-  other = dataclasses.replace(state, opt_state=dict(state.opt_state, critic=dataclasses.replace(
-      critic_opt, mu=jax.tree_util.tree_map(lambda m: m + 0.5, critic_opt.mu))))
+  other = dataclasses.replace(
+    state,
+    opt_state=dict(
+      state.opt_state,
+      critic=dataclasses.replace(critic_opt, mu=jax.tree_util.tree_map(lambda m: m + 0.5, critic_opt.mu)),
+    ),
+  )
   second, _ = update(other, batch, key)
   assert not _leaves_close(first.params["critic"], second.params["critic"])  # the critic steps differ
   assert _leaves_equal(first.params["critic"], sequential(state, batch, key)[0].params["critic"])
@@ -415,9 +449,14 @@ def _slice_critic(state, k):
   """A single-critic TrainState holding twin critic k (online and target)."""
   pick = lambda tree: jax.tree_util.tree_map(lambda x: x[k], tree)
   sub = lambda d: dict(d, critic=pick(d["critic"]))
-  return dataclasses.replace(state, params=sub(state.params), target_params=sub(state.target_params),
-                             bn_state=sub(state.bn_state), target_bn_state=sub(state.target_bn_state),
-                             opt_state=dict(state.opt_state, critic=None))
+  return dataclasses.replace(
+    state,
+    params=sub(state.params),
+    target_params=sub(state.target_params),
+    bn_state=sub(state.bn_state),
+    target_bn_state=sub(state.target_bn_state),
+    opt_state=dict(state.opt_state, critic=None),
+  )
 
 
 def test_twin_critic_target_is_the_smaller_target_q():
@@ -441,8 +480,12 @@ def test_twin_critic_target_is_the_smaller_target_q():
   np.testing.assert_allclose(loss, np.mean(mse), rtol=1e-4)
   new, _ = jax.jit(twin.update)(state, batch, jax.random.key(0))
   for k in range(2):  # both critics learn
-    moved = [float(jnp.abs(a[k] - b[k]).max()) for a, b in zip(jax.tree_util.tree_leaves(new.params["critic"]),
-                                                               jax.tree_util.tree_leaves(state.params["critic"]))]
+    moved = [
+      float(jnp.abs(a[k] - b[k]).max())
+      for a, b in zip(
+        jax.tree_util.tree_leaves(new.params["critic"]), jax.tree_util.tree_leaves(state.params["critic"])
+      )
+    ]
     assert max(moved) > 0
 
 
@@ -468,8 +511,10 @@ def test_target_batch_stats_ignore_the_running_statistics(algo):
   batch, mask = _batch(6, batch=16), np.ones((16, 2), bool)
 
   def target_q(batch_stats, shift):
-    agent = agents.make_agent(agents.AgentConfig(algo=algo, hidden=16, head_init_scale=1.0,
-                                                 target_batch_stats=batch_stats), ("physical", "laser"))
+    agent = agents.make_agent(
+      agents.AgentConfig(algo=algo, hidden=16, head_init_scale=1.0, target_batch_stats=batch_stats),
+      ("physical", "laser"),
+    )
     state = jax.jit(agent.init)(jax.random.key(3))
     moved = jax.tree_util.tree_map(lambda x: x + shift, state.target_bn_state)  # other running mean / var
     state = dataclasses.replace(state, target_bn_state=moved)

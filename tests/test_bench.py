@@ -9,36 +9,37 @@ from mjx_racer.bench.learn import FlatObsWrapper
 
 
 def test_flat_obs_wrapper_concatenates_physical_then_laser():
-    env = make_env("tiny", ("physical", "laser"))
-    flat = FlatObsWrapper(env)
-    assert flat.observation_size == 10 + 4 * 19
-    key = jax.random.PRNGKey(0)
-    state, ref = jax.jit(flat.reset)(key), jax.jit(env.reset)(key)
-    np.testing.assert_array_equal(state.obs[:10], ref.obs["physical"])
-    np.testing.assert_array_equal(state.obs[10:].reshape(4, 19), ref.obs["laser"])
+  env = make_env("tiny", ("physical", "laser"))
+  flat = FlatObsWrapper(env)
+  assert flat.observation_size == 10 + 4 * 19
+  key = jax.random.PRNGKey(0)
+  state, ref = jax.jit(flat.reset)(key), jax.jit(env.reset)(key)
+  np.testing.assert_array_equal(state.obs[:10], ref.obs["physical"])
+  np.testing.assert_array_equal(state.obs[10:].reshape(4, 19), ref.obs["laser"])
 
 
 def test_markdown_table_marks_goals():
-    rows = [("a", "1", "yes", "goal"), ("b", "2", "NO", "goal"), ("c", "3", "", "info")]
-    md = markdown_table(rows, {"num_envs": 64, "track": "tiny", "n_devices": 2, "device": "cpu"})
-    assert "| b | 2 | NO | goal |" in md and "| c | 3 | - | info |" in md
+  rows = [("a", "1", "yes", "goal"), ("b", "2", "NO", "goal"), ("c", "3", "", "info")]
+  md = markdown_table(rows, {"num_envs": 64, "track": "tiny", "n_devices": 2, "device": "cpu"})
+  assert "| b | 2 | NO | goal |" in md and "| c | 3 | - | info |" in md
 
 
 def test_bad_bench_options_fail_before_measuring(capsys):
-    from mjx_racer.cli import main
+  from mjx_racer.cli import main
 
-    for argv in (["--skip", "camera"], ["--sweep", "64,x"], ["--sweep", "0"], ["--num-envs", "0"]):
-        assert main(["bench", *argv]) == 2, argv
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("mjx-racer: error:"), err
+  for argv in (["--skip", "camera"], ["--sweep", "64,x"], ["--sweep", "0"], ["--num-envs", "0"]):
+    assert main(["bench", *argv]) == 2, argv
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mjx-racer: error:"), err
 
 
 def test_step_breakdown_times_env_and_update_alone():
-    from mjx_racer.bench import throughput
-    from mjx_racer.bench.learn import step_breakdown
+  from mjx_racer.bench import throughput
+  from mjx_racer.bench.learn import step_breakdown
 
-    config = throughput.throughput_config("tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0,
-                                     hidden=16)
-    assert config.warmup_steps == 2 and config.agent.aux_weight == 0 and config.agent.dropout == "sensor"
-    parts = step_breakdown(config, repeats=1)  # physical only: the cheapest trainer to compile
-    assert set(parts) == {"env", "update"} and all(0 < v < 1e3 for v in parts.values())
+  config = throughput.throughput_config(
+    "tiny", ("physical",), num_envs=2, batch_size=8, updates_per_step=1, steps=0, hidden=16
+  )
+  assert config.warmup_steps == 2 and config.agent.aux_weight == 0 and config.agent.dropout == "sensor"
+  parts = step_breakdown(config, repeats=1)  # physical only: the cheapest trainer to compile
+  assert set(parts) == {"env", "update"} and all(0 < v < 1e3 for v in parts.values())

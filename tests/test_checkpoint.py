@@ -11,9 +11,13 @@ from mjx_racer.training import checkpoint
 
 
 def _tree(scale=1.0):
-  return {"params": {"w": jnp.arange(6, dtype=jnp.float32).reshape(2, 3) * scale, "b": jnp.zeros(3)},
-          "frames": jnp.full((4, 8, 8, 3), 7, jnp.uint8), "done": jnp.array([True, False]),
-          "step": jnp.int32(5), "key": jax.random.PRNGKey(3)}
+  return {
+    "params": {"w": jnp.arange(6, dtype=jnp.float32).reshape(2, 3) * scale, "b": jnp.zeros(3)},
+    "frames": jnp.full((4, 8, 8, 3), 7, jnp.uint8),
+    "done": jnp.array([True, False]),
+    "step": jnp.int32(5),
+    "key": jax.random.PRNGKey(3),
+  }
 
 
 def _spec(tree):
@@ -107,7 +111,7 @@ def test_any_truncation_or_flipped_byte_is_a_value_error_or_the_exact_tree(tmp_p
   checkpoint.save(path, tree, {"n": 1})
   good = open(path, "rb").read()
   damaged = [good[:n] for n in range(0, len(good), 5)]
-  damaged += [good[:i] + bytes([good[i] ^ 0xFF]) + good[i + 1:] for i in range(len(good))]
+  damaged += [good[:i] + bytes([good[i] ^ 0xFF]) + good[i + 1 :] for i in range(len(good))]
   for data in damaged:
     open(path, "wb").write(data)
     try:

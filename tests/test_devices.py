@@ -88,8 +88,13 @@ def _env(devices: int = 1, **extra) -> dict:
 def _start(root, name: str, args, devices: int = 1, script: str = TRAIN, **env) -> subprocess.Popen:
   """A subprocess whose stdout and stderr go to ROOT/NAME.log (read by _finish)."""
   log = open(os.path.join(root, f"{name}.log"), "w")
-  proc = subprocess.Popen([sys.executable, "-c", script] + [str(a) for a in args], stdout=log,
-                          stderr=subprocess.STDOUT, env=_env(devices, **env), text=True)
+  proc = subprocess.Popen(
+    [sys.executable, "-c", script] + [str(a) for a in args],
+    stdout=log,
+    stderr=subprocess.STDOUT,
+    env=_env(devices, **env),
+    text=True,
+  )
   proc.log_path = log.name
   log.close()
   return proc
@@ -146,18 +151,33 @@ def runs(tmp_path_factory):
   address = f"127.0.0.1:{_free_port()}"
   steps = ["--steps", 3 * CHUNK]
   procs = dict(
-      one=_start(root, "one", SMOKE + steps + ["--out", root / "one"]),
-      two=_start(root, "two", SMOKE + steps + ["--devices", 2, "--out", root / "two"], devices=2,
-                 CTRL_C_AFTER_CHUNK="2"),
-      proc0=_start(root, "proc0", SMOKE + steps + ["--out", root / "proc0"], JAX_COORDINATOR_ADDRESS=address,
-                   JAX_NUM_PROCESSES="2", JAX_PROCESS_ID="0"),
-      proc1=_start(root, "proc1", SMOKE + steps + ["--out", root / "proc1", "--coordinator", address,
-                                                   "--num-processes", 2, "--process-id", 1],
-                   CTRL_C_AFTER_CHUNK="3"),
-      async_full=_start(root, "async_full", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"],
-                        devices=2),
-      async_part=_start(root, "async_part", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_part"],
-                        devices=2, CTRL_C_AFTER_CHUNK="3"))
+    one=_start(root, "one", SMOKE + steps + ["--out", root / "one"]),
+    two=_start(root, "two", SMOKE + steps + ["--devices", 2, "--out", root / "two"], devices=2, CTRL_C_AFTER_CHUNK="2"),
+    proc0=_start(
+      root,
+      "proc0",
+      SMOKE + steps + ["--out", root / "proc0"],
+      JAX_COORDINATOR_ADDRESS=address,
+      JAX_NUM_PROCESSES="2",
+      JAX_PROCESS_ID="0",
+    ),
+    proc1=_start(
+      root,
+      "proc1",
+      SMOKE + steps + ["--out", root / "proc1", "--coordinator", address, "--num-processes", 2, "--process-id", 1],
+      CTRL_C_AFTER_CHUNK="3",
+    ),
+    async_full=_start(
+      root, "async_full", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"], devices=2
+    ),
+    async_part=_start(
+      root,
+      "async_part",
+      SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_part"],
+      devices=2,
+      CTRL_C_AFTER_CHUNK="3",
+    ),
+  )
   yield root, procs
   for proc in procs.values():
     if proc.poll() is None:
@@ -231,9 +251,23 @@ def test_asynchronous_run_learns_and_resumes_bit_for_bit(runs):
 
 
 def test_asynchronous_needs_two_devices(tmp_path):
-  proc = subprocess.run([sys.executable, "-m", "mjx_racer.cli", "train", "--config", "smoke", "--asynchronous",
-                         "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=120,
-                        env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=1"))
+  proc = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "mjx_racer.cli",
+      "train",
+      "--config",
+      "smoke",
+      "--asynchronous",
+      "--out",
+      str(tmp_path / "run"),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+    env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=1"),
+  )
   lines = [l for l in proc.stderr.splitlines() if l.strip() and "warp" not in l]
   assert proc.returncode == 2 and len(lines) == 1, proc.stderr
   assert "asynchronous needs 2 local devices (an actor and a learner), found 1" in lines[0]
@@ -241,13 +275,14 @@ def test_asynchronous_needs_two_devices(tmp_path):
 
 
 BAD_SETTINGS = [
-    (["--asynchronous", "--devices", "2"], "--devices does not apply to an asynchronous run"),
-    (["--devices", "3"], "--devices must be between 1 and the 2 available device(s), got 3"),
-    (["--devices", "0"], "--devices must be between 1 and the 2 available device(s), got 0"),
-    (["--devices", "2", "--num-envs", "5"], "num_envs (5) must be divisible by the device count 2"),
-    (["--devices", "2", "--batch-size", "63"], "batch_size (63) must be divisible by the device count 2"),
-    (["--coordinator", "127.0.0.1:9"], "missing --num-processes"),
-    (["--coordinator", "127.0.0.1:9", "--num-processes", "2", "--process-id", "2"], "--process-id must be in")]
+  (["--asynchronous", "--devices", "2"], "--devices does not apply to an asynchronous run"),
+  (["--devices", "3"], "--devices must be between 1 and the 2 available device(s), got 3"),
+  (["--devices", "0"], "--devices must be between 1 and the 2 available device(s), got 0"),
+  (["--devices", "2", "--num-envs", "5"], "num_envs (5) must be divisible by the device count 2"),
+  (["--devices", "2", "--batch-size", "63"], "batch_size (63) must be divisible by the device count 2"),
+  (["--coordinator", "127.0.0.1:9"], "missing --num-processes"),
+  (["--coordinator", "127.0.0.1:9", "--num-processes", "2", "--process-id", "2"], "--process-id must be in"),
+]
 
 
 BAD_SETTINGS_SCRIPT = r"""
@@ -266,10 +301,11 @@ def test_bad_device_settings_exit_2_with_one_line(tmp_path):
   """`mjx-racer train` on 2 devices with each bad setting (one interpreter tries them all, one after
   the other): status 2, one stderr line, no run folder."""
   argvs = [argv for argv, _ in BAD_SETTINGS]
-  code, out = _finish(_start(tmp_path, "bad", [tmp_path, json.dumps(argvs)], devices=2, script=BAD_SETTINGS_SCRIPT),
-                      timeout=120)
+  code, out = _finish(
+    _start(tmp_path, "bad", [tmp_path, json.dumps(argvs)], devices=2, script=BAD_SETTINGS_SCRIPT), timeout=120
+  )
   assert code == 0, out[-3000:]
-  results = [json.loads(line[len("RESULT "):]) for line in out.splitlines() if line.startswith("RESULT ")]
+  results = [json.loads(line[len("RESULT ") :]) for line in out.splitlines() if line.startswith("RESULT ")]
   assert len(results) == len(BAD_SETTINGS), out[-3000:]
   for i, ((status, stderr), (argv, needle)) in enumerate(zip(results, BAD_SETTINGS)):
     lines = [l for l in stderr.splitlines() if l.strip() and "warp" not in l]

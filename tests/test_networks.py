@@ -16,17 +16,21 @@ def _obs(seed, batch, sensors=spec.SENSORS):
   """Raw observations in the env's ranges (NumPy RNG: no per-shape compiles)."""
   rng = np.random.default_rng(seed)
   full = dict(
-      physical=rng.uniform(-50, 200, (batch, 10)).astype(np.float32),
-      laser=rng.uniform(0, 100, (batch, 4, 19)).astype(np.float32),
-      camera=rng.integers(0, 256, (batch, 4, 64, 64, 3)).astype(np.uint8))
+    physical=rng.uniform(-50, 200, (batch, 10)).astype(np.float32),
+    laser=rng.uniform(0, 100, (batch, 4, 19)).astype(np.float32),
+    camera=rng.integers(0, 256, (batch, 4, 64, 64, 3)).astype(np.uint8),
+  )
   return {s: full[s] for s in sensors}
 
 
 def _jit(net):
   """The network with jitted closures (eager op-by-op dispatch compiles each op)."""
-  return dataclasses.replace(net, init=jax.jit(net.init),
-                             apply=jax.jit(net.apply, static_argnums=4),
-                             extract=jax.jit(net.extract, static_argnums=3))
+  return dataclasses.replace(
+    net,
+    init=jax.jit(net.init),
+    apply=jax.jit(net.apply, static_argnums=4),
+    extract=jax.jit(net.extract, static_argnums=3),
+  )
 
 
 SUBSETS = [s for r in (1, 2, 3) for s in itertools.combinations(spec.SENSORS, r)]
@@ -62,41 +66,46 @@ def _np_conv(x, w, stride):
   k = w.shape[0]
   if x.ndim == 3:
     n_out = (x.shape[1] - k) // stride + 1
-    return np.stack([np.einsum("bkc,kco->bo", x[:, i * stride:i * stride + k], w)
-                     for i in range(n_out)], axis=1)
+    return np.stack([np.einsum("bkc,kco->bo", x[:, i * stride : i * stride + k], w) for i in range(n_out)], axis=1)
   n_out = (x.shape[1] - k) // stride + 1
   out = np.zeros((x.shape[0], n_out, n_out, w.shape[-1]))
   for i in range(n_out):
     for j in range(n_out):
-      patch = x[:, i * stride:i * stride + k, j * stride:j * stride + k]
+      patch = x[:, i * stride : i * stride + k, j * stride : j * stride + k]
       out[:, i, j] = np.einsum("bhwc,hwco->bo", patch, w)
   return out
 
 
-@pytest.mark.parametrize("shape, kernel, stride", [
-    ((3, 19, 4), 4, 1),        # the laser's banded matrix
-    ((2, 21, 3), 3, 2),        # 1-D, another stride, a remainder
-    ((2, 16, 16, 12), 4, 4),   # the camera's patches
-    ((2, 10, 11, 5), 3, 3),    # patches with a remainder cropped
-    ((2, 9, 9, 3), 3, 2),      # 2-D overlapping: lax fallback
-])
+@pytest.mark.parametrize(
+  "shape, kernel, stride",
+  [
+    ((3, 19, 4), 4, 1),  # the laser's banded matrix
+    ((2, 21, 3), 3, 2),  # 1-D, another stride, a remainder
+    ((2, 16, 16, 12), 4, 4),  # the camera's patches
+    ((2, 10, 11, 5), 3, 3),  # patches with a remainder cropped
+    ((2, 9, 9, 3), 3, 2),  # 2-D overlapping: lax fallback
+  ],
+)
 def test_conv_rewrites_equal_lax_conv_with_gradients(shape, kernel, stride):
   kx, kw, kg = jax.random.split(jax.random.key(5), 3)
   x = jax.random.normal(kx, shape)
   w = jax.random.normal(kw, (kernel,) * (len(shape) - 2) + (shape[-1], 6))
-  spatial = "HW"[:len(shape) - 2] if len(shape) == 4 else "W"
+  spatial = "HW"[: len(shape) - 2] if len(shape) == 4 else "W"
   dims = ("N" + spatial + "C", spatial + "IO", "N" + spatial + "C")
 
   def ref(x, w):
-    return jax.lax.conv_general_dilated(x, w, (stride,) * (len(shape) - 2), "VALID", dimension_numbers=dims,
-                                        precision=jax.lax.Precision.HIGHEST)
+    return jax.lax.conv_general_dilated(
+      x, w, (stride,) * (len(shape) - 2), "VALID", dimension_numbers=dims, precision=jax.lax.Precision.HIGHEST
+    )
 
   got, want = networks.conv(x, w, stride), ref(x, w)
   assert got.shape == want.shape
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   probe = jax.random.normal(kg, want.shape)
-  grads = [jax.grad(lambda x, w: jnp.sum(f(x, w) * probe), argnums=(0, 1))(x, w)
-           for f in (lambda x, w: networks.conv(x, w, stride), ref)]
+  grads = [
+    jax.grad(lambda x, w: jnp.sum(f(x, w) * probe), argnums=(0, 1))(x, w)
+    for f in (lambda x, w: networks.conv(x, w, stride), ref)
+  ]
   for g, r in zip(*grads):
     np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-4)
 
@@ -165,8 +174,7 @@ def test_dropped_sensor_does_not_affect_output():
   out_b, _ = net.apply(params, bn, other, off, False)
   np.testing.assert_allclose(out_a, out_b, rtol=1e-6)
   on = jnp.ones((4, 3), bool)
-  assert not np.allclose(net.apply(params, bn, obs, on, False)[0],
-                         net.apply(params, bn, other, on, False)[0])
+  assert not np.allclose(net.apply(params, bn, obs, on, False)[0], net.apply(params, bn, other, on, False)[0])
 
 
 def test_camera_channel_layout_is_frame_major():
@@ -215,8 +223,9 @@ def _fused_norms(fusion, seed=11, batch=64):
   params, bn = net.init(jax.random.key(seed))
   features, _ = net.extract(params, bn, _obs(seed, batch), True)
   table = sensor_dropout.dropping_configs(3)
-  norms = [float(jnp.mean(jnp.linalg.norm(net.fuse(features, jnp.broadcast_to(row, (batch, 3))), axis=1)))
-           for row in table]
+  norms = [
+    float(jnp.mean(jnp.linalg.norm(net.fuse(features, jnp.broadcast_to(row, (batch, 3))), axis=1))) for row in table
+  ]
   return features, np.array(norms)
 
 

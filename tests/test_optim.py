@@ -29,6 +29,7 @@ def test_adam_matches_optax_over_100_steps(lr, b1, b2):
       u, s = ours.update(jax.grad(_loss)(p, x, y), s)
       v, r = ref.update(jax.grad(_loss)(q, x, y), r, q)
       return (optim.apply_updates(p, u), s, optax.apply_updates(q, v), r), None
+
     carry, _ = jax.lax.scan(body, (params, ours.init(params), params, ref.init(params)), None, 100)
     return carry[0], carry[2], carry[1].count
 
@@ -36,8 +37,9 @@ def test_adam_matches_optax_over_100_steps(lr, b1, b2):
   assert int(count) == 100
   for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
     np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
-  moved = max(float(jnp.abs(a - b).max()) for a, b in zip(
-      jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(params)))
+  moved = max(
+    float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(params))
+  )
   assert moved > 100 * lr * 0.05  # the comparison is not between two unmoved copies
 
 
@@ -73,6 +75,6 @@ def test_clip_by_global_norm_matches_optax(max_norm):
   got = optim.clip_by_global_norm(g, max_norm)
   for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
     np.testing.assert_allclose(a, b, rtol=1e-6)
-  norm = float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(got))))
+  norm = float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(got))))
   assert norm == pytest.approx(min(max_norm, float(optax.global_norm(g))), rel=1e-6)
   assert optim.clip_by_global_norm(g, 0.0) is g  # 0 = off

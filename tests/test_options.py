@@ -15,16 +15,43 @@ HAND_WRITTEN = ("config", "out", "resume", "devices", "coordinator", "num_proces
 # `mjx-racer train`'s flags before they were generated from the config dataclasses, with their metavars
 # (None = a --flag/--no-flag pair) and choices: each must stay, accepting the same values.
 TODAY = {
-    "--config": "CONFIG", "--algo": "ALGO", "--sensors": "SENSORS", "--dropout": "DROPOUT",
-    "--dropout-probs": "P,P,...", "--aux-weight": "AUX_WEIGHT", "--fusion": "{paper,balanced}",
-    "--sd-objective": "{sampled,all}", "--critic-dropout": None, "--lr-decay-updates": "N", "--n-step": "N_STEP",
-    "--start-speed-max": "V", "--start-history": None, "--brake-prob": "P", "--brake-anneal": None,
-    "--grad-clip": "G", "--twin-critic": None, "--target-noise": "SIGMA", "--simultaneous-updates": None,
-    "--target-batch-stats": None, "--asynchronous": None, "--eval-episodes": "E", "--stop-when-lapped": None,
-    "--eval-every": "N", "--track": "TRACK", "--steps": "STEPS", "--num-envs": "NUM_ENVS",
-    "--batch-size": "BATCH_SIZE", "--updates-per-step": "UPDATES_PER_STEP", "--seeds": "SEEDS", "--seed": "SEED",
-    "--out": "OUT", "--resume": "RUN", "--devices": "D", "--coordinator": "HOST:PORT", "--num-processes": "P",
-    "--process-id": "I",
+  "--config": "CONFIG",
+  "--algo": "ALGO",
+  "--sensors": "SENSORS",
+  "--dropout": "DROPOUT",
+  "--dropout-probs": "P,P,...",
+  "--aux-weight": "AUX_WEIGHT",
+  "--fusion": "{paper,balanced}",
+  "--sd-objective": "{sampled,all}",
+  "--critic-dropout": None,
+  "--lr-decay-updates": "N",
+  "--n-step": "N_STEP",
+  "--start-speed-max": "V",
+  "--start-history": None,
+  "--brake-prob": "P",
+  "--brake-anneal": None,
+  "--grad-clip": "G",
+  "--twin-critic": None,
+  "--target-noise": "SIGMA",
+  "--simultaneous-updates": None,
+  "--target-batch-stats": None,
+  "--asynchronous": None,
+  "--eval-episodes": "E",
+  "--stop-when-lapped": None,
+  "--eval-every": "N",
+  "--track": "TRACK",
+  "--steps": "STEPS",
+  "--num-envs": "NUM_ENVS",
+  "--batch-size": "BATCH_SIZE",
+  "--updates-per-step": "UPDATES_PER_STEP",
+  "--seeds": "SEEDS",
+  "--seed": "SEED",
+  "--out": "OUT",
+  "--resume": "RUN",
+  "--devices": "D",
+  "--coordinator": "HOST:PORT",
+  "--num-processes": "P",
+  "--process-id": "I",
 }
 OLD_CONFIG = os.path.join(os.path.dirname(__file__), "data", "old_config.json")
 
@@ -53,9 +80,29 @@ def test_help_lists_todays_flags_with_their_metavars():
 
 
 def test_flags_parse_to_the_config_they_name(tmp_path):
-  args = _parser().parse_args(["--config", "smoke", "--out", str(tmp_path / "run"), "--sensors", "laser,physical", "--dropout-probs", "0.2,0.3,0.5",
-                               "--no-critic-dropout", "--twin-critic", "--gamma", "0.9", "--n-step", "3",
-                               "--fusion", "balanced", "--eval-every", "800", "--random-start"])
+  args = _parser().parse_args(
+    [
+      "--config",
+      "smoke",
+      "--out",
+      str(tmp_path / "run"),
+      "--sensors",
+      "laser,physical",
+      "--dropout-probs",
+      "0.2,0.3,0.5",
+      "--no-critic-dropout",
+      "--twin-critic",
+      "--gamma",
+      "0.9",
+      "--n-step",
+      "3",
+      "--fusion",
+      "balanced",
+      "--eval-every",
+      "800",
+      "--random-start",
+    ]
+  )
   config = train_cli.resolve_args(args)[0]
   assert config.sensors == ("physical", "laser") and config.agent.dropout_probs == (0.2, 0.3, 0.5)
   assert config.agent.critic_dropout is False and config.agent.twin_critic is True

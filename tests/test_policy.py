@@ -15,9 +15,19 @@ from mjx_racer.sim.track import load_track
 TRACK = load_track("tiny").to_json()
 # All three sensors (the one camera run of the suite), Sensor Dropout, a few tiny chunks.
 CAMERA = dataclasses.replace(
-    config_lib.SMOKE, sensors=("physical", "laser", "camera"), num_envs=2, chunk_steps=10, steps=40,
-    warmup_steps=20, buffer_capacity=40, updates_per_step=1, log_every=20, eval_every=0,
-    checkpoint_every=40, agent=dataclasses.replace(config_lib.SMOKE.agent, batch_size=4, head_init_scale=1.0))
+  config_lib.SMOKE,
+  sensors=("physical", "laser", "camera"),
+  num_envs=2,
+  chunk_steps=10,
+  steps=40,
+  warmup_steps=20,
+  buffer_capacity=40,
+  updates_per_step=1,
+  log_every=20,
+  eval_every=0,
+  checkpoint_every=40,
+  agent=dataclasses.replace(config_lib.SMOKE.agent, batch_size=4, head_init_scale=1.0),
+)
 
 
 @pytest.fixture(scope="module")

@@ -37,8 +37,7 @@ from mjx_racer.sim.track import load_track
 
 REPO = Path(__file__).resolve().parent.parent
 TRACK = load_track("tiny").to_json()
-SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600,
-                            checkpoint_every=1_600)
+SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
 EVERY_CHUNK = dataclasses.replace(SHORT, checkpoint_every=800)
 """SHORT with a checkpoint after each of its 4 chunks (host-only change: same compiled chunk)."""
 TIMING = ("wall_time_s", "steps_per_s")
@@ -101,26 +100,40 @@ def _one_line_error(code, lines, *words):
 # --- bad options: one line, status 2, same message as the API, nothing written --------------
 
 BAD_OPTIONS = {
-    # id: (CLI args, resolve() overrides for the API or None, words: what is wrong, what is allowed)
-    "unknown_sensor": (["--sensors", "physical,sonar"], dict(sensors="physical,sonar"),
-                       ("'sonar'", "physical, laser, camera")),
-    "empty_sensor_set": (["--sensors", ","], dict(sensors=","), ("empty", "non-empty subset")),
-    "negative_dropout_prob": (["--dropout-probs=-0.2,0.6,0.6"], dict(dropout_probs=(-0.2, 0.6, 0.6)),
-                              ("dropout_probs", "non-negative")),
-    "dropout_probs_not_summing_to_1": (["--dropout-probs", "0.5,0.5,0.5"], dict(dropout_probs=(0.5, 0.5, 0.5)),
-                                       ("dropout_probs", "sum to 1")),
-    "dropout_probs_weighing_the_empty_set": (["--dropout-probs", "0.1,0.3,0.3,0.3"],
-                                             dict(dropout_probs=(0.1, 0.3, 0.3, 0.3)),
-                                             ("empty configuration", "probability 0")),
-    "dropout_probs_not_numbers": (["--dropout-probs", "half,half"], None, ("--dropout-probs", "numbers")),
-    "zero_steps": (["--steps", "0"], dict(steps=0), ("steps", ">= 1", "0")),
-    "negative_steps": (["--steps", "-5"], dict(steps=-5), ("steps", ">= 1", "-5")),
-    "zero_envs": (["--num-envs", "0"], dict(num_envs=0), ("num_envs", ">= 1")),
-    "negative_envs": (["--num-envs", "-2"], dict(num_envs=-2), ("num_envs", ">= 1")),
-    "minibatch_larger_than_replay": (["--batch-size", "100000"], dict(batch_size=100_000),
-                                     ("batch_size", "usable replay size")),
-    "unknown_algorithm": (["--algo", "ppo"], dict(algo="ppo"), ("'ppo'", "'ddpg' or 'naf'")),
-    "unknown_dropout": (["--dropout", "block"], dict(dropout="block"), ("'block'", "'sensor'")),
+  # id: (CLI args, resolve() overrides for the API or None, words: what is wrong, what is allowed)
+  "unknown_sensor": (
+    ["--sensors", "physical,sonar"],
+    dict(sensors="physical,sonar"),
+    ("'sonar'", "physical, laser, camera"),
+  ),
+  "empty_sensor_set": (["--sensors", ","], dict(sensors=","), ("empty", "non-empty subset")),
+  "negative_dropout_prob": (
+    ["--dropout-probs=-0.2,0.6,0.6"],
+    dict(dropout_probs=(-0.2, 0.6, 0.6)),
+    ("dropout_probs", "non-negative"),
+  ),
+  "dropout_probs_not_summing_to_1": (
+    ["--dropout-probs", "0.5,0.5,0.5"],
+    dict(dropout_probs=(0.5, 0.5, 0.5)),
+    ("dropout_probs", "sum to 1"),
+  ),
+  "dropout_probs_weighing_the_empty_set": (
+    ["--dropout-probs", "0.1,0.3,0.3,0.3"],
+    dict(dropout_probs=(0.1, 0.3, 0.3, 0.3)),
+    ("empty configuration", "probability 0"),
+  ),
+  "dropout_probs_not_numbers": (["--dropout-probs", "half,half"], None, ("--dropout-probs", "numbers")),
+  "zero_steps": (["--steps", "0"], dict(steps=0), ("steps", ">= 1", "0")),
+  "negative_steps": (["--steps", "-5"], dict(steps=-5), ("steps", ">= 1", "-5")),
+  "zero_envs": (["--num-envs", "0"], dict(num_envs=0), ("num_envs", ">= 1")),
+  "negative_envs": (["--num-envs", "-2"], dict(num_envs=-2), ("num_envs", ">= 1")),
+  "minibatch_larger_than_replay": (
+    ["--batch-size", "100000"],
+    dict(batch_size=100_000),
+    ("batch_size", "usable replay size"),
+  ),
+  "unknown_algorithm": (["--algo", "ppo"], dict(algo="ppo"), ("'ppo'", "'ddpg' or 'naf'")),
+  "unknown_dropout": (["--dropout", "block"], dict(dropout="block"), ("'block'", "'sensor'")),
 }
 
 
@@ -138,8 +151,9 @@ def test_bad_option_one_line_exit_2_and_nothing_written(case, reference, tmp_pat
 
 
 def test_unknown_preset(tmp_path, capsys):
-  message = _one_line_error(*_cli(capsys, "--config", "huge", "--out", tmp_path / "r"), "'huge'",
-                            ", ".join(config_lib.PRESETS))
+  message = _one_line_error(
+    *_cli(capsys, "--config", "huge", "--out", tmp_path / "r"), "'huge'", ", ".join(config_lib.PRESETS)
+  )
   with pytest.raises(ValueError) as api:
     config_lib.resolve("huge")
   assert str(api.value) == message
@@ -155,6 +169,7 @@ def test_new_run_refuses_an_existing_run(reference, tmp_path, capsys):
 
 # --- bad resume: not a run, edited config, foreign or damaged checkpoint -------------------------
 
+
 def _not_a_run(run_dir):
   shutil.rmtree(run_dir)
   os.makedirs(run_dir)
@@ -169,8 +184,9 @@ def _record_with(run_dir, **changes):
   """Rewrites config.json as if the run had other settings (TrainConfig or AgentConfig fields)."""
   config, track_json, _ = run_folder.read_run(run_dir)
   agent = {k: v for k, v in changes.items() if k in config_lib.AGENT_FIELDS}
-  config = dataclasses.replace(config, agent=dataclasses.replace(config.agent, **agent),
-                               **{k: v for k, v in changes.items() if k not in agent}).validate()
+  config = dataclasses.replace(
+    config, agent=dataclasses.replace(config.agent, **agent), **{k: v for k, v in changes.items() if k not in agent}
+  ).validate()
   Path(run_dir, "config.json").write_text(json.dumps(config_lib.run_record(config, track_json, "smoke")))
 
 
@@ -187,19 +203,25 @@ def _flip_checkpoint_byte(run_dir):
 
 
 BAD_RESUMES = {
-    # id: (how the run folder is damaged, extra CLI args, words: what is wrong, what is allowed)
-    "not_a_run": (_not_a_run, [], ("not a training run", "config.json", "--out")),
-    "garbage_config_json": (_garbage_config, [], ("config.json", "not a valid run configuration")),
-    "zero_steps": (None, ["--steps", "0"], ("steps must be an int >= 1",)),
-    "fewer_steps_than_done": (None, ["--steps", "2400"], ("steps must be >= the 3200 env steps", "2400")),
-    "other_options": (None, ["--num-envs", "4"], ("only --steps may change", "--num-envs")),
-    "other_sensor_set": (lambda d: _record_with(d, sensors=("physical",)), [],
-                         ("sensors=['physical', 'laser']", "sensors=['physical']", "only continues the run")),
-    "other_architecture": (lambda d: _record_with(d, hidden=32), [],
-                           ("agent.hidden=64", "agent.hidden=32", "only continues the run")),
-    "other_algorithm": (lambda d: _record_with(d, algo="naf"), [], ("algo='ddpg'", "algo='naf'")),
-    "truncated_checkpoint": (_truncate_checkpoint, [], ("corrupted or truncated checkpoint", "restore")),
-    "corrupted_checkpoint": (_flip_checkpoint_byte, [], ("corrupt", "checkpoint.npz", "restore")),
+  # id: (how the run folder is damaged, extra CLI args, words: what is wrong, what is allowed)
+  "not_a_run": (_not_a_run, [], ("not a training run", "config.json", "--out")),
+  "garbage_config_json": (_garbage_config, [], ("config.json", "not a valid run configuration")),
+  "zero_steps": (None, ["--steps", "0"], ("steps must be an int >= 1",)),
+  "fewer_steps_than_done": (None, ["--steps", "2400"], ("steps must be >= the 3200 env steps", "2400")),
+  "other_options": (None, ["--num-envs", "4"], ("only --steps may change", "--num-envs")),
+  "other_sensor_set": (
+    lambda d: _record_with(d, sensors=("physical",)),
+    [],
+    ("sensors=['physical', 'laser']", "sensors=['physical']", "only continues the run"),
+  ),
+  "other_architecture": (
+    lambda d: _record_with(d, hidden=32),
+    [],
+    ("agent.hidden=64", "agent.hidden=32", "only continues the run"),
+  ),
+  "other_algorithm": (lambda d: _record_with(d, algo="naf"), [], ("algo='ddpg'", "algo='naf'")),
+  "truncated_checkpoint": (_truncate_checkpoint, [], ("corrupted or truncated checkpoint", "restore")),
+  "corrupted_checkpoint": (_flip_checkpoint_byte, [], ("corrupt", "checkpoint.npz", "restore")),
 }
 
 
@@ -224,8 +246,13 @@ def test_bad_input_in_a_fresh_interpreter_has_no_traceback(reference, tmp_path):
   """What a user sees: the real command, one stderr line, status 2 (a damaged checkpoint)."""
   run_dir = str(shutil.copytree(reference, tmp_path / "run"))
   _truncate_checkpoint(run_dir)
-  proc = subprocess.run([sys.executable, "-m", "mjx_racer.cli", "train", "--resume", run_dir], cwd=REPO,
-                        capture_output=True, text=True, timeout=300)
+  proc = subprocess.run(
+    [sys.executable, "-m", "mjx_racer.cli", "train", "--resume", run_dir],
+    cwd=REPO,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   lines = [l for l in proc.stderr.splitlines() if l.strip()]
   assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
   assert len(lines) == 1 and "corrupted or truncated checkpoint" in lines[0], proc.stderr
@@ -241,9 +268,11 @@ def test_validation_never_uses_assert():
 
 # --- faults during a run ---------------------------------------------------------------------
 
+
 def _poison(tree, where: str, row=None):
   """A copy of a host pytree with NaN in every float leaf whose path contains `where`
   (only index `row` of the leaf's second axis, the env axis, when given)."""
+
   def leaf(path, x):
     if where not in jax.tree_util.keystr(path) or not np.issubdtype(x.dtype, np.floating):
       return x
@@ -274,11 +303,14 @@ def test_nonfinite_physics_resets_only_that_env_and_is_never_learned_from(tmp_pa
   batch = jax.device_get(sample(jax.tree_util.tree_map(lambda x: x[0], buf), jax.random.PRNGKey(0), 32_768))
   drawn = np.all(batch.obs["physical"] == buf.frames["physical"][0, slot, 0], axis=1)
   assert drawn.any() and np.all(batch.weight[drawn] == 0.0) and batch.weight.mean() > 0.9
-  for name, a, b in (("reward", buf.reward, ref.reward), ("is_first", buf.is_first, ref.is_first),
-                     ("physical", buf.frames["physical"], ref.frames["physical"]),
-                     ("laser", buf.frames["laser"], ref.frames["laser"])):
+  for name, a, b in (
+    ("reward", buf.reward, ref.reward),
+    ("is_first", buf.is_first, ref.is_first),
+    ("physical", buf.frames["physical"], ref.frames["physical"]),
+    ("laser", buf.frames["laser"], ref.frames["laser"]),
+  ):
     np.testing.assert_array_equal(a[0, slot:200, 1:], b[0, slot:200, 1:], err_msg=f"{name}: other envs changed")
-    assert not np.array_equal(a[0, slot + 1:200, 0], b[0, slot + 1:200, 0]), f"{name}: env 0 was not reset"
+    assert not np.array_equal(a[0, slot + 1 : 200, 0], b[0, slot + 1 : 200, 0]), f"{name}: env 0 was not reset"
   for x in jax.tree_util.tree_leaves((bad.buffer, bad.env_state.obs, bad.train_state)):
     assert not np.issubdtype(x.dtype, np.floating) or np.all(np.isfinite(x))
   logger = Logger(str(tmp_path), 1, 1)  # the count reaches metrics.csv
@@ -343,9 +375,24 @@ through writing its second checkpoint (the test SIGKILLs it there)."""
 def test_sigkill_mid_checkpoint_loses_only_the_chunk_and_resume_is_exact(reference, tmp_path, capsys):
   run_dir, marker = tmp_path / "run", tmp_path / "writing"
   with open(tmp_path / "stderr.txt", "w") as err:
-    proc = subprocess.Popen([sys.executable, "-c", KILLABLE, str(marker), "train", "--config", "smoke",
-                             "--steps", "3200", "--out", str(run_dir)], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=err)
+    proc = subprocess.Popen(
+      [
+        sys.executable,
+        "-c",
+        KILLABLE,
+        str(marker),
+        "train",
+        "--config",
+        "smoke",
+        "--steps",
+        "3200",
+        "--out",
+        str(run_dir),
+      ],
+      cwd=REPO,
+      stdout=subprocess.DEVNULL,
+      stderr=err,
+    )
     deadline = time.time() + 400
     while not marker.exists() and proc.poll() is None and time.time() < deadline:
       time.sleep(0.05)

@@ -15,16 +15,20 @@ CAPACITY, NUM_ENVS, STACK = 11, 3, 4
 
 def _frame(uid):
   """Known frame contents for a unique frame id."""
-  return dict(physical=np.array([uid, -uid, 0.5], np.float32),
-              laser=np.full((5,), uid, np.float32),
-              camera=np.full((2, 2, 3), uid % 251, np.uint8))
+  return dict(
+    physical=np.array([uid, -uid, 0.5], np.float32),
+    laser=np.full((5,), uid, np.float32),
+    camera=np.full((2, 2, 3), uid % 251, np.uint8),
+  )
 
 
 def _stacked(frames):
   """Env-style obs from a list of frames, newest first."""
-  return dict(physical=frames[0]["physical"],
-              laser=np.stack([f["laser"] for f in frames]),
-              camera=np.stack([f["camera"] for f in frames]))
+  return dict(
+    physical=frames[0]["physical"],
+    laser=np.stack([f["laser"] for f in frames]),
+    camera=np.stack([f["camera"] for f in frames]),
+  )
 
 
 def _simulate(num_steps, seed, moving=False):
@@ -47,16 +51,24 @@ def _simulate(num_steps, seed, moving=False):
     action = rng.uniform(-1, 1, (NUM_ENVS, 2)).astype(np.float32)
     reward = rng.normal(size=NUM_ENVS).astype(np.float32)
     for e in range(NUM_ENVS):
-      records[int(obs[e]["physical"][0])] = dict(obs=obs[e], done=done[e], trunc=trunc[e],
-                                                 action=action[e], reward=reward[e], t=t, e=e)
-    steps.append(replay.StepData(
-        obs={k: np.stack([o[k] for o in obs]) for k in obs[0]}, action=action, reward=reward,
-        done=done, truncation=trunc, is_first=np.array(first)))
+      records[int(obs[e]["physical"][0])] = dict(
+        obs=obs[e], done=done[e], trunc=trunc[e], action=action[e], reward=reward[e], t=t, e=e
+      )
+    steps.append(
+      replay.StepData(
+        obs={k: np.stack([o[k] for o in obs]) for k in obs[0]},
+        action=action,
+        reward=reward,
+        done=done,
+        truncation=trunc,
+        is_first=np.array(first),
+      )
+    )
     for e in range(NUM_ENVS):
       if done[e] or trunc[e]:
         stacks[e], first[e] = start(), True
       else:
-        stacks[e], first[e] = [_frame(next(uid))] + stacks[e][:STACK - 1], False
+        stacks[e], first[e] = [_frame(next(uid))] + stacks[e][: STACK - 1], False
       records.setdefault(("next", t, e), _stacked(stacks[e]))
   return records, steps
 
@@ -141,7 +153,7 @@ def test_overwritten_start_histories_fall_back_to_the_first_frame():
     else:  # rows past the episode's first step repeat it; rows before it are as the env emitted them
       same = [np.array_equal(g, e) for g, e in zip(got, env_stack)]
       j = same.index(False)
-      np.testing.assert_array_equal(got[j:], np.repeat(got[j - 1:j], STACK - j, 0))
+      np.testing.assert_array_equal(got[j:], np.repeat(got[j - 1 : j], STACK - j, 0))
       kinds.add("repeat")
   assert kinds == {"as emitted", "repeat"}
   assert stored_episodes.min() > 1  # several episodes per env, so older ones lost their histories
@@ -150,8 +162,11 @@ def test_overwritten_start_histories_fall_back_to_the_first_frame():
 def test_training_keeps_start_histories_only_for_moving_starts_with_stacked_sensors():
   moving = config_lib.resolve("cpu-default", start_history=True)
   assert config_lib.history_slots(moving) == 65_536 // 16 // config_lib.HISTORY_EVERY
-  for config in (config_lib.resolve("cpu-default"), config_lib.resolve("cpu-default", start_history=True, sensors="physical"),
-                 config_lib.resolve("cpu-default", start_history=True, start_speed_max=0.0)):
+  for config in (
+    config_lib.resolve("cpu-default"),
+    config_lib.resolve("cpu-default", start_history=True, sensors="physical"),
+    config_lib.resolve("cpu-default", start_history=True, start_speed_max=0.0),
+  ):
     assert config_lib.history_slots(config) == 0
 
 
@@ -180,8 +195,9 @@ def test_n_step_returns_match_a_python_walk(n_step):
   num_steps, gamma = 40, 0.9
   records, steps = _simulate(num_steps, seed=3)
   at = {(r["t"], r["e"]): r for k, r in records.items() if not isinstance(k, tuple)}
-  batch = jax.tree_util.tree_map(np.asarray, jax.jit(replay.sample, static_argnums=(2, 3, 4))(
-      _fill(steps), jax.random.key(2), 600, gamma, n_step))
+  batch = jax.tree_util.tree_map(
+    np.asarray, jax.jit(replay.sample, static_argnums=(2, 3, 4))(_fill(steps), jax.random.key(2), 600, gamma, n_step)
+  )
   horizons = set()
   for i in range(600):
     rec = records[int(batch.obs["physical"][i, 0])]
@@ -208,11 +224,20 @@ def _random_buffer(num_envs, steps=30, capacity=16):
   example = dict(physical=np.zeros(3, np.float32), laser=np.zeros((STACK, 5), np.float32))
   buf, insert = replay.init(capacity, num_envs, example), jax.jit(replay.insert)
   for _ in range(steps):
-    buf = insert(buf, replay.StepData(
-        obs=dict(physical=rng.normal(size=(num_envs, 3)).astype(np.float32),
-                 laser=rng.normal(size=(num_envs, STACK, 5)).astype(np.float32)),
-        action=rng.uniform(-1, 1, (num_envs, 2)), reward=rng.normal(size=num_envs),
-        done=rng.random(num_envs) < 0.1, truncation=rng.random(num_envs) < 0.1, is_first=rng.random(num_envs) < 0.2))
+    buf = insert(
+      buf,
+      replay.StepData(
+        obs=dict(
+          physical=rng.normal(size=(num_envs, 3)).astype(np.float32),
+          laser=rng.normal(size=(num_envs, STACK, 5)).astype(np.float32),
+        ),
+        action=rng.uniform(-1, 1, (num_envs, 2)),
+        reward=rng.normal(size=num_envs),
+        done=rng.random(num_envs) < 0.1,
+        truncation=rng.random(num_envs) < 0.1,
+        is_first=rng.random(num_envs) < 0.2,
+      ),
+    )
   return buf
 
 
@@ -225,10 +250,22 @@ def test_stratified_sample_of_env_shards_is_a_slice_of_the_whole_minibatch(num_e
   assert float(whole.weight.sum()) > 0
   for shards in shard_counts:
     per = num_envs // shards
-    parts = [sample(
-        dataclasses.replace(buf, **{f: jax.tree_util.tree_map(lambda x: x[:, d * per:(d + 1) * per], getattr(buf, f))
-                                    for f in ("frames", "action", "reward", "done", "truncation", "is_first")}),
-        key, batch_size=batch_size, shard=d, num_shards=shards) for d in range(shards)]
+    parts = [
+      sample(
+        dataclasses.replace(
+          buf,
+          **{
+            f: jax.tree_util.tree_map(lambda x: x[:, d * per : (d + 1) * per], getattr(buf, f))
+            for f in ("frames", "action", "reward", "done", "truncation", "is_first")
+          },
+        ),
+        key,
+        batch_size=batch_size,
+        shard=d,
+        num_shards=shards,
+      )
+      for d in range(shards)
+    ]
     joined = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
     jax.tree_util.tree_map(np.testing.assert_array_equal, joined, whole)
   with pytest.raises(ValueError, match="must divide both batch_size"):
@@ -243,8 +280,9 @@ def test_cannot_sample_empty_gives_zero_weight():
 
 
 def test_dtypes_kept_and_size_budget():
-  example = dict(physical=np.zeros(10, np.float32), laser=np.zeros((4, 19), np.float32),
-                 camera=np.zeros((4, 64, 64, 3), np.uint8))
+  example = dict(
+    physical=np.zeros(10, np.float32), laser=np.zeros((4, 19), np.float32), camera=np.zeros((4, 64, 64, 3), np.uint8)
+  )
   buf = replay.init(8, 2, example)
   assert buf.frames["camera"].dtype == jnp.uint8
   assert buf.frames["camera"].shape == (8, 2, 64, 64, 3)
@@ -252,9 +290,14 @@ def test_dtypes_kept_and_size_budget():
   assert buf.done.dtype == jnp.bool_
   assert replay.bytes_per_transition(buf) <= 13000
   assert replay.bytes_per_transition(buf) == 64 * 64 * 3 + 19 * 4 + 10 * 4 + 2 * 4 + 4 + 3 + 4  # + episode index
-  step = replay.StepData(obs={k: np.stack([v, v]) for k, v in example.items()},
-                         action=np.zeros((2, 2)), reward=np.zeros(2), done=np.zeros(2),
-                         truncation=np.zeros(2), is_first=np.ones(2))
+  step = replay.StepData(
+    obs={k: np.stack([v, v]) for k, v in example.items()},
+    action=np.zeros((2, 2)),
+    reward=np.zeros(2),
+    done=np.zeros(2),
+    truncation=np.zeros(2),
+    is_first=np.ones(2),
+  )
   buf = replay.insert(buf, step)
   sampled = replay.sample(buf, jax.random.key(0), 3)
   assert sampled.obs["camera"].dtype == jnp.uint8 and sampled.obs["camera"].shape == (3, 4, 64, 64, 3)

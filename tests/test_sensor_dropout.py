@@ -13,7 +13,7 @@ from mjx_racer.learn import sensor_dropout as sd
 @pytest.mark.parametrize("m", [1, 2, 3, 4])
 def test_table_is_every_nonempty_subset_once(m):
   table = sd.dropping_configs(m)
-  assert table.shape == (2 ** m - 1, m) and table.dtype == bool
+  assert table.shape == (2**m - 1, m) and table.dtype == bool
   rows = {tuple(r) for r in table}
   expected = {c for c in itertools.product([False, True], repeat=m) if any(c)}
   assert rows == expected
@@ -57,12 +57,15 @@ def test_full_subset_probabilities_with_empty_entry():
     sd.config_probs(2, [0.1, 0.4, 0.25, 0.25])
 
 
-@pytest.mark.parametrize("bad,match", [
+@pytest.mark.parametrize(
+  "bad,match",
+  [
     ([0.5, 0.5], "entries"),
     ([0.5, 0.6, -0.1], "non-negative"),
     ([0.5, 0.5, np.nan], "finite"),
     ([0.3, 0.3, 0.3], "sum to 1"),
-])
+  ],
+)
 def test_validation_errors(bad, match):
   with pytest.raises(ValueError, match=match):
     sd.config_probs(2, bad)

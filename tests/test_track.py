@@ -14,193 +14,205 @@ R = 60.0
 
 
 def circle(radius=R, n=72, width=10.0, name="circle"):
-    th = 2 * np.pi * np.arange(n) / n
-    return {"name": name, "width": width, "points": np.stack([radius * np.cos(th), radius * np.sin(th)], -1).tolist()}
+  th = 2 * np.pi * np.arange(n) / n
+  return {"name": name, "width": width, "points": np.stack([radius * np.cos(th), radius * np.sin(th)], -1).tolist()}
 
 
 def c_shape(width):
-    """A 'C': outer arc r=100 (CCW, 20..340 deg), cap r=20, inner arc r=60 (CW), cap r=20.
+  """A 'C': outer arc r=100 (CCW, 20..340 deg), cap r=20, inner arc r=60 (CW), cap r=20.
 
-    The centerline's two cap ends are 14.7 m apart, so for width >= ~15 m their
-    boundaries overlap while every corner radius (>= 20 m) stays above half the width.
-    """
-    pts = [100 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(20, 341, 10))]
-    c = 80 * np.array([np.cos(np.radians(340)), np.sin(np.radians(340))])
-    pts += [c + 20 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(340 + 30, 520, 30))]
-    pts += [60 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(340, 19, -10))]
-    c = 80 * np.array([np.cos(np.radians(20)), np.sin(np.radians(20))])
-    pts += [c + 20 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(200 + 30, 380, 30))]
-    return {"name": "c-shape", "width": width, "points": np.round(pts, 4).tolist()}
+  The centerline's two cap ends are 14.7 m apart, so for width >= ~15 m their
+  boundaries overlap while every corner radius (>= 20 m) stays above half the width.
+  """
+  pts = [100 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(20, 341, 10))]
+  c = 80 * np.array([np.cos(np.radians(340)), np.sin(np.radians(340))])
+  pts += [c + 20 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(340 + 30, 520, 30))]
+  pts += [60 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(340, 19, -10))]
+  c = 80 * np.array([np.cos(np.radians(20)), np.sin(np.radians(20))])
+  pts += [c + 20 * np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(200 + 30, 380, 30))]
+  return {"name": "c-shape", "width": width, "points": np.round(pts, 4).tolist()}
 
 
 def figure_eight():
-    th = 2 * np.pi * np.arange(40) / 40
-    return {"name": "eight", "width": 5.0, "points": np.stack([100 * np.sin(th), 50 * np.sin(2 * th)], -1).tolist()}
+  th = 2 * np.pi * np.arange(40) / 40
+  return {"name": "eight", "width": 5.0, "points": np.stack([100 * np.sin(th), 50 * np.sin(2 * th)], -1).tolist()}
 
 
 # --- projection -----------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def circle_track():
-    return load_track(circle())
+  return load_track(circle())
 
 
 def test_circle_geometry(circle_track):
-    t = circle_track
-    assert t.length == pytest.approx(2 * np.pi * R, rel=1e-5)
-    assert t.min_radius == pytest.approx(R, rel=1e-3)
-    np.testing.assert_allclose(np.linalg.norm(t.xy, axis=1), R, atol=1e-3)
-    np.testing.assert_allclose(t.curvature, 1.0 / R, rtol=1e-3)  # CCW: turning left
-    np.testing.assert_allclose(np.diff(t.s), t.ds, rtol=1e-9)
+  t = circle_track
+  assert t.length == pytest.approx(2 * np.pi * R, rel=1e-5)
+  assert t.min_radius == pytest.approx(R, rel=1e-3)
+  np.testing.assert_allclose(np.linalg.norm(t.xy, axis=1), R, atol=1e-3)
+  np.testing.assert_allclose(t.curvature, 1.0 / R, rtol=1e-3)  # CCW: turning left
+  np.testing.assert_allclose(np.diff(t.s), t.ds, rtol=1e-9)
 
 
 def test_projection_is_exact_on_a_circle(circle_track):
-    """For a CCW circle: s = R * angle, lateral (+ left = inward) = R - r, tangent = angle + 90 deg."""
-    rng = np.random.default_rng(0)
-    angle = rng.uniform(0.0, 2 * np.pi, 300)
-    r = R + rng.uniform(-5.0, 5.0, 300)
-    pos = np.stack([r * np.cos(angle), r * np.sin(angle)], -1)
-    s, lateral, heading = (np.asarray(x, np.float64) for x in
-                           jax.jit(jax.vmap(make_projector(circle_track)))(jnp.asarray(pos, jnp.float32))[:3])
-    ds = (s - R * angle + 0.5 * circle_track.length) % circle_track.length - 0.5 * circle_track.length
-    assert np.abs(ds).max() < 2e-3 * R / 60 + 1e-3
-    np.testing.assert_allclose(lateral, R - r, atol=2e-3)
-    dh = (heading - angle - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi
-    assert np.abs(dh).max() < 1e-4
+  """For a CCW circle: s = R * angle, lateral (+ left = inward) = R - r, tangent = angle + 90 deg."""
+  rng = np.random.default_rng(0)
+  angle = rng.uniform(0.0, 2 * np.pi, 300)
+  r = R + rng.uniform(-5.0, 5.0, 300)
+  pos = np.stack([r * np.cos(angle), r * np.sin(angle)], -1)
+  s, lateral, heading = (
+    np.asarray(x, np.float64)
+    for x in jax.jit(jax.vmap(make_projector(circle_track)))(jnp.asarray(pos, jnp.float32))[:3]
+  )
+  ds = (s - R * angle + 0.5 * circle_track.length) % circle_track.length - 0.5 * circle_track.length
+  assert np.abs(ds).max() < 2e-3 * R / 60 + 1e-3
+  np.testing.assert_allclose(lateral, R - r, atol=2e-3)
+  dh = (heading - angle - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi
+  assert np.abs(dh).max() < 1e-4
 
 
 @pytest.mark.parametrize("name", ["tiny", "oval"])
 def test_projection_round_trip(name):
-    """Any on-track point equals centerline(s) + lateral * normal(s), and the tangent is the heading there."""
-    track = load_track(name)
-    rng = np.random.default_rng(1)
-    i = rng.integers(0, len(track.s), 200)
-    frac = rng.uniform(0.0, 1.0, 200)  # between samples, so the projection must interpolate
-    j = (i + 1) % len(track.s)
-    base = track.xy[i] + frac[:, None] * (track.xy[j] - track.xy[i])
-    lat = rng.uniform(-0.5, 0.5, 200) * track.width
-    nrm = track.normal[i]
-    pos = base + lat[:, None] * nrm
-    s, lateral, heading = (np.asarray(x, np.float64) for x in
-                           jax.jit(jax.vmap(make_projector(track)))(jnp.asarray(pos, jnp.float32))[:3])
-    expect_s = track.s[i] + frac * track.ds
-    err_s = (s - expect_s + 0.5 * track.length) % track.length - 0.5 * track.length
-    chord_err = track.ds ** 2 * np.abs(track.curvature).max() + 0.01  # linear interpolation between samples
-    assert np.abs(err_s).max() < 0.05 + chord_err * 5
-    np.testing.assert_allclose(lateral, lat, atol=chord_err + 0.02)
-    turn = (track.heading[j] - track.heading[i] + np.pi) % (2 * np.pi) - np.pi
-    dh = (heading - track.heading[i] - frac * turn + np.pi) % (2 * np.pi) - np.pi
-    assert np.abs(dh).max() < 0.03  # osculating-circle approximation where the curvature varies
+  """Any on-track point equals centerline(s) + lateral * normal(s), and the tangent is the heading there."""
+  track = load_track(name)
+  rng = np.random.default_rng(1)
+  i = rng.integers(0, len(track.s), 200)
+  frac = rng.uniform(0.0, 1.0, 200)  # between samples, so the projection must interpolate
+  j = (i + 1) % len(track.s)
+  base = track.xy[i] + frac[:, None] * (track.xy[j] - track.xy[i])
+  lat = rng.uniform(-0.5, 0.5, 200) * track.width
+  nrm = track.normal[i]
+  pos = base + lat[:, None] * nrm
+  s, lateral, heading = (
+    np.asarray(x, np.float64) for x in jax.jit(jax.vmap(make_projector(track)))(jnp.asarray(pos, jnp.float32))[:3]
+  )
+  expect_s = track.s[i] + frac * track.ds
+  err_s = (s - expect_s + 0.5 * track.length) % track.length - 0.5 * track.length
+  chord_err = track.ds**2 * np.abs(track.curvature).max() + 0.01  # linear interpolation between samples
+  assert np.abs(err_s).max() < 0.05 + chord_err * 5
+  np.testing.assert_allclose(lateral, lat, atol=chord_err + 0.02)
+  turn = (track.heading[j] - track.heading[i] + np.pi) % (2 * np.pi) - np.pi
+  dh = (heading - track.heading[i] - frac * turn + np.pi) % (2 * np.pi) - np.pi
+  assert np.abs(dh).max() < 0.03  # osculating-circle approximation where the curvature varies
 
 
 # --- loading --------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", shipped_tracks())
 def test_shipped_tracks_load_by_name_and_path(name, tmp_path):
-    track = load_track(name)
-    assert isinstance(track, Track) and track.name == name and track.length > 100
-    assert track.min_radius > 0.5 * track.width
-    again = load_track(track.source)
-    np.testing.assert_array_equal(again.xy, track.xy)
-    copy = tmp_path / "copy.json"
-    copy.write_text(json.dumps(track.to_json()))
-    np.testing.assert_allclose(load_track(copy).xy, track.xy, atol=1e-9)
-    assert load_track(track) is track
+  track = load_track(name)
+  assert isinstance(track, Track) and track.name == name and track.length > 100
+  assert track.min_radius > 0.5 * track.width
+  again = load_track(track.source)
+  np.testing.assert_array_equal(again.xy, track.xy)
+  copy = tmp_path / "copy.json"
+  copy.write_text(json.dumps(track.to_json()))
+  np.testing.assert_allclose(load_track(copy).xy, track.xy, atol=1e-9)
+  assert load_track(track) is track
 
 
 def test_shipped_names_include_the_four_tracks():
-    assert {"tiny", "oval", "training", "testing"} <= set(shipped_tracks())
+  assert {"tiny", "oval", "training", "testing"} <= set(shipped_tracks())
 
 
 def test_widest_allowed_width_loads():
-    assert load_track(circle(radius=200.0, width=MAX_WIDTH)).width == MAX_WIDTH
-    assert load_track(c_shape(8.0)).width == 8.0  # the C itself is fine when narrow
+  assert load_track(circle(radius=200.0, width=MAX_WIDTH)).width == MAX_WIDTH
+  assert load_track(c_shape(8.0)).width == 8.0  # the C itself is fine when narrow
 
 
 # --- bad input ------------------------------------------------------------------------------
 
+
 def _with(**changes):
-    data = json.loads(json.dumps(circle()))
-    for k, v in changes.items():
-        if v is _DROP:
-            del data[k]
-        else:
-            data[k] = v
-    return json.dumps(data)
+  data = json.loads(json.dumps(circle()))
+  for k, v in changes.items():
+    if v is _DROP:
+      del data[k]
+    else:
+      data[k] = v
+  return json.dumps(data)
 
 
 _DROP = object()
 _PTS = circle()["points"]
 
 BAD_FILES = {
-    # id: (file text, field the message must name or None, words the message must contain)
-    "not_json": ('{"name": "x", "width": 10, points: []}', None, "JSON"),
-    "truncated_json": ('{"name": "x", "width": 10, "points": [[0, 0], [1', None, "JSON"),
-    "empty_file": ("", None, "empty"),
-    "whitespace_file": ("  \n", None, "empty"),
-    "top_level_list": (json.dumps(_PTS), None, "object"),
-    "top_level_string": ('"tiny"', None, "object"),
-    "missing_name": (_with(name=_DROP), "name", "missing"),
-    "missing_width": (_with(width=_DROP), "width", "missing"),
-    "missing_points": (_with(points=_DROP), "points", "missing"),
-    "name_not_str": (_with(name=7), "name", "string"),
-    "name_empty": (_with(name=" "), "name", "string"),
-    "width_string": (_with(width="10"), "width", "number"),
-    "width_bool": (_with(width=True), "width", "number"),
-    "width_null": (_with(width=None), "width", "number"),
-    "width_zero": (_with(width=0), "width", "(0, 50]"),
-    "width_negative": (_with(width=-3.0), "width", "(0, 50]"),
-    "width_too_big": (_with(width=50.5), "width", "(0, 50]"),
-    "width_nan": (_with(width=float("nan")), "width", "width"),
-    "width_infinite": (_with(width=float("inf")), "width", "width"),
-    "points_not_list": (_with(points="0,0 1,1"), "points", "list"),
-    "points_object": (_with(points={"x": [0, 1]}), "points", "list"),
-    "point_not_pair": (_with(points=_PTS[:5] + [[1.0, 2.0, 3.0]] + _PTS[6:]), "points[5]", "pair"),
-    "point_scalar": (_with(points=[5.0] + _PTS[1:]), "points[0]", "pair"),
-    "coordinate_string": (_with(points=_PTS[:3] + [["1", 2.0]] + _PTS[4:]), "points[3]", "number"),
-    "coordinate_bool": (_with(points=_PTS[:3] + [[True, 2.0]] + _PTS[4:]), "points[3]", "number"),
-    "coordinate_null": (_with(points=_PTS[:3] + [[None, 2.0]] + _PTS[4:]), "points[3]", "number"),
-    "coordinate_nan": (_with(points=_PTS[:2] + [[float("nan"), 0.0]] + _PTS[3:]), "points[2]", "non-finite"),
-    "coordinate_infinity": (_with(points=_PTS[:2] + [[0.0, float("-inf")]] + _PTS[3:]), "points[2]", "non-finite"),
-    "coordinate_absurd": (_with(points=_PTS[:2] + [[1e9, 0.0]] + _PTS[3:]), "points[2]", "absurd"),
-    "three_points": (_with(points=[[0, 0], [10, 0], [10, 10]]), "points", "at least 4 distinct"),
-    "no_points": (_with(points=[]), "points", "at least 4 distinct"),
-    "repeated_points": (_with(points=[[0, 0], [0, 0], [10, 0], [10, 10], [10, 10], [0, 0]]), "points",
-                        "at least 4 distinct"),
-    "back_and_forth": (_with(points=[[0, 0], [50, 0], [0, 0], [50, 0]]), "points", "at least 4 distinct"),
-    "figure_eight": (json.dumps(figure_eight()), "points", "self-intersecting"),
-    "width_too_large_for_corner": (_with(points=load_track("tiny").points.tolist(), width=32.0), "width",
-                                   "too large for the corner"),
-    "parts_too_close": (json.dumps(c_shape(20.0)), "width", "too close"),
+  # id: (file text, field the message must name or None, words the message must contain)
+  "not_json": ('{"name": "x", "width": 10, points: []}', None, "JSON"),
+  "truncated_json": ('{"name": "x", "width": 10, "points": [[0, 0], [1', None, "JSON"),
+  "empty_file": ("", None, "empty"),
+  "whitespace_file": ("  \n", None, "empty"),
+  "top_level_list": (json.dumps(_PTS), None, "object"),
+  "top_level_string": ('"tiny"', None, "object"),
+  "missing_name": (_with(name=_DROP), "name", "missing"),
+  "missing_width": (_with(width=_DROP), "width", "missing"),
+  "missing_points": (_with(points=_DROP), "points", "missing"),
+  "name_not_str": (_with(name=7), "name", "string"),
+  "name_empty": (_with(name=" "), "name", "string"),
+  "width_string": (_with(width="10"), "width", "number"),
+  "width_bool": (_with(width=True), "width", "number"),
+  "width_null": (_with(width=None), "width", "number"),
+  "width_zero": (_with(width=0), "width", "(0, 50]"),
+  "width_negative": (_with(width=-3.0), "width", "(0, 50]"),
+  "width_too_big": (_with(width=50.5), "width", "(0, 50]"),
+  "width_nan": (_with(width=float("nan")), "width", "width"),
+  "width_infinite": (_with(width=float("inf")), "width", "width"),
+  "points_not_list": (_with(points="0,0 1,1"), "points", "list"),
+  "points_object": (_with(points={"x": [0, 1]}), "points", "list"),
+  "point_not_pair": (_with(points=_PTS[:5] + [[1.0, 2.0, 3.0]] + _PTS[6:]), "points[5]", "pair"),
+  "point_scalar": (_with(points=[5.0] + _PTS[1:]), "points[0]", "pair"),
+  "coordinate_string": (_with(points=_PTS[:3] + [["1", 2.0]] + _PTS[4:]), "points[3]", "number"),
+  "coordinate_bool": (_with(points=_PTS[:3] + [[True, 2.0]] + _PTS[4:]), "points[3]", "number"),
+  "coordinate_null": (_with(points=_PTS[:3] + [[None, 2.0]] + _PTS[4:]), "points[3]", "number"),
+  "coordinate_nan": (_with(points=_PTS[:2] + [[float("nan"), 0.0]] + _PTS[3:]), "points[2]", "non-finite"),
+  "coordinate_infinity": (_with(points=_PTS[:2] + [[0.0, float("-inf")]] + _PTS[3:]), "points[2]", "non-finite"),
+  "coordinate_absurd": (_with(points=_PTS[:2] + [[1e9, 0.0]] + _PTS[3:]), "points[2]", "absurd"),
+  "three_points": (_with(points=[[0, 0], [10, 0], [10, 10]]), "points", "at least 4 distinct"),
+  "no_points": (_with(points=[]), "points", "at least 4 distinct"),
+  "repeated_points": (
+    _with(points=[[0, 0], [0, 0], [10, 0], [10, 10], [10, 10], [0, 0]]),
+    "points",
+    "at least 4 distinct",
+  ),
+  "back_and_forth": (_with(points=[[0, 0], [50, 0], [0, 0], [50, 0]]), "points", "at least 4 distinct"),
+  "figure_eight": (json.dumps(figure_eight()), "points", "self-intersecting"),
+  "width_too_large_for_corner": (
+    _with(points=load_track("tiny").points.tolist(), width=32.0),
+    "width",
+    "too large for the corner",
+  ),
+  "parts_too_close": (json.dumps(c_shape(20.0)), "width", "too close"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(BAD_FILES))
 def test_bad_track_file_gives_clear_error(case, tmp_path):
-    text, field, words = BAD_FILES[case]
-    path = tmp_path / f"{case}.json"
-    path.write_text(text)
-    with pytest.raises(TrackError) as err:
-        load_track(str(path))
-    msg = str(err.value)
-    assert isinstance(err.value, ValueError)
-    assert str(path) in msg, f"message does not name the file: {msg}"
-    if field is not None:
-        assert f"'{field}'" in msg, f"message does not name field {field!r}: {msg}"
-    assert words.lower() in msg.lower(), f"message does not say {words!r}: {msg}"
-    assert "\n" not in msg, "one line"
+  text, field, words = BAD_FILES[case]
+  path = tmp_path / f"{case}.json"
+  path.write_text(text)
+  with pytest.raises(TrackError) as err:
+    load_track(str(path))
+  msg = str(err.value)
+  assert isinstance(err.value, ValueError)
+  assert str(path) in msg, f"message does not name the file: {msg}"
+  if field is not None:
+    assert f"'{field}'" in msg, f"message does not name field {field!r}: {msg}"
+  assert words.lower() in msg.lower(), f"message does not say {words!r}: {msg}"
+  assert "\n" not in msg, "one line"
 
 
 def test_bad_dict_and_missing_file_and_unreadable_file(tmp_path):
-    with pytest.raises(TrackError, match="'width'"):
-        load_track(dict(circle(), width="wide"))
-    with pytest.raises(TrackError, match="no such file or shipped track.*tiny"):
-        load_track("no_such_track")
-    with pytest.raises(TrackError, match="no such file"):
-        load_track(tmp_path / "missing.json")
-    binary = tmp_path / "binary.json"
-    binary.write_bytes(b"\xff\xfe\x00garbage")
-    with pytest.raises(TrackError, match="binary.json"):
-        load_track(binary)
-    with pytest.raises(TrackError, match="no such file"):
-        load_track(tmp_path)  # a directory
+  with pytest.raises(TrackError, match="'width'"):
+    load_track(dict(circle(), width="wide"))
+  with pytest.raises(TrackError, match="no such file or shipped track.*tiny"):
+    load_track("no_such_track")
+  with pytest.raises(TrackError, match="no such file"):
+    load_track(tmp_path / "missing.json")
+  binary = tmp_path / "binary.json"
+  binary.write_bytes(b"\xff\xfe\x00garbage")
+  with pytest.raises(TrackError, match="binary.json"):
+    load_track(binary)
+  with pytest.raises(TrackError, match="no such file"):
+    load_track(tmp_path)  # a directory

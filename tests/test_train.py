@@ -23,8 +23,7 @@ from mjx_racer.sim.track import load_track
 TIMING = ("wall_time_s", "steps_per_s")
 TRACK = load_track("tiny").to_json()
 # The smoke preset's device-side settings with a short run: every test below shares ONE compile.
-SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600,
-                            checkpoint_every=1_600)
+SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
 
 
 def _rows(run_dir):
@@ -46,11 +45,13 @@ def _random_eval_return(config, seed=0):
   """Return of the evaluation episode driven by uniform random actions (step t's from fold_in(key, t))."""
   trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   env = trainer.eval_env
-  act = lambda key, state: jax.random.uniform(jax.random.fold_in(key, state.pipeline_state.steps), (2,),
-                                              minval=-1.0, maxval=1.0)
+  act = lambda key, state: jax.random.uniform(
+    jax.random.fold_in(key, state.pipeline_state.steps), (2,), minval=-1.0, maxval=1.0
+  )
   episode = rollout.make_rollout(env, act)
-  final = lambda: rollout.run(episode.step, jax.random.PRNGKey(seed), episode.start(env.reset(jax.random.PRNGKey(0))),
-                              config.eval_max_steps)[0]
+  final = lambda: rollout.run(
+    episode.step, jax.random.PRNGKey(seed), episode.start(env.reset(jax.random.PRNGKey(0))), config.eval_max_steps
+  )[0]
   return float(jax.jit(final)().ret)
 
 
@@ -96,6 +97,7 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
 
 def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, capsys):
   from mjx_racer.evaluation.policy import load_policy
+
   run_dir, _ = _train(tmp_path, "best", record=config_lib.run_record(SHORT, TRACK, "smoke"))
   evals = [(float(r["eval_return"]), int(r["env_steps"])) for r in _rows(run_dir) if r["eval_return"] != ""]
   assert len(evals) == 2
@@ -115,8 +117,9 @@ def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, caps
   assert run_folder.read_run(str(tmp_path / "never"))[:2] == (never, TRACK)
 
 
-def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episode_lapped(tmp_path, monkeypatch,
-                                                                                          capsys):
+def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episode_lapped(
+  tmp_path, monkeypatch, capsys
+):
   """The real loop and trainer; only the evaluation's eval_lapped is set (the tiny track's short runs
   never lap): from the second evaluation on it reports every episode lapped, so the run stops there."""
   config = dataclasses.replace(SHORT, steps=4_800, stop_when_lapped=True)
@@ -159,8 +162,9 @@ def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
 def test_best_keeper_ranks_laps_before_return(tmp_path):
   meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
   keeper = run_folder.BestKeeper(str(tmp_path), meta, 1, resume=False)
-  add = lambda ret, laps, w, steps: keeper.add({"eval_return": np.array([ret]), "eval_laps": np.array([laps])},
-                                               {"w": np.array([[w]], np.float32)}, steps)
+  add = lambda ret, laps, w, steps: keeper.add(
+    {"eval_return": np.array([ret]), "eval_laps": np.array([laps])}, {"w": np.array([[w]], np.float32)}, steps
+  )
   add(9_000.0, 0.0, 1, 100)
   add(8_000.0, 1.0, 2, 200)  # a lap with a lower return wins
   add(9_500.0, 0.0, 3, 300)  # a higher return without a lap does not
@@ -204,8 +208,15 @@ def test_brake_exploration_replaces_the_accelerator_at_its_rate():
 
 
 def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
-  config = dataclasses.replace(SHORT, num_envs=8000, brake_prob=0.4, brake_anneal=True, noise_start=0.8,
-                               noise_end=0.0, noise_decay_steps=8000 * 100)
+  config = dataclasses.replace(
+    SHORT,
+    num_envs=8000,
+    brake_prob=0.4,
+    brake_anneal=True,
+    noise_start=0.8,
+    noise_end=0.0,
+    noise_decay_steps=8000 * 100,
+  )
   zeros = jnp.zeros((8000, 2))
   for t, rate in ((0, 0.4), (50, 0.2), (100, 0.0), (150, 0.0)):  # scale 0.8, 0.4, 0, 0 (after the decay)
     brake = np.asarray(acting.make_draws(config, zeros, t, jax.random.PRNGKey(t)).brake)
@@ -214,9 +225,16 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
   assert abs(np.asarray(acting.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
 
 
-@pytest.mark.parametrize("field, value", [("brake_anneal", True), ("eval_episodes", 8), ("lr_decay_updates", 500),
-                                          ("simultaneous_updates", True),
-                                          ("stop_when_lapped", True)])
+@pytest.mark.parametrize(
+  "field, value",
+  [
+    ("brake_anneal", True),
+    ("eval_episodes", 8),
+    ("lr_decay_updates", 500),
+    ("simultaneous_updates", True),
+    ("stop_when_lapped", True),
+  ],
+)
 def test_later_fields_are_recorded_only_when_set(field, value):
   where = (lambda d: d["agent"]) if field in config_lib.AGENT_FIELDS else (lambda d: d)
   record = config_lib.to_dict(config_lib.SMOKE)
@@ -229,6 +247,7 @@ def test_later_fields_are_recorded_only_when_set(field, value):
 
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
   from mjx_racer.sim.env import make_env
+
   config = dataclasses.replace(SHORT, eval_episodes=3)
   trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   random_env = make_env(load_track(TRACK), config.sensors, **config_lib.eval_env_options(config, random_start=True))
@@ -238,7 +257,9 @@ def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics()
   fixed = np.asarray(trainer.eval_env.reset(jax.random.PRNGKey(0)).pipeline_state.data.qpos[:2])
   np.testing.assert_array_equal(xy[0], fixed)
   assert np.linalg.norm(xy[1] - xy[0]) > 1.0 and np.linalg.norm(xy[2] - xy[1]) > 1.0 and np.all(speed == 0)
-  train_state = jax.tree_util.tree_map(lambda x: x[0], trainer.init(jax.random.split(jax.random.PRNGKey(0), 1)).train_state)
+  train_state = jax.tree_util.tree_map(
+    lambda x: x[0], trainer.init(jax.random.split(jax.random.PRNGKey(0), 1)).train_state
+  )
   per_episode = jax.device_get(jax.jit(evaluate.episodes)(train_state))
   summary = jax.device_get(jax.jit(evaluate)(train_state))
   assert per_episode["eval_progress"].shape == (3,)
@@ -251,8 +272,11 @@ def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics()
 
 
 def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
-  out = dict(eval_return=jnp.array([1.0, 2.0, 6.0]), eval_laps=jnp.array([1.0, 0.0, 1.0]),
-             eval_lap_time=jnp.array([150.0, 0.0, 170.0]))
+  out = dict(
+    eval_return=jnp.array([1.0, 2.0, 6.0]),
+    eval_laps=jnp.array([1.0, 0.0, 1.0]),
+    eval_lap_time=jnp.array([150.0, 0.0, 170.0]),
+  )
   means = jax.device_get(evaluator.episode_means(out))
   assert means["eval_return"] == 3.0 and means["eval_laps"] == pytest.approx(2 / 3)
   assert means["eval_lap_time"] == 160.0
@@ -260,18 +284,35 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
   assert float(evaluator.episode_means(none)["eval_lap_time"]) == 0.0
 
 
-@pytest.mark.parametrize("overrides, field", [
-    (dict(brake_anneal=1), "brake_anneal"), (dict(brake_anneal=True, noise_start=0.0), "brake_anneal"),
-    (dict(steps=0), "steps"), (dict(num_envs=0), "num_envs"), (dict(batch_size=100_000), "batch_size"),
-    (dict(algo="ppo"), "algo"), (dict(dropout="block"), "dropout"), (dict(dropout_probs=(0.5, 0.5)), "dropout_probs"),
-    (dict(sensors="physical,sonar"), "sensor"), (dict(updates_per_step=0), "updates_per_step"),
-    (dict(aux_weight=0.5, dropout="none"), "aux_weight"), (dict(warmup_steps=10**9), "warmup_steps"),
-    (dict(buffer_capacity=8), "buffer_capacity"), (dict(seeds=0), "seeds"), (dict(n_step=0), "n_step"),
-    (dict(brake_prob=1.5), "brake_prob"), (dict(start_speed_max=90.0), "start_speed_max"),
-    (dict(grad_clip=-1.0), "grad_clip"), (dict(eval_episodes=0), "eval_episodes"),
-    (dict(lr_decay_updates=-1), "lr_decay_updates"), (dict(simultaneous_updates=1), "simultaneous_updates"),
-    (dict(stop_when_lapped=1), "stop_when_lapped"), (dict(stop_when_lapped=True, eval_every=0), "stop_when_lapped"),
-    (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates")])
+@pytest.mark.parametrize(
+  "overrides, field",
+  [
+    (dict(brake_anneal=1), "brake_anneal"),
+    (dict(brake_anneal=True, noise_start=0.0), "brake_anneal"),
+    (dict(steps=0), "steps"),
+    (dict(num_envs=0), "num_envs"),
+    (dict(batch_size=100_000), "batch_size"),
+    (dict(algo="ppo"), "algo"),
+    (dict(dropout="block"), "dropout"),
+    (dict(dropout_probs=(0.5, 0.5)), "dropout_probs"),
+    (dict(sensors="physical,sonar"), "sensor"),
+    (dict(updates_per_step=0), "updates_per_step"),
+    (dict(aux_weight=0.5, dropout="none"), "aux_weight"),
+    (dict(warmup_steps=10**9), "warmup_steps"),
+    (dict(buffer_capacity=8), "buffer_capacity"),
+    (dict(seeds=0), "seeds"),
+    (dict(n_step=0), "n_step"),
+    (dict(brake_prob=1.5), "brake_prob"),
+    (dict(start_speed_max=90.0), "start_speed_max"),
+    (dict(grad_clip=-1.0), "grad_clip"),
+    (dict(eval_episodes=0), "eval_episodes"),
+    (dict(lr_decay_updates=-1), "lr_decay_updates"),
+    (dict(simultaneous_updates=1), "simultaneous_updates"),
+    (dict(stop_when_lapped=1), "stop_when_lapped"),
+    (dict(stop_when_lapped=True, eval_every=0), "stop_when_lapped"),
+    (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates"),
+  ],
+)
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
     config_lib.resolve("smoke", **overrides)
@@ -299,9 +340,26 @@ def test_presets_validate_and_record_round_trips():
 
 def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   from mjx_racer import cli
-  args = cli.build_parser().parse_args(["train", "--config", "smoke", "--twin-critic", "--target-noise", "0.2",
-                                        "--target-batch-stats", "--asynchronous", "--brake-anneal",
-                                        "--eval-episodes", "4", "--eval-every", "800", "--out", str(tmp_path / "r")])
+
+  args = cli.build_parser().parse_args(
+    [
+      "train",
+      "--config",
+      "smoke",
+      "--twin-critic",
+      "--target-noise",
+      "0.2",
+      "--target-batch-stats",
+      "--asynchronous",
+      "--brake-anneal",
+      "--eval-episodes",
+      "4",
+      "--eval-every",
+      "800",
+      "--out",
+      str(tmp_path / "r"),
+    ]
+  )
   config = train_cli.resolve_args(args)[0]
   assert config.eval_episodes == 4 and config.eval_every == 800
   assert config.agent.twin_critic is True and config.agent.target_noise == 0.2
@@ -310,13 +368,17 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   assert train_cli.resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
 
 
-@pytest.mark.parametrize("argv, needle", [
+@pytest.mark.parametrize(
+  "argv, needle",
+  [
     (["--config", "smoke", "--num-envs", "0"], "num_envs"),
     (["--config", "smoke", "--sensors", "physical,sonar"], "sonar"),
     (["--config", "smoke", "--n-step", "0"], "n_step"),
     (["--config", "smoke", "--brake-prob", "1.5"], "brake_prob"),
     (["--config", "smoke", "--algo", "naf", "--twin-critic"], "DDPG options"),
-    (["--resume", "/nonexistent/run"], "config.json")])
+    (["--resume", "/nonexistent/run"], "config.json"),
+  ],
+)
 def test_cli_errors_exit_2_with_one_line(tmp_path, argv, needle):
   cmd = [sys.executable, "-m", "mjx_racer.cli", "train", "--out", str(tmp_path / "r")] + argv
   if "--resume" in argv:

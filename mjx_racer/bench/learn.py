@@ -31,166 +31,251 @@ LEARN_ROUNDS = 2
 
 
 class FlatObsWrapper(Wrapper):
-    """Concatenates the dict observation into one float vector (what brax's trainers expect)."""
+  """Concatenates the dict observation into one float vector (what brax's trainers expect)."""
 
-    def reset(self, rng):
-        state = self.env.reset(rng)
-        return state.replace(obs=self._flat(state.obs))
+  def reset(self, rng):
+    state = self.env.reset(rng)
+    return state.replace(obs=self._flat(state.obs))
 
-    def step(self, state, action):
-        state = self.env.step(state, action)
-        return state.replace(obs=self._flat(state.obs))
+  def step(self, state, action):
+    state = self.env.step(state, action)
+    return state.replace(obs=self._flat(state.obs))
 
-    @property
-    def observation_size(self) -> int:
-        return int(sum(math.prod(s) for s in self.env.observation_size.values()))
+  @property
+  def observation_size(self) -> int:
+    return int(sum(math.prod(s) for s in self.env.observation_size.values()))
 
-    @staticmethod
-    def _flat(obs):
-        return jnp.concatenate([obs[k].reshape(obs[k].shape[:-2] + (-1,)) if k == "laser" else obs[k]
-                                for k in sorted(obs, key=FLAT_SENSORS.index)], axis=-1)
+  @staticmethod
+  def _flat(obs):
+    return jnp.concatenate(
+      [
+        obs[k].reshape(obs[k].shape[:-2] + (-1,)) if k == "laser" else obs[k]
+        for k in sorted(obs, key=FLAT_SENSORS.index)
+      ],
+      axis=-1,
+    )
 
 
 def _patch_device_put_replicated() -> None:
-    """brax 0.14.2 calls jax.device_put_replicated, which jax 0.10 removed: stack and place with pmap."""
-    if hasattr(jax, "device_put_replicated"):
-        return
+  """brax 0.14.2 calls jax.device_put_replicated, which jax 0.10 removed: stack and place with pmap."""
+  if hasattr(jax, "device_put_replicated"):
+    return
 
-    def device_put_replicated(x, devices):
-        stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
-        return jax.pmap(lambda y: y, devices=devices)(stacked)
+  def device_put_replicated(x, devices):
+    stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+    return jax.pmap(lambda y: y, devices=devices)(stacked)
 
-    jax.device_put_replicated = device_put_replicated
+  jax.device_put_replicated = device_put_replicated
 
 
-def brax_sac_rate(track: str, num_envs: int, batch_size: int, updates: int, steps: int, max_steps: int,
-                  devices: int = 1) -> float:
-    """Environment steps/s of brax.training.agents.sac.train on `devices` local devices (best epoch after
-    the first). On D devices brax splits the envs and each minibatch over them and averages the gradients."""
-    from brax.training.agents.sac import train as sac
+def brax_sac_rate(
+  track: str, num_envs: int, batch_size: int, updates: int, steps: int, max_steps: int, devices: int = 1
+) -> float:
+  """Environment steps/s of brax.training.agents.sac.train on `devices` local devices (best epoch after
+  the first). On D devices brax splits the envs and each minibatch over them and averages the gradients."""
+  from brax.training.agents.sac import train as sac
 
-    from mjx_racer.sim.env import make_env
+  from mjx_racer.sim.env import make_env
 
-    _patch_device_put_replicated()
-    env = FlatObsWrapper(make_env(track, FLAT_SENSORS, max_steps=max_steps, random_start=True))
-    rates = []
-    sac.train(environment=env, num_timesteps=steps, episode_length=max_steps, num_envs=num_envs,
-              num_eval_envs=num_envs, batch_size=batch_size, grad_updates_per_step=updates, num_evals=4,
-              min_replay_size=batch_size * 4, max_replay_size=50_000, max_devices_per_host=devices,
-              progress_fn=lambda step, m: rates.append(m["training/sps"]) if "training/sps" in m else None)
-    return max(rates[1:] or rates)
+  _patch_device_put_replicated()
+  env = FlatObsWrapper(make_env(track, FLAT_SENSORS, max_steps=max_steps, random_start=True))
+  rates = []
+  sac.train(
+    environment=env,
+    num_timesteps=steps,
+    episode_length=max_steps,
+    num_envs=num_envs,
+    num_eval_envs=num_envs,
+    batch_size=batch_size,
+    grad_updates_per_step=updates,
+    num_evals=4,
+    min_replay_size=batch_size * 4,
+    max_replay_size=50_000,
+    max_devices_per_host=devices,
+    progress_fn=lambda step, m: rates.append(m["training/sps"]) if "training/sps" in m else None,
+  )
+  return max(rates[1:] or rates)
 
 
 def step_breakdown(config, repeats: int = 5) -> dict:
-    """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
-    chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
-    'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
-    from mjx_racer.bench.throughput import warm_trainer
-    from mjx_racer.learn import replay
+  """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
+  chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
+  'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
+  from mjx_racer.bench.throughput import warm_trainer
+  from mjx_racer.learn import replay
 
-    trainer, carry = warm_trainer(config)
-    one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
-    n, length, agent = config.num_envs, config.chunk_steps, trainer.agent
-    batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.agent.batch_size, config.agent.gamma)
+  trainer, carry = warm_trainer(config)
+  one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
+  n, length, agent = config.num_envs, config.chunk_steps, trainer.agent
+  batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.agent.batch_size, config.agent.gamma)
 
-    def env_steps(state, key):
-        def env_step(s, k):
-            actions = jax.random.uniform(k, (n, spec.ACTION_SIZE), minval=-1.0, maxval=1.0)
-            return jax.vmap(trainer.env.step)(s, actions), None
-        return jax.lax.scan(env_step, state, jax.random.split(key, length))[0]
+  def env_steps(state, key):
+    def env_step(s, k):
+      actions = jax.random.uniform(k, (n, spec.ACTION_SIZE), minval=-1.0, maxval=1.0)
+      return jax.vmap(trainer.env.step)(s, actions), None
 
-    def updates(train_state, key):
-        def update_step(ts, k):
-            return agent.update(ts, batch, k)[0], None
-        return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
+    return jax.lax.scan(env_step, state, jax.random.split(key, length))[0]
 
-    out = {}
-    for name, fn, arg in (("env", env_steps, one.env_state), ("update", updates, one.train_state)):
-        fn = jax.jit(fn)
-        jax.block_until_ready(fn(arg, jax.random.PRNGKey(0)))
-        best = math.inf
-        for r in range(repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(fn(arg, jax.random.PRNGKey(r)))
-            best = min(best, time.perf_counter() - t)
-        out[name] = 1e3 * best / length
-    return out
+  def updates(train_state, key):
+    def update_step(ts, k):
+      return agent.update(ts, batch, k)[0], None
+
+    return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
+
+  out = {}
+  for name, fn, arg in (("env", env_steps, one.env_state), ("update", updates, one.train_state)):
+    fn = jax.jit(fn)
+    jax.block_until_ready(fn(arg, jax.random.PRNGKey(0)))
+    best = math.inf
+    for r in range(repeats):
+      t = time.perf_counter()
+      jax.block_until_ready(fn(arg, jax.random.PRNGKey(r)))
+      best = min(best, time.perf_counter() - t)
+    out[name] = 1e3 * best / length
+  return out
 
 
 def multimodal_rows(args, preset: str = "cpu-default"):
-    """Rows for the all-sensor learner at a preset's settings (its envs, minibatch, updates per step,
-    networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
-    and the update each timed alone."""
-    from mjx_racer.bench import throughput
-    from mjx_racer.training import config as config_lib
+  """Rows for the all-sensor learner at a preset's settings (its envs, minibatch, updates per step,
+  networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
+  and the update each timed alone."""
+  from mjx_racer.bench import throughput
+  from mjx_racer.training import config as config_lib
 
-    base = config_lib.PRESETS[preset]
-    n, batch, u = base.num_envs, base.agent.batch_size, base.updates_per_step
-    options = dict(hidden=base.agent.hidden, preset=preset)
-    rate = throughput.throughput(args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u,
-                                 steps=n * 200, **options)
-    parts = step_breakdown(throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options),
-                           repeats=args.repeats)
-    what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
-    return [
-        ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
-        ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
-        ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
-        ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
-    ]
+  base = config_lib.PRESETS[preset]
+  n, batch, u = base.num_envs, base.agent.batch_size, base.updates_per_step
+  options = dict(hidden=base.agent.hidden, preset=preset)
+  rate = throughput.throughput(
+    args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u, steps=n * 200, **options
+  )
+  parts = step_breakdown(
+    throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options), repeats=args.repeats
+  )
+  what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
+  return [
+    ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
+    ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
+    ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
+    ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
+  ]
 
 
 def learn_rows(args):
-    """Rows (key, value, goal, format, note) for the learner part of the bench."""
-    from mjx_racer.bench import throughput
-    from mjx_racer.training import config as config_lib
+  """Rows (key, value, goal, format, note) for the learner part of the bench."""
+  from mjx_racer.bench import throughput
+  from mjx_racer.training import config as config_lib
 
-    rows = []
-    sensors, preset = spec.SENSORS, config_lib.PRESETS["cpu-default"]
-    for key, config, note in (("replay_bytes_per_transition", preset, "all sensors, cpu-default"),
-                              ("replay_bytes_per_transition_start_history",
-                               dataclasses.replace(preset, start_history=True), "the same with --start-history")):
-        rows.append((key, throughput.replay_bytes_per_transition(sensors, config), lambda v: v <= 13_000,
-                     "{:,.0f}", f"{note}; goal <= 13 KB"))
-    num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
-    two = jax.local_device_count() >= 2
-    loops = [  # (name, row key, throughput options, note); the asynchronous ones need two devices
-        ("one-device", "train_env_steps_per_s", {},
-         f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device"),
-        ("asynchronous", "train_env_steps_per_s_async", dict(asynchronous=True),
-         "the same, --asynchronous: acting on one device while learning on another"),
-        ("asynchronous + simultaneous updates", "train_env_steps_per_s_async_simultaneous",
-         dict(asynchronous=True, simultaneous_updates=True),
-         "the same, also --simultaneous-updates (actor and critic gradients from one state, as brax SAC)"),
-    ][:3 if two else 1]
-    sac_devices = (1, 2) if two else (1,)
-    ours, sac = {name: 0.0 for name, *_ in loops}, dict.fromkeys(sac_devices, 0.0)
-    for _ in range(LEARN_ROUNDS):  # in turns, so that a slow spell of the machine hits both sides
-        for name, _, options, _ in loops:
-            ours[name] = max(ours[name], throughput.throughput(
-                args.track, FLAT_SENSORS, num_envs=num_envs, batch_size=batch, updates_per_step=updates,
-                steps=steps, hidden=256, **options))
-        for d in sac_devices:
-            sac[d] = max(sac[d], brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=d))
-    rows += [(key, ours[name], None, "{:,.0f}", note) for name, key, _, note in loops]
-    parts = step_breakdown(throughput.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps,
-                                                        hidden=256), repeats=args.repeats)
-    rows.append(("train_step_ms", 1e3 * num_envs / ours["one-device"], None, "{:.2f}",
-                 f"one training step of {num_envs} envs"))
-    rows.append(("train_env_step_ms", parts["env"], None, "{:.2f}", f"of which: {num_envs} env steps alone"))
-    rows.append(("train_update_ms", parts["update"], None, "{:.2f}", f"of which: one update (batch {batch}) alone"))
-    rows.append(("brax_sac_env_steps_per_s", sac[1], None, "{:,.0f}",
-                 "brax defaults (2x256), same env, envs, batch, U, one device"))
-    if two:
-        rows.append(("brax_sac_env_steps_per_s_2dev", sac[2], None, "{:,.0f}",
-                     "the same on 2 devices (envs and minibatch split, gradients averaged)"))
-    best_sac = max(sac.values())
-    rows.append(("train_speedup_vs_brax_sac_sync", ours["one-device"] / best_sac, None, "{:.2f}x",
-                 "one-device loop / brax SAC's faster row"))
-    if two:
-        rows.append(("train_speedup_vs_brax_sac_async", ours["asynchronous"] / best_sac, None, "{:.2f}x",
-                     "asynchronous loop (the default sequential updates) / brax SAC's faster row"))
-    which = max(ours, key=ours.get)
-    rows.append(("train_speedup_vs_brax_sac", ours[which] / best_sac, lambda v: v >= 1.5, "{:.2f}x",
-                 f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x"))
-    return rows + multimodal_rows(args)
+  rows = []
+  sensors, preset = spec.SENSORS, config_lib.PRESETS["cpu-default"]
+  for key, config, note in (
+    ("replay_bytes_per_transition", preset, "all sensors, cpu-default"),
+    (
+      "replay_bytes_per_transition_start_history",
+      dataclasses.replace(preset, start_history=True),
+      "the same with --start-history",
+    ),
+  ):
+    rows.append(
+      (
+        key,
+        throughput.replay_bytes_per_transition(sensors, config),
+        lambda v: v <= 13_000,
+        "{:,.0f}",
+        f"{note}; goal <= 13 KB",
+      )
+    )
+  num_envs, batch, updates, steps = 16, 64, 1, 16 * 800
+  two = jax.local_device_count() >= 2
+  loops = [  # (name, row key, throughput options, note); the asynchronous ones need two devices
+    (
+      "one-device",
+      "train_env_steps_per_s",
+      {},
+      f"DDPG + SD, 2x256 hidden, {num_envs} envs, batch {batch}, U={updates}, one device",
+    ),
+    (
+      "asynchronous",
+      "train_env_steps_per_s_async",
+      dict(asynchronous=True),
+      "the same, --asynchronous: acting on one device while learning on another",
+    ),
+    (
+      "asynchronous + simultaneous updates",
+      "train_env_steps_per_s_async_simultaneous",
+      dict(asynchronous=True, simultaneous_updates=True),
+      "the same, also --simultaneous-updates (actor and critic gradients from one state, as brax SAC)",
+    ),
+  ][: 3 if two else 1]
+  sac_devices = (1, 2) if two else (1,)
+  ours, sac = {name: 0.0 for name, *_ in loops}, dict.fromkeys(sac_devices, 0.0)
+  for _ in range(LEARN_ROUNDS):  # in turns, so that a slow spell of the machine hits both sides
+    for name, _, options, _ in loops:
+      ours[name] = max(
+        ours[name],
+        throughput.throughput(
+          args.track,
+          FLAT_SENSORS,
+          num_envs=num_envs,
+          batch_size=batch,
+          updates_per_step=updates,
+          steps=steps,
+          hidden=256,
+          **options,
+        ),
+      )
+    for d in sac_devices:
+      sac[d] = max(sac[d], brax_sac_rate(args.track, num_envs, batch, updates, steps, max_steps=1000, devices=d))
+  rows += [(key, ours[name], None, "{:,.0f}", note) for name, key, _, note in loops]
+  parts = step_breakdown(
+    throughput.throughput_config(args.track, FLAT_SENSORS, num_envs, batch, updates, steps, hidden=256),
+    repeats=args.repeats,
+  )
+  rows.append(
+    ("train_step_ms", 1e3 * num_envs / ours["one-device"], None, "{:.2f}", f"one training step of {num_envs} envs")
+  )
+  rows.append(("train_env_step_ms", parts["env"], None, "{:.2f}", f"of which: {num_envs} env steps alone"))
+  rows.append(("train_update_ms", parts["update"], None, "{:.2f}", f"of which: one update (batch {batch}) alone"))
+  rows.append(
+    ("brax_sac_env_steps_per_s", sac[1], None, "{:,.0f}", "brax defaults (2x256), same env, envs, batch, U, one device")
+  )
+  if two:
+    rows.append(
+      (
+        "brax_sac_env_steps_per_s_2dev",
+        sac[2],
+        None,
+        "{:,.0f}",
+        "the same on 2 devices (envs and minibatch split, gradients averaged)",
+      )
+    )
+  best_sac = max(sac.values())
+  rows.append(
+    (
+      "train_speedup_vs_brax_sac_sync",
+      ours["one-device"] / best_sac,
+      None,
+      "{:.2f}x",
+      "one-device loop / brax SAC's faster row",
+    )
+  )
+  if two:
+    rows.append(
+      (
+        "train_speedup_vs_brax_sac_async",
+        ours["asynchronous"] / best_sac,
+        None,
+        "{:.2f}x",
+        "asynchronous loop (the default sequential updates) / brax SAC's faster row",
+      )
+    )
+  which = max(ours, key=ours.get)
+  rows.append(
+    (
+      "train_speedup_vs_brax_sac",
+      ours[which] / best_sac,
+      lambda v: v >= 1.5,
+      "{:.2f}x",
+      f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x",
+    )
+  )
+  return rows + multimodal_rows(args)

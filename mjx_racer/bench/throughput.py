@@ -17,28 +17,52 @@ from mjx_racer.training.carry import seed_keys
 from mjx_racer.training.trainer import make_trainer
 
 
-def replay_bytes_per_transition(sensors, config: config_lib.TrainConfig,
-                                image_size: int = spec.IMAGE_SIZE) -> int:
+def replay_bytes_per_transition(sensors, config: config_lib.TrainConfig, image_size: int = spec.IMAGE_SIZE) -> int:
   """Replay bytes per stored transition for a sensor set with `config`'s per-env capacity and
   start-history slots (shapes only, nothing allocated)."""
   specs = spec.observation_specs(sensors, image_size)
   example = {k: jnp.zeros(shape, dtype) for k, (shape, dtype) in specs.items()}
-  buffer = jax.eval_shape(lambda: replay.init(config_lib.per_env_capacity(config), 1, example,
-                                              history_slots=config_lib.history_slots(config)))
+  buffer = jax.eval_shape(
+    lambda: replay.init(config_lib.per_env_capacity(config), 1, example, history_slots=config_lib.history_slots(config))
+  )
   return replay.bytes_per_transition(buffer)
 
 
-def throughput_config(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-                      algo: str = "ddpg", hidden: int = 200, asynchronous: bool = False, preset: str = "smoke",
-                      **overrides) -> config_lib.TrainConfig:
+def throughput_config(
+  track: str,
+  sensors,
+  num_envs: int,
+  batch_size: int,
+  updates_per_step: int,
+  steps: int,
+  algo: str = "ddpg",
+  hidden: int = 200,
+  asynchronous: bool = False,
+  preset: str = "smoke",
+  **overrides,
+) -> config_lib.TrainConfig:
   """The config `throughput` times: `preset` learning from the first vectorized step, Sensor Dropout, no aux
   loss; `overrides`: further config fields (config_lib.resolve), e.g. simultaneous_updates=True."""
-  return config_lib.resolve(preset, track=track, sensors=",".join(sensors), num_envs=num_envs,
-                            batch_size=batch_size, updates_per_step=updates_per_step, algo=algo,
-                            steps=max(steps, 4 * num_envs * 50), warmup_steps=num_envs,
-                            buffer_capacity=max(num_envs * 256, 8 * batch_size), chunk_steps=50,
-                            dropout="sensor", aux_weight=0.0, hidden=hidden, asynchronous=asynchronous,
-                            stop_when_lapped=False, eval_every=0, **overrides)
+  return config_lib.resolve(
+    preset,
+    track=track,
+    sensors=",".join(sensors),
+    num_envs=num_envs,
+    batch_size=batch_size,
+    updates_per_step=updates_per_step,
+    algo=algo,
+    steps=max(steps, 4 * num_envs * 50),
+    warmup_steps=num_envs,
+    buffer_capacity=max(num_envs * 256, 8 * batch_size),
+    chunk_steps=50,
+    dropout="sensor",
+    aux_weight=0.0,
+    hidden=hidden,
+    asynchronous=asynchronous,
+    stop_when_lapped=False,
+    eval_every=0,
+    **overrides,
+  )
 
 
 def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
@@ -48,15 +72,27 @@ def warm_trainer(config: config_lib.TrainConfig, devices: int = 1) -> tuple:
   return trainer, jax.block_until_ready(carry)
 
 
-def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_step: int, steps: int,
-               algo: str = "ddpg", hidden: int = 200, devices: int = 1, asynchronous: bool = False,
-               windows: int = 3, **overrides) -> float:
+def throughput(
+  track: str,
+  sensors,
+  num_envs: int,
+  batch_size: int,
+  updates_per_step: int,
+  steps: int,
+  algo: str = "ddpg",
+  hidden: int = 200,
+  devices: int = 1,
+  asynchronous: bool = False,
+  windows: int = 3,
+  **overrides,
+) -> float:
   """Env steps/s of the jitted training chunks (compilation excluded), learning from the first step,
   on `devices` devices, or acting and learning at the same time on two (asynchronous): the best of
   `windows` back-to-back windows of about `steps` env steps each (brax SAC's rate in the bench is
   likewise its best epoch after the first); `overrides` as in throughput_config."""
-  config = throughput_config(track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden,
-                             asynchronous, **overrides)
+  config = throughput_config(
+    track, sensors, num_envs, batch_size, updates_per_step, steps, algo, hidden, asynchronous, **overrides
+  )
   chunks = max(1, config_lib.num_chunks(config) - 1)
   if asynchronous:
     trainer = make_trainer(config, json.dumps(load_track(config.track).to_json(), sort_keys=True))
@@ -66,12 +102,14 @@ def throughput(track: str, sensors, num_envs: int, batch_size: int, updates_per_
 
     def advance(state, c):
       return async_chunk(trainer.pipeline, *state, c)[:3]
+
     first = 2
   else:
     trainer, state = warm_trainer(config, devices)
 
     def advance(carry, c):
       return trainer.chunk(carry, jnp.int32(c))[0]
+
     first = 1
   best = 0.0
   for w in range(windows):

@@ -29,8 +29,13 @@ def field_docs(cls: type) -> Dict[str, str]:
   body = tree.body[0].body
   docs = {}
   for node, after in zip(body, body[1:]):
-    if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
-        and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+    if (
+      isinstance(node, ast.AnnAssign)
+      and isinstance(node.target, ast.Name)
+      and isinstance(after, ast.Expr)
+      and isinstance(after.value, ast.Constant)
+      and isinstance(after.value.value, str)
+    ):
       docs[node.target.id] = inspect.cleandoc(after.value.value)
   return docs
 
@@ -52,8 +57,9 @@ def field_type(cls: type, name: str) -> str:
   return annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
 
 
-def add_field_options(parser: argparse.ArgumentParser, cls: type, names: Iterable[str],
-                      extra: Mapping[str, dict] = {}) -> None:
+def add_field_options(
+  parser: argparse.ArgumentParser, cls: type, names: Iterable[str], extra: Mapping[str, dict] = {}
+) -> None:
   """One option per field in `names` (default None = keep the preset's value).
 
   Args:

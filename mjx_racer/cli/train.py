@@ -32,13 +32,21 @@ AGENT_OPTIONS = tuple(f.name for f in dataclasses.fields(AgentConfig))
 OPTIONS = TRAIN_OPTIONS + AGENT_OPTIONS
 """Every config field that `mjx-racer train --field-name` overrides (None = the preset's value)."""
 _FLAG_EXTRA = {
-    "sensors": dict(type=str, metavar="SENSORS", help="comma-separated subset of physical,laser,camera"),
-    "dropout_probs": dict(type=str, metavar="P,P,...",
-                          help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)"),
-    "fusion": dict(choices=sensor_dropout.FUSIONS), "sd_objective": dict(choices=SD_OBJECTIVES),
-    "lr_decay_updates": dict(metavar="N"), "start_speed_max": dict(metavar="V"), "brake_prob": dict(metavar="P"),
-    "grad_clip": dict(metavar="G"), "target_noise": dict(metavar="SIGMA"), "eval_episodes": dict(metavar="E"),
-    "eval_every": dict(metavar="N"),
+  "sensors": dict(type=str, metavar="SENSORS", help="comma-separated subset of physical,laser,camera"),
+  "dropout_probs": dict(
+    type=str,
+    metavar="P,P,...",
+    help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)",
+  ),
+  "fusion": dict(choices=sensor_dropout.FUSIONS),
+  "sd_objective": dict(choices=SD_OBJECTIVES),
+  "lr_decay_updates": dict(metavar="N"),
+  "start_speed_max": dict(metavar="V"),
+  "brake_prob": dict(metavar="P"),
+  "grad_clip": dict(metavar="G"),
+  "target_noise": dict(metavar="SIGMA"),
+  "eval_episodes": dict(metavar="E"),
+  "eval_every": dict(metavar="N"),
 }
 """Flags not inferred from the field's type alone: text parsed by resolve_args, choices, metavars."""
 _PARSE = {"dropout_probs": _probs}
@@ -55,11 +63,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   options.add_field_options(agent, AgentConfig, AGENT_OPTIONS, _FLAG_EXTRA)
   parser.add_argument("--out", help="run folder (default runs/<preset>)")
   parser.add_argument("--resume", metavar="RUN", help="continue RUN from its last checkpoint (--steps may extend it)")
-  parser.add_argument("--devices", type=int, metavar="D",
-                      help="devices to split envs, replay and minibatch over (default: all; any D resumes any run)")
-  parser.add_argument("--coordinator", metavar="HOST:PORT",
-                      help="jax.distributed coordinator (process 0's address); or JAX_COORDINATOR_ADDRESS")
-  parser.add_argument("--num-processes", type=int, metavar="P", help="processes of a multi-host run; or JAX_NUM_PROCESSES")
+  parser.add_argument(
+    "--devices",
+    type=int,
+    metavar="D",
+    help="devices to split envs, replay and minibatch over (default: all; any D resumes any run)",
+  )
+  parser.add_argument(
+    "--coordinator",
+    metavar="HOST:PORT",
+    help="jax.distributed coordinator (process 0's address); or JAX_COORDINATOR_ADDRESS",
+  )
+  parser.add_argument(
+    "--num-processes", type=int, metavar="P", help="processes of a multi-host run; or JAX_NUM_PROCESSES"
+  )
   parser.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. P-1; or JAX_PROCESS_ID")
 
 
@@ -71,7 +88,9 @@ def resolve_args(args) -> tuple:
   if args.resume:
     extra = [k for k in OPTIONS if k != "steps" and getattr(args, k, None) is not None]
     if extra or args.out:
-      raise ValueError(f"--resume continues a run as configured; only --steps may change (got --{(extra or ['out'])[0].replace('_', '-')})")
+      raise ValueError(
+        f"--resume continues a run as configured; only --steps may change (got --{(extra or ['out'])[0].replace('_', '-')})"
+      )
     config, track_json, preset = run_folder.read_run(args.resume)
     record = None
     if args.steps is not None:

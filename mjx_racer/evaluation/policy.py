@@ -1,10 +1,10 @@
 """Trained policies from a run folder (host code that builds jittable closures).
 
-    policy = load_policy("runs/default")            # seed 0 of the run's last checkpoint
-    best = load_policy("runs/default", which="best") # its best training evaluation
-    env = policy.make_env()                          # the env it trained in (or make_env("testing"))
-    state = env.reset(key)
-    action = jax.jit(policy.act)(state.obs, mask)    # deterministic (2,) action, mask (M,) bool
+policy = load_policy("runs/default")            # seed 0 of the run's last checkpoint
+best = load_policy("runs/default", which="best") # its best training evaluation
+env = policy.make_env()                          # the env it trained in (or make_env("testing"))
+state = env.reset(key)
+action = jax.jit(policy.act)(state.obs, mask)    # deterministic (2,) action, mask (M,) bool
 """
 
 from __future__ import annotations
@@ -90,5 +90,12 @@ def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
     options = {**config_lib.env_options(config), **options}
     return make_racer_env(track if track_name is None else track_name, config.sensors, **options)
 
-  return Policy(sensors=config.sensors, act=act, make_env=make_env, config=config,
-                train_state=train_state, seed=int(seed), evaluation=evaluation)
+  return Policy(
+    sensors=config.sensors,
+    act=act,
+    make_env=make_env,
+    config=config,
+    train_state=train_state,
+    seed=int(seed),
+    evaluation=evaluation,
+  )

@@ -1,7 +1,7 @@
 """Exploration noise of the acting policy: Ornstein-Uhlenbeck noise per env and its decaying scale.
 
-    state, noise = ou_step(state, key, theta, sigma, noise_scale(env_steps), mean)   # state (N, 2)
-    state = ou_reset(state, is_first)                                               # new episodes start at 0
+state, noise = ou_step(state, key, theta, sigma, noise_scale(env_steps), mean)   # state (N, 2)
+state = ou_reset(state, is_first)                                               # new episodes start at 0
 """
 
 import jax
@@ -21,8 +21,14 @@ def ou_reset(state: jax.Array, is_first: jax.Array) -> jax.Array:
   return jnp.where(jnp.asarray(is_first)[..., None], 0.0, state)
 
 
-def ou_step(state: jax.Array, key: PRNGKey, theta: float = 0.15, sigma: float = 0.2,
-            scale: float | jax.Array = 1.0, mean: float | jax.Array = 0.0):
+def ou_step(
+  state: jax.Array,
+  key: PRNGKey,
+  theta: float = 0.15,
+  sigma: float = 0.2,
+  scale: float | jax.Array = 1.0,
+  mean: float | jax.Array = 0.0,
+):
   """One Ornstein-Uhlenbeck step x' = x + theta (mean - x) + sigma N(0, 1).
 
   Args:
@@ -40,8 +46,7 @@ def ou_step(state: jax.Array, key: PRNGKey, theta: float = 0.15, sigma: float = 
   return new, scale * new
 
 
-def noise_scale(env_steps: jax.Array, start: float = 1.0, end: float = 0.1,
-                decay_steps: int = 100_000) -> jax.Array:
+def noise_scale(env_steps: jax.Array, start: float = 1.0, end: float = 0.1, decay_steps: int = 100_000) -> jax.Array:
   """Linear decay of the exploration-noise scale from `start` to `end` over env steps."""
   frac = jnp.clip(jnp.asarray(env_steps, jnp.float32) / decay_steps, 0.0, 1.0)
   return start + frac * (end - start)

@@ -1,8 +1,8 @@
 """The meta-controller baseline (paper section 5.2): an MLP that picks one of K uni-modal policies.
 
-    meta = make_meta_controller((200, 200, 200))               # the last hidden layers of K = 3 policies
-    logits = meta.apply(params, states)                        # (B, K)
-    action = meta_select(logits, actions)                      # actions (B, K, A) -> (B, A)
+meta = make_meta_controller((200, 200, 200))               # the last hidden layers of K = 3 policies
+logits = meta.apply(params, states)                        # (B, K)
+action = meta_select(logits, actions)                      # actions (B, K, A) -> (B, A)
 """
 
 import dataclasses
@@ -44,10 +44,12 @@ def make_meta_controller(state_widths: Sequence[int], hidden: int = 200) -> Meta
   widths = tuple(int(w) for w in state_widths)
   if len(widths) < 2 or min(widths) < 1:
     raise ValueError(f"state_widths needs >= 2 positive widths, got {state_widths}")
-  specs = [(("fc0", "w"), (sum(widths), hidden), 1 / np.sqrt(sum(widths))),
-           (("fc0", "b"), (hidden,), 1 / np.sqrt(sum(widths))),
-           (("head", "w"), (hidden, len(widths)), 1 / np.sqrt(hidden)),
-           (("head", "b"), (len(widths),), 1 / np.sqrt(hidden))]
+  specs = [
+    (("fc0", "w"), (sum(widths), hidden), 1 / np.sqrt(sum(widths))),
+    (("fc0", "b"), (hidden,), 1 / np.sqrt(sum(widths))),
+    (("head", "w"), (hidden, len(widths)), 1 / np.sqrt(hidden)),
+    (("head", "b"), (len(widths),), 1 / np.sqrt(hidden)),
+  ]
 
   def apply(params: Params, states: Sequence[jax.Array]) -> jax.Array:
     x = jnp.concatenate(list(states), axis=-1)  # (B, sum D_k)
@@ -57,8 +59,9 @@ def make_meta_controller(state_widths: Sequence[int], hidden: int = 200) -> Meta
   return MetaController(init=lambda key: networks.draw_params(key, specs), apply=apply)
 
 
-def meta_controller_loss(logits: jax.Array, q_values: jax.Array, weight: jax.Array | None = None,
-                         kind: str = "expected_q") -> jax.Array:
+def meta_controller_loss(
+  logits: jax.Array, q_values: jax.Array, weight: jax.Array | None = None, kind: str = "expected_q"
+) -> jax.Array:
   """Training objective of the meta-controller.
 
   Args:

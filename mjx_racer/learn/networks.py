@@ -39,8 +39,7 @@ from mjx_racer.learn import sensor_dropout
 from mjx_racer.sim import spec
 from mjx_racer.types import Obs, Params, PRNGKey
 
-PHYSICAL_SCALE = np.array([60.0, 60.0, 60.0, 1.0, np.pi, 200.0, 200.0, 200.0, 200.0, 200.0],
-                          np.float32)
+PHYSICAL_SCALE = np.array([60.0, 60.0, 60.0, 1.0, np.pi, 200.0, 200.0, 200.0, 200.0, 200.0], np.float32)
 """Divisors for [vx, vy, vz, trackPos, heading, 4 wheel spins, motor speed]."""
 LASER_SCALE = 100.0
 CAMERA_SCALE = 255.0
@@ -93,8 +92,9 @@ def feature_width(sensor: str) -> int:
   return _conv_out(spec.IMAGE_SIZE, CAMERA_CONVS) ** 2 * CAMERA_CONVS[-1][2]
 
 
-def _param_specs(sensors, convs, n_fused: int, n_extra: int, hidden: int, head_size: int,
-                 head_init_scale: float) -> list:
+def _param_specs(
+  sensors, convs, n_fused: int, n_extra: int, hidden: int, head_size: int, head_init_scale: float
+) -> list:
   """Static list of (path, shape, uniform bound) for every random weight.
 
   Convolutions use He-uniform bounds sqrt(6 / fan_in); dense layers the DDPG
@@ -106,14 +106,12 @@ def _param_specs(sensors, convs, n_fused: int, n_extra: int, hidden: int, head_s
       continue
     layers, in_channels, ndim = convs[s]
     for i, (kernel, _, filters) in enumerate(layers):
-      fan_in = kernel ** ndim * in_channels
-      specs.append(((s, f"conv{i}", "w"), (kernel,) * ndim + (in_channels, filters),
-                    np.sqrt(6.0 / fan_in)))
+      fan_in = kernel**ndim * in_channels
+      specs.append(((s, f"conv{i}", "w"), (kernel,) * ndim + (in_channels, filters), np.sqrt(6.0 / fan_in)))
       in_channels = filters
   for name, n_in, n_out in (("fc0", n_fused, hidden), ("fc1", hidden + n_extra, hidden)):
     specs += [((name, "w"), (n_in, n_out), 1 / np.sqrt(n_in)), ((name, "b"), (n_out,), 1 / np.sqrt(n_in))]
-  specs += [(("head", "w"), (hidden, head_size), head_init_scale),
-            (("head", "b"), (head_size,), head_init_scale)]
+  specs += [(("head", "w"), (hidden, head_size), head_init_scale), (("head", "b"), (head_size,), head_init_scale)]
   return specs
 
 
@@ -126,7 +124,7 @@ def draw_params(key: PRNGKey, specs: list) -> Params:
     node = params
     for part in path[:-1]:
       node = node.setdefault(part, {})
-    node[path[-1]] = flat[offset:offset + size].reshape(shape) * bound
+    node[path[-1]] = flat[offset : offset + size].reshape(shape) * bound
     offset += size
   return params
 
@@ -150,8 +148,7 @@ def _bn_init(sensors, convs, normalise_physical: bool) -> tuple[Params, Params]:
   return params, state
 
 
-def batch_norm(params: Params, state: Params, x: jax.Array, train: bool,
-               momentum: float) -> tuple[jax.Array, Params]:
+def batch_norm(params: Params, state: Params, x: jax.Array, train: bool, momentum: float) -> tuple[jax.Array, Params]:
   """Batch norm over all axes but the last (channels).
 
   Args:
@@ -167,8 +164,10 @@ def batch_norm(params: Params, state: Params, x: jax.Array, train: bool,
   if train:
     axes = tuple(range(x.ndim - 1))
     mean, var = jnp.mean(x, axes), jnp.var(x, axes)
-    state = {"mean": momentum * state["mean"] + (1 - momentum) * mean,
-             "var": momentum * state["var"] + (1 - momentum) * var}
+    state = {
+      "mean": momentum * state["mean"] + (1 - momentum) * mean,
+      "var": momentum * state["var"] + (1 - momentum) * var,
+    }
   else:
     mean, var = state["mean"], state["var"]
   y = (x - mean) * jax.lax.rsqrt(var + BN_EPS)
@@ -247,9 +246,17 @@ def preprocess(sensor: str, x: jax.Array) -> jax.Array:
   return jnp.transpose(x / CAMERA_SCALE, (0, 2, 3, 1, 4)).reshape(b, h, w, s * c)
 
 
-def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hidden: int = 200,
-                 bn_momentum: float = 0.99, dropout_rate: float = 0.0,
-                 head_init_scale: float = 3e-3, stack: int = spec.STACK, fusion: str = "paper") -> Network:
+def make_network(
+  sensors: Sequence[str],
+  head_size: int,
+  extra_size: int = 0,
+  hidden: int = 200,
+  bn_momentum: float = 0.99,
+  dropout_rate: float = 0.0,
+  head_init_scale: float = 3e-3,
+  stack: int = spec.STACK,
+  fusion: str = "paper",
+) -> Network:
   """Builds a multimodal network.
 
   Args:
@@ -298,14 +305,14 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
       elif s == "physical":
         features[s], new_state[s] = x, {}
       else:
-        features[s], new_state[s] = _extractor_apply(params[s], bn_state[s], x, convs[s][0],
-                                                     train, bn_momentum)
+        features[s], new_state[s] = _extractor_apply(params[s], bn_state[s], x, convs[s][0], train, bn_momentum)
     return features, new_state
 
   def fuse(features, mask: jax.Array, dropout_key: PRNGKey | None = None) -> jax.Array:
     scales = sensor_dropout.block_scales(mask, widths, fusion)  # (B, M)
-    fused = jnp.concatenate([features[s] * scales[:, i:i + 1] for i, s in enumerate(sensors)],
-                            axis=-1)  # (B, sum K_i)
+    fused = jnp.concatenate(
+      [features[s] * scales[:, i : i + 1] for i, s in enumerate(sensors)], axis=-1
+    )  # (B, sum K_i)
     if dropout_key is not None and dropout_rate > 0:
       keep = jax.random.bernoulli(dropout_key, 1.0 - dropout_rate, fused.shape)
       fused = jnp.where(keep, fused / (1.0 - dropout_rate), 0.0)
@@ -323,5 +330,13 @@ def make_network(sensors: Sequence[str], head_size: int, extra_size: int = 0, hi
     out, _ = trunk(params, fuse(features, mask, dropout_key), extra)
     return out, new_state
 
-  return Network(init=init, apply=apply, extract=extract, fuse=fuse, trunk=trunk,
-                 sensors=sensors, feature_widths=widths, head_size=head_size)
+  return Network(
+    init=init,
+    apply=apply,
+    extract=extract,
+    fuse=fuse,
+    trunk=trunk,
+    sensors=sensors,
+    feature_widths=widths,
+    head_size=head_size,
+  )

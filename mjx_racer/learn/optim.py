@@ -65,8 +65,7 @@ def adam(learning_rate: float, b1: float = 0.9, b2: float = 0.999, eps: float = 
 
   def init(params: Params) -> AdamState:
     zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
-    return AdamState(mu=zeros, nu=jax.tree_util.tree_map(jnp.zeros_like, params),
-                     count=jnp.zeros((), jnp.int32))
+    return AdamState(mu=zeros, nu=jax.tree_util.tree_map(jnp.zeros_like, params), count=jnp.zeros((), jnp.int32))
 
   def update(grads: Params, state: AdamState) -> tuple[Params, AdamState]:
     tmap = jax.tree_util.tree_map
@@ -74,7 +73,7 @@ def adam(learning_rate: float, b1: float = 0.9, b2: float = 0.999, eps: float = 
     mu = tmap(lambda g, m: (1 - b1) * g + b1 * m, grads, state.mu)
     nu = tmap(lambda g, v: (1 - b2) * jnp.square(g) + b2 * v, grads, state.nu)
     count = state.count + 1
-    c1, c2 = 1 - b1 ** count, 1 - b2 ** count
+    c1, c2 = 1 - b1**count, 1 - b2**count
     updates = tmap(lambda m, v: -learning_rate * ((m / c1) / (jnp.sqrt(v / c2) + eps)), mu, nu)
     return updates, AdamState(mu=mu, nu=nu, count=count)
 

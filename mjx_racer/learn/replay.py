@@ -130,8 +130,9 @@ class ReplayBuffer:
   stack_depths: tuple = dataclasses.field(metadata=dict(static=True))
 
 
-def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = spec.ACTION_SIZE,
-         history_slots: int = 0) -> ReplayBuffer:
+def init(
+  capacity: int, num_envs: int, example_obs: Obs, action_size: int = spec.ACTION_SIZE, history_slots: int = 0
+) -> ReplayBuffer:
   """Creates an empty buffer.
 
   Args:
@@ -165,17 +166,17 @@ def init(capacity: int, num_envs: int, example_obs: Obs, action_size: int = spec
     frames[name] = jnp.zeros((capacity, num_envs) + tuple(shape), dtype)
   cn = (capacity, num_envs)
   return ReplayBuffer(
-      frames=frames,
-      action=jnp.zeros(cn + (action_size,), jnp.float32),
-      reward=jnp.zeros(cn, jnp.float32),
-      done=jnp.zeros(cn, bool),
-      truncation=jnp.zeros(cn, bool),
-      is_first=jnp.zeros(cn, bool),
-      insert_pos=jnp.zeros((), jnp.int32),
-      count=jnp.zeros((), jnp.int32),
-      history=history,
-      episode=jnp.zeros(cn, jnp.int32),
-      stack_depths=tuple(depths),
+    frames=frames,
+    action=jnp.zeros(cn + (action_size,), jnp.float32),
+    reward=jnp.zeros(cn, jnp.float32),
+    done=jnp.zeros(cn, bool),
+    truncation=jnp.zeros(cn, bool),
+    is_first=jnp.zeros(cn, bool),
+    insert_pos=jnp.zeros((), jnp.int32),
+    count=jnp.zeros((), jnp.int32),
+    history=history,
+    episode=jnp.zeros(cn, jnp.int32),
+    stack_depths=tuple(depths),
   )
 
 
@@ -206,17 +207,17 @@ def insert(buffer: ReplayBuffer, step: StepData) -> ReplayBuffer:
   first = jnp.asarray(step.is_first, bool)
   episode = buffer.episode[(pos - 1) % capacity] + first.astype(jnp.int32)  # the previous step's, or the next
   return dataclasses.replace(
-      buffer,
-      frames=frames,
-      history=_insert_history(buffer.history, step.obs, first, episode),
-      episode=write(buffer.episode, episode),
-      action=write(buffer.action, jnp.where(discard[:, None], 0.0, step.action)),
-      reward=write(buffer.reward, jnp.where(discard, 0.0, step.reward)),
-      done=write(buffer.done, jnp.asarray(step.done, bool) & ~discard),
-      truncation=write(buffer.truncation, jnp.asarray(step.truncation, bool) | discard),
-      is_first=write(buffer.is_first, step.is_first),
-      insert_pos=(pos + 1) % capacity,
-      count=buffer.count + 1,
+    buffer,
+    frames=frames,
+    history=_insert_history(buffer.history, step.obs, first, episode),
+    episode=write(buffer.episode, episode),
+    action=write(buffer.action, jnp.where(discard[:, None], 0.0, step.action)),
+    reward=write(buffer.reward, jnp.where(discard, 0.0, step.reward)),
+    done=write(buffer.done, jnp.asarray(step.done, bool) & ~discard),
+    truncation=write(buffer.truncation, jnp.asarray(step.truncation, bool) | discard),
+    is_first=write(buffer.is_first, step.is_first),
+    insert_pos=(pos + 1) % capacity,
+    count=buffer.count + 1,
   )
 
 
@@ -297,8 +298,7 @@ def _gather_obs(buffer: ReplayBuffer, age: jax.Array, env: jax.Array) -> dict:
   return obs
 
 
-def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99,
-           n_step: int = 1) -> Transition:
+def sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99, n_step: int = 1) -> Transition:
   """Samples transitions uniformly (with replacement) from the valid range.
 
   Args:
@@ -323,8 +323,15 @@ def num_strata(batch_size: int, num_envs: int) -> int:
   return math.gcd(int(batch_size), int(num_envs))
 
 
-def stratified_sample(buffer: ReplayBuffer, key: PRNGKey, batch_size: int, gamma: float = 0.99,
-                      shard: int | jax.Array = 0, num_shards: int = 1, n_step: int = 1) -> Transition:
+def stratified_sample(
+  buffer: ReplayBuffer,
+  key: PRNGKey,
+  batch_size: int,
+  gamma: float = 0.99,
+  shard: int | jax.Array = 0,
+  num_shards: int = 1,
+  n_step: int = 1,
+) -> Transition:
   """Samples a minibatch stratified over envs; a device holding a slice of the envs draws its share.
 
   The E envs form S = num_strata(B, E) strata of E/S consecutive envs; stratum s
@@ -387,19 +394,20 @@ def _n_step(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, gamma: float, 
   return reward, jnp.where(terminal, 0.0, scale), horizon
 
 
-def _transitions(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, any_valid: jax.Array,
-                 gamma: float, n_step: int = 1) -> Transition:
+def _transitions(
+  buffer: ReplayBuffer, age: jax.Array, env: jax.Array, any_valid: jax.Array, gamma: float, n_step: int = 1
+) -> Transition:
   """The transitions at ages (B,) >= 1 of envs (B,); weight 0 for truncated ones or when nothing is valid."""
   slot = _slot(buffer, age)
   weight = any_valid & ~buffer.truncation[slot, env]
   reward, discount, horizon = _n_step(buffer, age, env, gamma, n_step)
   return Transition(
-      obs=_gather_obs(buffer, age, env),
-      action=buffer.action[slot, env],
-      reward=reward,
-      discount=discount.astype(jnp.float32),
-      next_obs=_gather_obs(buffer, age - jnp.maximum(horizon, 1), env),
-      weight=weight.astype(jnp.float32),
+    obs=_gather_obs(buffer, age, env),
+    action=buffer.action[slot, env],
+    reward=reward,
+    discount=discount.astype(jnp.float32),
+    next_obs=_gather_obs(buffer, age - jnp.maximum(horizon, 1), env),
+    weight=weight.astype(jnp.float32),
   )
 
 
@@ -407,8 +415,8 @@ def bytes_per_transition(buffer: ReplayBuffer) -> int:
   """Bytes stored per (step, env) entry, summed over all data leaves, the start histories
   spread over the steps (Python int)."""
   leaves = jax.tree_util.tree_leaves(
-      (buffer.frames, buffer.action, buffer.reward, buffer.done, buffer.truncation, buffer.is_first,
-       buffer.episode))
+    (buffer.frames, buffer.action, buffer.reward, buffer.done, buffer.truncation, buffer.is_first, buffer.episode)
+  )
   per_step = sum(math.prod(x.shape[2:]) * x.dtype.itemsize for x in leaves)
   capacity = buffer.reward.shape[0]
   history = sum(x.shape[0] * math.prod(x.shape[2:]) * x.dtype.itemsize for x in buffer.history.values())

@@ -45,7 +45,7 @@ def dropping_configs(num_sensors: int) -> np.ndarray:
   """
   if int(num_sensors) < 1:
     raise ValueError(f"num_sensors must be >= 1, got {num_sensors}")
-  j = np.arange(1, 2 ** num_sensors)[:, None]
+  j = np.arange(1, 2**num_sensors)[:, None]
   return ((j >> np.arange(num_sensors)[None, :]) & 1).astype(bool)
 
 
@@ -67,8 +67,9 @@ def config_probs(num_sensors: int, probs: Sequence[float] | None = None) -> np.n
   p = np.asarray(probs, dtype=np.float64)
   if p.ndim != 1 or p.shape[0] not in (n, n + 1):
     raise ValueError(
-        f"dropout_probs must have {n} entries (non-empty configurations) or {n + 1} "
-        f"(all subsets, empty first) for {num_sensors} sensors, got shape {p.shape}")
+      f"dropout_probs must have {n} entries (non-empty configurations) or {n + 1} "
+      f"(all subsets, empty first) for {num_sensors} sensors, got shape {p.shape}"
+    )
   if not np.all(np.isfinite(p)):
     raise ValueError(f"dropout_probs must be finite, got {p.tolist()}")
   if np.any(p < 0):
@@ -78,8 +79,9 @@ def config_probs(num_sensors: int, probs: Sequence[float] | None = None) -> np.n
   if p.shape[0] == n + 1:
     if p[0] > 0:
       raise ValueError(
-          f"dropout_probs puts mass {p[0]} on the empty configuration (all sensors off); "
-          "Sensor Dropout never drops every sensor, give it probability 0")
+        f"dropout_probs puts mass {p[0]} on the empty configuration (all sensors off); "
+        "Sensor Dropout never drops every sensor, give it probability 0"
+      )
     p = p[1:]
   return p
 
@@ -112,7 +114,7 @@ def sample_masks(key: PRNGKey, probs: jax.Array, batch: int) -> jax.Array:
   """
   n = int(np.shape(probs)[0])
   num_sensors = int(np.log2(n + 1))
-  if 2 ** num_sensors - 1 != n:
+  if 2**num_sensors - 1 != n:
     raise ValueError(f"probs must have 2^M - 1 entries, got {n}")
   table = jnp.asarray(dropping_configs(num_sensors))
   return table[sample_config_indices(key, probs, batch)]

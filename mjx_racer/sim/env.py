@@ -14,7 +14,6 @@ RacerState), so brax's AutoResetWrapper resets it whole.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Dict, Optional, Sequence, Tuple
 
 import jax
@@ -28,351 +27,424 @@ from mjx_racer.sim import physics, raycast, scene as scene_lib, spec, tires
 from mjx_racer.sim.spec import SENSORS, STACK, EnvConfigError
 from mjx_racer.sim.track import Track, load_track, make_projector, wrap_angle
 
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Options of the racing environment (all static)."""
+  """Options of the racing environment (all static)."""
 
-    timestep: float = 0.025
-    """MuJoCo physics timestep, seconds."""
-    substeps: int = 4
-    """Physics steps per control step; env.dt = substeps * timestep."""
-    max_steps: int = 2000
-    """Episode length limit in control steps (truncation)."""
-    lidar_range: float = 100.0
-    """Laser ranges are clipped here, meters."""
-    image_size: int = spec.IMAGE_SIZE
-    """Camera images are image_size x image_size RGB."""
-    stall_speed: float = 1.0
-    """Forward speed (m/s) below which the car counts as stalled."""
-    stall_steps: int = 50
-    """Control steps stalled in a row (after the first stall_steps) that end the episode."""
-    backward_cos: float = 0.0
-    """The episode ends when cos(heading error) drops below this (driving backwards).
+  timestep: float = 0.025
+  """MuJoCo physics timestep, seconds."""
+  substeps: int = 4
+  """Physics steps per control step; env.dt = substeps * timestep."""
+  max_steps: int = 2000
+  """Episode length limit in control steps (truncation)."""
+  lidar_range: float = 100.0
+  """Laser ranges are clipped here, meters."""
+  image_size: int = spec.IMAGE_SIZE
+  """Camera images are image_size x image_size RGB."""
+  stall_speed: float = 1.0
+  """Forward speed (m/s) below which the car counts as stalled."""
+  stall_steps: int = 50
+  """Control steps stalled in a row (after the first stall_steps) that end the episode."""
+  backward_cos: float = 0.0
+  """The episode ends when cos(heading error) drops below this (driving backwards).
     It also ends off track (|trackPos| > 1), stalled, non-finite, or at max_steps
     (truncation)."""
-    random_start: bool = False
-    """Start at a uniformly random point of the centerline instead of points[0]."""
-    start_speed: float = 0.0
-    """Initial forward speed, m/s."""
-    start_speed_max: float = 0.0
-    """When above start_speed, each reset draws its forward speed uniformly from
+  random_start: bool = False
+  """Start at a uniformly random point of the centerline instead of points[0]."""
+  start_speed: float = 0.0
+  """Initial forward speed, m/s."""
+  start_speed_max: float = 0.0
+  """When above start_speed, each reset draws its forward speed uniformly from
     [start_speed, start_speed_max] m/s (exploring starts: with random_start, the car then
     meets every corner at every speed, not only at the speed it reaches from a standstill)."""
-    start_history: bool = True
-    """The laser and camera stacks of a reset hold the frames the car would have seen in its last
+  start_history: bool = True
+  """The laser and camera stacks of a reset hold the frames the car would have seen in its last
     STACK - 1 control steps had it been driving straight at its start velocity, so that a moving
     start looks moving from the first step; False = STACK copies of the first frame (the same
     thing at a standing start)."""
 
-    def validate(self) -> None:
-        checks = [
-            (self.timestep > 0, f"timestep must be > 0, got {self.timestep}"),
-            (isinstance(self.substeps, int) and self.substeps >= 1, f"substeps must be an int >= 1, got {self.substeps}"),
-            (isinstance(self.max_steps, int) and self.max_steps >= 1, f"max_steps must be an int >= 1, got {self.max_steps}"),
-            (self.lidar_range > 0, f"lidar_range must be > 0, got {self.lidar_range}"),
-            (isinstance(self.image_size, int) and 8 <= self.image_size <= 512, f"image_size must be an int in [8, 512], got {self.image_size}"),
-            (self.stall_steps >= 1, f"stall_steps must be >= 1, got {self.stall_steps}"),
-            (0 <= self.start_speed <= 80, f"start_speed must be in [0, 80] m/s, got {self.start_speed}"),
-            (self.start_speed_max == 0 or self.start_speed <= self.start_speed_max <= 80,
-             f"start_speed_max must be 0 (off) or in [start_speed, 80] m/s, got {self.start_speed_max}"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise EnvConfigError(msg)
+  def validate(self) -> None:
+    checks = [
+      (self.timestep > 0, f"timestep must be > 0, got {self.timestep}"),
+      (isinstance(self.substeps, int) and self.substeps >= 1, f"substeps must be an int >= 1, got {self.substeps}"),
+      (isinstance(self.max_steps, int) and self.max_steps >= 1, f"max_steps must be an int >= 1, got {self.max_steps}"),
+      (self.lidar_range > 0, f"lidar_range must be > 0, got {self.lidar_range}"),
+      (
+        isinstance(self.image_size, int) and 8 <= self.image_size <= 512,
+        f"image_size must be an int in [8, 512], got {self.image_size}",
+      ),
+      (self.stall_steps >= 1, f"stall_steps must be >= 1, got {self.stall_steps}"),
+      (0 <= self.start_speed <= 80, f"start_speed must be in [0, 80] m/s, got {self.start_speed}"),
+      (
+        self.start_speed_max == 0 or self.start_speed <= self.start_speed_max <= 80,
+        f"start_speed_max must be 0 (off) or in [start_speed, 80] m/s, got {self.start_speed_max}",
+      ),
+    ]
+    for ok, msg in checks:
+      if not ok:
+        raise EnvConfigError(msg)
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RacerState:
-    """Everything that changes during an episode (brax's pipeline_state).
+  """Everything that changes during an episode (brax's pipeline_state).
 
-    Code that moves the car by hand (editing data.qpos) must also set `track_index`
-    (e.g. from `make_projector(track)(xy)[3]`): the next step searches the centerline
-    only near it, and the sensors' wall culling depends on the resulting arc length.
-    """
+  Code that moves the car by hand (editing data.qpos) must also set `track_index`
+  (e.g. from `make_projector(track)(xy)[3]`): the next step searches the centerline
+  only near it, and the sensors' wall culling depends on the resulting arc length.
+  """
 
-    data: mjx.Data
-    laser_ring: jax.Array  # (4, 19) float32, row 0 newest; (0,) if laser is off
-    camera_ring: jax.Array  # (4, H, W, 3) uint8, index 0 newest; (0,) if camera is off
-    physical: jax.Array  # (10,) the physical sensor at this step
-    s: jax.Array  # arc length of the car on the centerline, m
-    track_index: jax.Array  # nearest centerline sample, int32 (search hint for the next step)
-    progress: jax.Array  # signed distance driven along the centerline since reset, m
-    laps: jax.Array  # completed laps, int32
-    lap_start: jax.Array  # sim time the current lap started, s
-    last_lap_time: jax.Array  # duration of the last completed lap, s (0 before)
-    steps: jax.Array  # control steps since reset, int32
-    stalled: jax.Array  # consecutive stalled control steps, int32
-    bad_actions: jax.Array  # non-finite actions replaced by 0 this episode, int32
+  data: mjx.Data
+  laser_ring: jax.Array  # (4, 19) float32, row 0 newest; (0,) if laser is off
+  camera_ring: jax.Array  # (4, H, W, 3) uint8, index 0 newest; (0,) if camera is off
+  physical: jax.Array  # (10,) the physical sensor at this step
+  s: jax.Array  # arc length of the car on the centerline, m
+  track_index: jax.Array  # nearest centerline sample, int32 (search hint for the next step)
+  progress: jax.Array  # signed distance driven along the centerline since reset, m
+  laps: jax.Array  # completed laps, int32
+  lap_start: jax.Array  # sim time the current lap started, s
+  last_lap_time: jax.Array  # duration of the last completed lap, s (0 before)
+  steps: jax.Array  # control steps since reset, int32
+  stalled: jax.Array  # consecutive stalled control steps, int32
+  bad_actions: jax.Array  # non-finite actions replaced by 0 this episode, int32
 
 
 class RacerEnv(Env):
-    """A car on a track with physical / laser / camera sensors (brax Env)."""
+  """A car on a track with physical / laser / camera sensors (brax Env)."""
 
-    def __init__(self, track, sensors: Sequence[str] = SENSORS, config: Optional[EnvConfig] = None, **options):
-        config = dataclasses.replace(config or EnvConfig(), **options)
-        config.validate()
-        self.config = config
-        self.sensors = spec.canonical_sensors(sensors)
-        self.track: Track = load_track(track)
-        self.scene = scene_lib.build_scene(self.track, config.timestep)
-        # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
-        self._model = mjx.put_model(self.scene.physics, device=jax.local_devices()[0], impl="jax")
-        self._physics_step = physics.make_step(self.scene.physics, self._model)
-        self._project = make_projector(self.track)
-        self._ids = _model_ids(self.scene.physics)
-        self._tire_forces = tires.make_tire_forces(self.scene.physics)
-        self._lidar = (raycast.make_lidar(self.scene, spec.LASER_BEAMS, config.lidar_range)
-                       if "laser" in self.sensors else None)
-        self._camera = (raycast.make_camera(self.scene, np.asarray(self._ids["cam_pos"]), np.asarray(self._ids["cam_rot"]),
-                                            config.image_size, config.image_size)
-                        if "camera" in self.sensors else None)
+  def __init__(self, track, sensors: Sequence[str] = SENSORS, config: Optional[EnvConfig] = None, **options):
+    config = dataclasses.replace(config or EnvConfig(), **options)
+    config.validate()
+    self.config = config
+    self.sensors = spec.canonical_sensors(sensors)
+    self.track: Track = load_track(track)
+    self.scene = scene_lib.build_scene(self.track, config.timestep)
+    # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
+    self._model = mjx.put_model(self.scene.physics, device=jax.local_devices()[0], impl="jax")
+    self._physics_step = physics.make_step(self.scene.physics, self._model)
+    self._project = make_projector(self.track)
+    self._ids = _model_ids(self.scene.physics)
+    self._tire_forces = tires.make_tire_forces(self.scene.physics)
+    self._lidar = (
+      raycast.make_lidar(self.scene, spec.LASER_BEAMS, config.lidar_range) if "laser" in self.sensors else None
+    )
+    self._camera = (
+      raycast.make_camera(
+        self.scene,
+        np.asarray(self._ids["cam_pos"]),
+        np.asarray(self._ids["cam_rot"]),
+        config.image_size,
+        config.image_size,
+      )
+      if "camera" in self.sensors
+      else None
+    )
 
-    # --- brax Env interface -------------------------------------------------
-    @property
-    def dt(self) -> float:
-        return self.config.timestep * self.config.substeps
+  # --- brax Env interface -------------------------------------------------
+  @property
+  def dt(self) -> float:
+    return self.config.timestep * self.config.substeps
 
-    @property
-    def observation_size(self) -> Dict[str, Tuple[int, ...]]:
-        specs = spec.observation_specs(self.sensors, self.config.image_size)
-        return {k: shape for k, (shape, _) in specs.items()}
+  @property
+  def observation_size(self) -> Dict[str, Tuple[int, ...]]:
+    specs = spec.observation_specs(self.sensors, self.config.image_size)
+    return {k: shape for k, (shape, _) in specs.items()}
 
-    @property
-    def action_size(self) -> int:
-        return spec.ACTION_SIZE
+  @property
+  def action_size(self) -> int:
+    return spec.ACTION_SIZE
 
-    @property
-    def backend(self) -> str:
-        return "mjx"
+  @property
+  def backend(self) -> str:
+    return "mjx"
 
-    @property
-    def lidar_range(self) -> float:
-        return self.config.lidar_range
+  @property
+  def lidar_range(self) -> float:
+    return self.config.lidar_range
 
-    def reset(self, rng: jax.Array) -> State:
-        key_start, = jax.random.split(rng, 1)
-        qpos, qvel = self._start_state(key_start)
-        # No mjx.forward: a physics step recomputes every derived field from qpos and qvel, and
-        # nothing reads them in between (to_mujoco runs mj_forward). Leaving it out keeps an
-        # autoreset branch's tracing and compilation small.
-        data = mjx.make_data(self._model).replace(qpos=qpos, qvel=qvel)
-        s, lateral, tangent, index = self._project(qpos[:2])
-        laser_ring, camera_ring = self._start_rings(qpos, qvel, s)
-        zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
-        rstate = RacerState(
-            data=data, physical=self._physical(qpos, qvel, lateral, tangent), track_index=index,
-            laser_ring=laser_ring if laser_ring is not None else jnp.zeros((0,)),
-            camera_ring=camera_ring if camera_ring is not None else jnp.zeros((0,), jnp.uint8),
-            s=s, progress=zero_f, laps=zero_i, lap_start=zero_f, last_lap_time=zero_f,
-            steps=zero_i, stalled=zero_i, bad_actions=zero_i)
-        obs = self._observe(rstate)
-        metrics = {k: zero_f for k in _METRIC_NAMES}
-        info = {"truncation": zero_f, "termination": zero_f}
-        return State(rstate, obs, zero_f, zero_f, metrics, info)
+  def reset(self, rng: jax.Array) -> State:
+    (key_start,) = jax.random.split(rng, 1)
+    qpos, qvel = self._start_state(key_start)
+    # No mjx.forward: a physics step recomputes every derived field from qpos and qvel, and
+    # nothing reads them in between (to_mujoco runs mj_forward). Leaving it out keeps an
+    # autoreset branch's tracing and compilation small.
+    data = mjx.make_data(self._model).replace(qpos=qpos, qvel=qvel)
+    s, lateral, tangent, index = self._project(qpos[:2])
+    laser_ring, camera_ring = self._start_rings(qpos, qvel, s)
+    zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
+    rstate = RacerState(
+      data=data,
+      physical=self._physical(qpos, qvel, lateral, tangent),
+      track_index=index,
+      laser_ring=laser_ring if laser_ring is not None else jnp.zeros((0,)),
+      camera_ring=camera_ring if camera_ring is not None else jnp.zeros((0,), jnp.uint8),
+      s=s,
+      progress=zero_f,
+      laps=zero_i,
+      lap_start=zero_f,
+      last_lap_time=zero_f,
+      steps=zero_i,
+      stalled=zero_i,
+      bad_actions=zero_i,
+    )
+    obs = self._observe(rstate)
+    metrics = {k: zero_f for k in _METRIC_NAMES}
+    info = {"truncation": zero_f, "termination": zero_f}
+    return State(rstate, obs, zero_f, zero_f, metrics, info)
 
-    def step(self, state: State, action: jax.Array) -> State:
-        rs: RacerState = state.pipeline_state
-        action = jnp.asarray(action, jnp.float32)  # a weak-typed action would retrace the next step
-        finite = jnp.isfinite(action)
-        action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
-        data = self._physics(rs.data, action)
-        nonfinite = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
-        # an unstable step ends the episode; sense from the last finite pose so obs and metrics stay finite
-        finite_or_zero = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
-        qpos = finite_or_zero(jnp.where(nonfinite, rs.data.qpos, data.qpos))
-        qvel = finite_or_zero(jnp.where(nonfinite, rs.data.qvel, data.qvel))
-        s, lateral, tangent, index = self._project(qpos[:2], rs.track_index)
-        laser, frame = self._sense(qpos, s)
-        physical = self._physical(qpos, qvel, lateral, tangent)
-        rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0, speed=physical[0])
-        rs = dataclasses.replace(rs, physical=physical, track_index=index)
-        v, track_pos, theta = physical[:3], physical[3], physical[4]
-        reward_terms = {"progress": v[0] * jnp.cos(theta), "side_drift": -jnp.abs(v[0] * jnp.sin(theta)),
-                        "off_center": -v[0] * jnp.abs(track_pos)}
-        reward = sum(reward_terms.values())
-        off_track = jnp.abs(track_pos) > 1.0
-        backwards = jnp.cos(theta) < self.config.backward_cos
-        stall = rs.stalled >= self.config.stall_steps
-        truncated = rs.steps >= self.config.max_steps
-        terminated = off_track | backwards | stall | nonfinite
-        done = terminated | truncated
-        reward = jnp.where(nonfinite, 0.0, reward)
-        metrics = dict(state.metrics)  # wrappers may keep their own entries here
-        metrics.update({f"reward/{k}": jnp.where(nonfinite, 0.0, x) for k, x in reward_terms.items()})
-        metrics.update(progress=rs.progress, laps=rs.laps.astype(jnp.float32), lap_time=rs.last_lap_time,
-                       speed=v[0], track_pos=track_pos, bad_actions=rs.bad_actions.astype(jnp.float32),
-                       nonfinite=nonfinite.astype(jnp.float32), off_track=off_track.astype(jnp.float32),
-                       backwards=backwards.astype(jnp.float32), stalled=stall.astype(jnp.float32))
-        info = dict(state.info, truncation=(truncated & ~terminated).astype(jnp.float32),
-                    termination=terminated.astype(jnp.float32))
-        return state.replace(pipeline_state=rs, obs=self._observe(rs), reward=reward.astype(jnp.float32),
-                             done=done.astype(jnp.float32), metrics=metrics, info=info)
+  def step(self, state: State, action: jax.Array) -> State:
+    rs: RacerState = state.pipeline_state
+    action = jnp.asarray(action, jnp.float32)  # a weak-typed action would retrace the next step
+    finite = jnp.isfinite(action)
+    action = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
+    data = self._physics(rs.data, action)
+    nonfinite = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+    # an unstable step ends the episode; sense from the last finite pose so obs and metrics stay finite
+    finite_or_zero = lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+    qpos = finite_or_zero(jnp.where(nonfinite, rs.data.qpos, data.qpos))
+    qvel = finite_or_zero(jnp.where(nonfinite, rs.data.qvel, data.qvel))
+    s, lateral, tangent, index = self._project(qpos[:2], rs.track_index)
+    laser, frame = self._sense(qpos, s)
+    physical = self._physical(qpos, qvel, lateral, tangent)
+    rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0, speed=physical[0])
+    rs = dataclasses.replace(rs, physical=physical, track_index=index)
+    v, track_pos, theta = physical[:3], physical[3], physical[4]
+    reward_terms = {
+      "progress": v[0] * jnp.cos(theta),
+      "side_drift": -jnp.abs(v[0] * jnp.sin(theta)),
+      "off_center": -v[0] * jnp.abs(track_pos),
+    }
+    reward = sum(reward_terms.values())
+    off_track = jnp.abs(track_pos) > 1.0
+    backwards = jnp.cos(theta) < self.config.backward_cos
+    stall = rs.stalled >= self.config.stall_steps
+    truncated = rs.steps >= self.config.max_steps
+    terminated = off_track | backwards | stall | nonfinite
+    done = terminated | truncated
+    reward = jnp.where(nonfinite, 0.0, reward)
+    metrics = dict(state.metrics)  # wrappers may keep their own entries here
+    metrics.update({f"reward/{k}": jnp.where(nonfinite, 0.0, x) for k, x in reward_terms.items()})
+    metrics.update(
+      progress=rs.progress,
+      laps=rs.laps.astype(jnp.float32),
+      lap_time=rs.last_lap_time,
+      speed=v[0],
+      track_pos=track_pos,
+      bad_actions=rs.bad_actions.astype(jnp.float32),
+      nonfinite=nonfinite.astype(jnp.float32),
+      off_track=off_track.astype(jnp.float32),
+      backwards=backwards.astype(jnp.float32),
+      stalled=stall.astype(jnp.float32),
+    )
+    info = dict(
+      state.info, truncation=(truncated & ~terminated).astype(jnp.float32), termination=terminated.astype(jnp.float32)
+    )
+    return state.replace(
+      pipeline_state=rs,
+      obs=self._observe(rs),
+      reward=reward.astype(jnp.float32),
+      done=done.astype(jnp.float32),
+      metrics=metrics,
+      info=info,
+    )
 
-    # --- pieces -------------------------------------------------------------
-    def _start_state(self, key):
-        tr = self.track
-        lo, hi = self.config.start_speed, self.config.start_speed_max
-        if hi > lo:
-            key, key_speed = jax.random.split(key)
-            v = jax.random.uniform(key_speed, (), jnp.float32, lo, hi)
-        else:
-            v = lo
-        if self.config.random_start:
-            i = jax.random.randint(key, (), 0, len(tr.xy))
-            xy, yaw = jnp.asarray(tr.xy, jnp.float32)[i], jnp.asarray(tr.heading, jnp.float32)[i]
-        else:
-            p, h = tr.start_pose
-            xy, yaw = jnp.asarray(p, jnp.float32), jnp.float32(h)
-        qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32).at[:3].set(jnp.stack([xy[0], xy[1], yaw]))
-        qvel = jnp.zeros(self.scene.physics.nv, jnp.float32)
-        qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
-        qvel = qvel.at[jnp.asarray(self._ids["spin_dofs"])].set(v / scene_lib.WHEEL_RADIUS)
-        return qpos, qvel
+  # --- pieces -------------------------------------------------------------
+  def _start_state(self, key):
+    tr = self.track
+    lo, hi = self.config.start_speed, self.config.start_speed_max
+    if hi > lo:
+      key, key_speed = jax.random.split(key)
+      v = jax.random.uniform(key_speed, (), jnp.float32, lo, hi)
+    else:
+      v = lo
+    if self.config.random_start:
+      i = jax.random.randint(key, (), 0, len(tr.xy))
+      xy, yaw = jnp.asarray(tr.xy, jnp.float32)[i], jnp.asarray(tr.heading, jnp.float32)[i]
+    else:
+      p, h = tr.start_pose
+      xy, yaw = jnp.asarray(p, jnp.float32), jnp.float32(h)
+    qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32).at[:3].set(jnp.stack([xy[0], xy[1], yaw]))
+    qvel = jnp.zeros(self.scene.physics.nv, jnp.float32)
+    qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
+    qvel = qvel.at[jnp.asarray(self._ids["spin_dofs"])].set(v / scene_lib.WHEEL_RADIUS)
+    return qpos, qvel
 
-    def _start_rings(self, qpos, qvel, s):
-        """(laser ring, camera ring) of a reset, row 0 newest; None for a sensor that is off.
+  def _start_rings(self, qpos, qvel, s):
+    """(laser ring, camera ring) of a reset, row 0 newest; None for a sensor that is off.
 
-        With start_history and a start speed that can be above 0, row k is sensed at the pose
-        k control steps back along the start velocity (same heading); else every row is the
-        first frame.
-        """
-        if self._lidar is None and self._camera is None:
-            return None, None
-        moving = max(self.config.start_speed, self.config.start_speed_max) > 0
-        if not (self.config.start_history and moving):  # static: a standing start needs one frame
-            laser, frame = self._sense(qpos, s)
-            ring = lambda x: None if x is None else jnp.repeat(x[None], STACK, 0)
-            return ring(laser), ring(frame)
-        back = jnp.arange(STACK, dtype=jnp.float32)[:, None] * self.dt  # (STACK, 1) seconds ago
-        poses = jnp.repeat(qpos[None], STACK, 0).at[:, :2].add(-back * qvel[None, :2])
-        arcs = jax.vmap(lambda xy: self._project(xy)[0])(poses[:, :2]).at[0].set(s)
-        return jax.vmap(self._sense)(poses, arcs)
+    With start_history and a start speed that can be above 0, row k is sensed at the pose
+    k control steps back along the start velocity (same heading); else every row is the
+    first frame.
+    """
+    if self._lidar is None and self._camera is None:
+      return None, None
+    moving = max(self.config.start_speed, self.config.start_speed_max) > 0
+    if not (self.config.start_history and moving):  # static: a standing start needs one frame
+      laser, frame = self._sense(qpos, s)
+      ring = lambda x: None if x is None else jnp.repeat(x[None], STACK, 0)
+      return ring(laser), ring(frame)
+    back = jnp.arange(STACK, dtype=jnp.float32)[:, None] * self.dt  # (STACK, 1) seconds ago
+    poses = jnp.repeat(qpos[None], STACK, 0).at[:, :2].add(-back * qvel[None, :2])
+    arcs = jax.vmap(lambda xy: self._project(xy)[0])(poses[:, :2]).at[0].set(s)
+    return jax.vmap(self._sense)(poses, arcs)
 
-    def _physics(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
-        steer, accel = action[0], action[1]
-        ctrl = jnp.concatenate([jnp.full(2, steer * scene_lib.MAX_STEER), jnp.full(2, jnp.maximum(accel, 0.0)),
-                                jnp.full(4, jnp.maximum(-accel, 0.0))])
-        data = data.replace(ctrl=ctrl)
+  def _physics(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+    steer, accel = action[0], action[1]
+    ctrl = jnp.concatenate(
+      [
+        jnp.full(2, steer * scene_lib.MAX_STEER),
+        jnp.full(2, jnp.maximum(accel, 0.0)),
+        jnp.full(4, jnp.maximum(-accel, 0.0)),
+      ]
+    )
+    data = data.replace(ctrl=ctrl)
 
-        def physics_substep(d, _):
-            d = d.replace(qfrc_applied=self._tire_forces(d.qpos, d.qvel))
-            return self._physics_step(d), None
+    def physics_substep(d, _):
+      d = d.replace(qfrc_applied=self._tire_forces(d.qpos, d.qvel))
+      return self._physics_step(d), None
 
-        data, _ = jax.lax.scan(physics_substep, data, None, length=self.config.substeps)
-        return data
+    data, _ = jax.lax.scan(physics_substep, data, None, length=self.config.substeps)
+    return data
 
-    def _sense(self, qpos, s):
-        laser = frame = None
-        if self._lidar is not None:
-            rot = _yaw_to_mat(qpos[2])
-            position = jnp.stack([qpos[0], qpos[1], jnp.float32(scene_lib.CHASSIS_Z0)])
-            site_rot = rot @ self._ids["lidar_rot"]
-            origin = position + rot @ self._ids["lidar_pos"]
-            laser = self._lidar(origin, site_rot, s, jnp.arctan2(site_rot[1, 0], site_rot[0, 0]))
-        if self._camera is not None:
-            frame = self._camera(qpos[:2], qpos[2], s)
-        return laser, frame
+  def _sense(self, qpos, s):
+    laser = frame = None
+    if self._lidar is not None:
+      rot = _yaw_to_mat(qpos[2])
+      position = jnp.stack([qpos[0], qpos[1], jnp.float32(scene_lib.CHASSIS_Z0)])
+      site_rot = rot @ self._ids["lidar_rot"]
+      origin = position + rot @ self._ids["lidar_pos"]
+      laser = self._lidar(origin, site_rot, s, jnp.arctan2(site_rot[1, 0], site_rot[0, 0]))
+    if self._camera is not None:
+      frame = self._camera(qpos[:2], qpos[2], s)
+    return laser, frame
 
-    def _advance(self, rs: RacerState, data, s, laser, frame, bad, speed) -> RacerState:
-        length = self.track.length
-        ds = jnp.mod(s - rs.s + 0.5 * length, length) - 0.5 * length
-        progress = rs.progress + ds
-        time = (rs.steps + 1) * self.dt
-        laps = jnp.maximum(rs.laps, jnp.floor(progress / length).astype(jnp.int32))
-        new_lap = laps > rs.laps
-        grace = rs.steps >= self.config.stall_steps
-        stalled = jnp.where(grace & (speed < self.config.stall_speed), rs.stalled + 1, 0)
-        return dataclasses.replace(
-            rs, data=data, s=s, progress=progress, laps=laps,
-            laser_ring=_push(rs.laser_ring, laser), camera_ring=_push(rs.camera_ring, frame),
-            lap_start=jnp.where(new_lap, time, rs.lap_start),
-            last_lap_time=jnp.where(new_lap, time - rs.lap_start, rs.last_lap_time),
-            steps=rs.steps + 1, stalled=stalled, bad_actions=rs.bad_actions + bad.astype(jnp.int32))
+  def _advance(self, rs: RacerState, data, s, laser, frame, bad, speed) -> RacerState:
+    length = self.track.length
+    ds = jnp.mod(s - rs.s + 0.5 * length, length) - 0.5 * length
+    progress = rs.progress + ds
+    time = (rs.steps + 1) * self.dt
+    laps = jnp.maximum(rs.laps, jnp.floor(progress / length).astype(jnp.int32))
+    new_lap = laps > rs.laps
+    grace = rs.steps >= self.config.stall_steps
+    stalled = jnp.where(grace & (speed < self.config.stall_speed), rs.stalled + 1, 0)
+    return dataclasses.replace(
+      rs,
+      data=data,
+      s=s,
+      progress=progress,
+      laps=laps,
+      laser_ring=_push(rs.laser_ring, laser),
+      camera_ring=_push(rs.camera_ring, frame),
+      lap_start=jnp.where(new_lap, time, rs.lap_start),
+      last_lap_time=jnp.where(new_lap, time - rs.lap_start, rs.last_lap_time),
+      steps=rs.steps + 1,
+      stalled=stalled,
+      bad_actions=rs.bad_actions + bad.astype(jnp.int32),
+    )
 
-    def _observe(self, rs: RacerState) -> Dict[str, jax.Array]:
-        obs = {}
-        if "physical" in self.sensors:
-            obs["physical"] = rs.physical
-        if "laser" in self.sensors:
-            obs["laser"] = rs.laser_ring
-        if "camera" in self.sensors:
-            obs["camera"] = rs.camera_ring
-        return obs
+  def _observe(self, rs: RacerState) -> Dict[str, jax.Array]:
+    obs = {}
+    if "physical" in self.sensors:
+      obs["physical"] = rs.physical
+    if "laser" in self.sensors:
+      obs["laser"] = rs.laser_ring
+    if "camera" in self.sensors:
+      obs["camera"] = rs.camera_ring
+    return obs
 
-    def _physical(self, qpos, qvel, lateral, tangent) -> jax.Array:
-        """[car-frame velocity (3), trackPos, heading error, 4 wheel spins, motor speed] (10,)."""
-        v = _yaw_to_mat(qpos[2]).T @ jnp.stack([qvel[0], qvel[1], jnp.zeros_like(qvel[0])])
-        theta = wrap_angle(qpos[2] - tangent)
-        spins = qvel[jnp.asarray(self._ids["spin_dofs"])]
-        motor = jnp.mean(spins[2:])
-        vec = jnp.concatenate([v, jnp.stack([lateral / (0.5 * self.track.width), theta]), spins, motor[None]])
-        return vec.astype(jnp.float32)
+  def _physical(self, qpos, qvel, lateral, tangent) -> jax.Array:
+    """[car-frame velocity (3), trackPos, heading error, 4 wheel spins, motor speed] (10,)."""
+    v = _yaw_to_mat(qpos[2]).T @ jnp.stack([qvel[0], qvel[1], jnp.zeros_like(qvel[0])])
+    theta = wrap_angle(qpos[2] - tangent)
+    spins = qvel[jnp.asarray(self._ids["spin_dofs"])]
+    motor = jnp.mean(spins[2:])
+    vec = jnp.concatenate([v, jnp.stack([lateral / (0.5 * self.track.width), theta]), spins, motor[None]])
+    return vec.astype(jnp.float32)
 
-    # --- host side ----------------------------------------------------------
-    def to_mujoco(self, state) -> Tuple[mujoco.MjModel, mujoco.MjData]:
-        """The full scene (walls, texture, camera) at one unbatched state's pose, after mj_forward."""
-        rs = state.pipeline_state if isinstance(state, State) else state
-        qpos = np.asarray(rs.data.qpos, np.float64)
-        if qpos.ndim != 1:
-            raise ValueError(f"to_mujoco takes one unbatched state; got qpos of shape {qpos.shape}")
-        m = self.scene.full
-        d = mujoco.MjData(m)
-        d.qpos[:] = qpos
-        d.qvel[:] = np.asarray(rs.data.qvel, np.float64)
-        d.ctrl[:] = np.asarray(rs.data.ctrl, np.float64)
-        mujoco.mj_forward(m, d)
-        return m, d
+  # --- host side ----------------------------------------------------------
+  def to_mujoco(self, state) -> Tuple[mujoco.MjModel, mujoco.MjData]:
+    """The full scene (walls, texture, camera) at one unbatched state's pose, after mj_forward."""
+    rs = state.pipeline_state if isinstance(state, State) else state
+    qpos = np.asarray(rs.data.qpos, np.float64)
+    if qpos.ndim != 1:
+      raise ValueError(f"to_mujoco takes one unbatched state; got qpos of shape {qpos.shape}")
+    m = self.scene.full
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    d.qvel[:] = np.asarray(rs.data.qvel, np.float64)
+    d.ctrl[:] = np.asarray(rs.data.ctrl, np.float64)
+    mujoco.mj_forward(m, d)
+    return m, d
 
 
-_METRIC_NAMES = ("reward/progress", "reward/side_drift", "reward/off_center", "progress", "laps", "lap_time",
-                 "speed", "track_pos", "bad_actions", "nonfinite", "off_track", "backwards", "stalled")
+_METRIC_NAMES = (
+  "reward/progress",
+  "reward/side_drift",
+  "reward/off_center",
+  "progress",
+  "laps",
+  "lap_time",
+  "speed",
+  "track_pos",
+  "bad_actions",
+  "nonfinite",
+  "off_track",
+  "backwards",
+  "stalled",
+)
 
 
 def _push(ring, new):
-    if new is None:
-        return ring
-    return jnp.concatenate([new[None].astype(ring.dtype), ring[:-1]], axis=0)
+  if new is None:
+    return ring
+  return jnp.concatenate([new[None].astype(ring.dtype), ring[:-1]], axis=0)
 
 
 def _model_ids(m: mujoco.MjModel) -> dict:
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    spin = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"spin_{w}")] for w in ("fl", "fr", "rl", "rr")]
-    car = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "car")
-    body_rot = d.xmat[car].reshape(3, 3)
+  d = mujoco.MjData(m)
+  mujoco.mj_forward(m, d)
+  spin = [m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"spin_{w}")] for w in ("fl", "fr", "rl", "rr")]
+  car = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "car")
+  body_rot = d.xmat[car].reshape(3, 3)
 
-    def local(pos, mat):
-        return body_rot.T @ (pos - d.xpos[car]), body_rot.T @ mat.reshape(3, 3)
+  def local(pos, mat):
+    return body_rot.T @ (pos - d.xpos[car]), body_rot.T @ mat.reshape(3, 3)
 
-    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
-    lidar_pos, lidar_rot = local(d.site_xpos[site], d.site_xmat[site])
-    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "front")
-    cam_pos, cam_rot = local(d.cam_xpos[cam], d.cam_xmat[cam])
-    f32 = lambda x: jnp.asarray(x, jnp.float32)
-    return {"spin_dofs": np.array(spin), "lidar_pos": f32(lidar_pos), "lidar_rot": f32(lidar_rot),
-            "cam_pos": f32(cam_pos), "cam_rot": f32(cam_rot)}
+  site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
+  lidar_pos, lidar_rot = local(d.site_xpos[site], d.site_xmat[site])
+  cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "front")
+  cam_pos, cam_rot = local(d.cam_xpos[cam], d.cam_xmat[cam])
+  f32 = lambda x: jnp.asarray(x, jnp.float32)
+  return {
+    "spin_dofs": np.array(spin),
+    "lidar_pos": f32(lidar_pos),
+    "lidar_rot": f32(lidar_rot),
+    "cam_pos": f32(cam_pos),
+    "cam_rot": f32(cam_rot),
+  }
 
 
 def _yaw_to_mat(yaw):
-    """The chassis rotation (3, 3) for a yaw angle (the chassis is planar)."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-    return jnp.array([[c, -s, zero], [s, c, zero], [zero, zero, one]])
+  """The chassis rotation (3, 3) for a yaw angle (the chassis is planar)."""
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+  return jnp.array([[c, -s, zero], [s, c, zero], [zero, zero, one]])
 
 
 def make_env(track, sensors: Sequence[str] = SENSORS, **options) -> RacerEnv:
-    """Builds the racing environment.
+  """Builds the racing environment.
 
-    Args:
-      track: a shipped track name, a path to a track JSON file, a dict or a Track.
-      sensors: any non-empty subset of ("physical", "laser", "camera").
-      **options: fields of EnvConfig (timestep, substeps, max_steps, lidar_range, ...).
-    Returns:
-      A brax Env whose observations are dicts keyed by sensor name.
-    """
-    unknown = [k for k in options if k not in {f.name for f in dataclasses.fields(EnvConfig)}]
-    if unknown:
-        allowed = ", ".join(f.name for f in dataclasses.fields(EnvConfig))
-        raise EnvConfigError(f"unknown env option {unknown[0]!r}; allowed: {allowed}")
-    return RacerEnv(track, sensors, **options)
+  Args:
+    track: a shipped track name, a path to a track JSON file, a dict or a Track.
+    sensors: any non-empty subset of ("physical", "laser", "camera").
+    **options: fields of EnvConfig (timestep, substeps, max_steps, lidar_range, ...).
+  Returns:
+    A brax Env whose observations are dicts keyed by sensor name.
+  """
+  unknown = [k for k in options if k not in {f.name for f in dataclasses.fields(EnvConfig)}]
+  if unknown:
+    allowed = ", ".join(f.name for f in dataclasses.fields(EnvConfig))
+    raise EnvConfigError(f"unknown env option {unknown[0]!r}; allowed: {allowed}")
+  return RacerEnv(track, sensors, **options)

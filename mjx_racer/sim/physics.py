@@ -28,36 +28,39 @@ from mujoco import mjx
 
 
 def check_lean(m: mujoco.MjModel) -> None:
-    """Raises ValueError when the model uses a stage the lean step skips."""
-    disabled = m.opt.disableflags
-    problems = []
-    if m.opt.integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
-        problems.append("the integrator is not implicitfast")
-    if not disabled & mujoco.mjtDisableBit.mjDSBL_CONTACT and m.ngeom > 0:
-        problems.append("contacts are enabled")
-    if not disabled & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT and (m.neq or m.njnt):
-        problems.append("constraints (limits, equalities, joint friction) are enabled")
-    for count, name in ((m.ntendon, "tendons"), (m.nsensor, "sensors"), (m.neq, "equality constraints"),
-                        (m.nflex, "flexes")):
-        if count:
-            problems.append(f"the model has {name}")
-    if problems:
-        raise ValueError("the lean physics step cannot run this model: " + "; ".join(problems)
-                         + " (use mujoco.mjx.step)")
+  """Raises ValueError when the model uses a stage the lean step skips."""
+  disabled = m.opt.disableflags
+  problems = []
+  if m.opt.integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+    problems.append("the integrator is not implicitfast")
+  if not disabled & mujoco.mjtDisableBit.mjDSBL_CONTACT and m.ngeom > 0:
+    problems.append("contacts are enabled")
+  if not disabled & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT and (m.neq or m.njnt):
+    problems.append("constraints (limits, equalities, joint friction) are enabled")
+  for count, name in (
+    (m.ntendon, "tendons"),
+    (m.nsensor, "sensors"),
+    (m.neq, "equality constraints"),
+    (m.nflex, "flexes"),
+  ):
+    if count:
+      problems.append(f"the model has {name}")
+  if problems:
+    raise ValueError("the lean physics step cannot run this model: " + "; ".join(problems) + " (use mujoco.mjx.step)")
 
 
 def make_step(m: mujoco.MjModel, mx: mjx.Model) -> Callable[[mjx.Data], mjx.Data]:
-    """Returns step(data) -> data, one physics step of mx (built from m) with qfrc_applied as given."""
-    check_lean(m)
+  """Returns step(data) -> data, one physics step of mx (built from m) with qfrc_applied as given."""
+  check_lean(m)
 
-    def step(d: mjx.Data) -> mjx.Data:
-        d = mjx.kinematics(mx, d)
-        d = mjx.com_pos(mx, d)
-        d = mjx.crb(mx, d)
-        d = mjx.transmission(mx, d)
-        d = mjx.fwd_velocity(mx, d)
-        d = mjx.fwd_actuation(mx, d)
-        d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied)
-        return mjx.implicit(mx, d)
+  def step(d: mjx.Data) -> mjx.Data:
+    d = mjx.kinematics(mx, d)
+    d = mjx.com_pos(mx, d)
+    d = mjx.crb(mx, d)
+    d = mjx.transmission(mx, d)
+    d = mjx.fwd_velocity(mx, d)
+    d = mjx.fwd_actuation(mx, d)
+    d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied)
+    return mjx.implicit(mx, d)
 
-    return step
+  return step

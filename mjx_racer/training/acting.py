@@ -70,8 +70,15 @@ def make_draws(config, ou: jax.Array, t, key: PRNGKey) -> StepDraws:
   else:  # static: brake exploration off costs no draws
     brake, brake_level = jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32)
   uniform = jax.random.uniform(key_random, (n, spec.ACTION_SIZE), minval=-1.0, maxval=1.0)
-  return StepDraws(ou=ou, noise=noise, uniform=uniform, brake=brake, brake_level=brake_level,
-                   reset_keys=jax.random.split(key_reset, n), masks=acting_masks(config, key_mask, n))
+  return StepDraws(
+    ou=ou,
+    noise=noise,
+    uniform=uniform,
+    brake=brake,
+    brake_level=brake_level,
+    reset_keys=jax.random.split(key_reset, n),
+    masks=acting_masks(config, key_mask, n),
+  )
 
 
 def exploration_action(policy: jax.Array, draws: StepDraws, warm: jax.Array) -> jax.Array:

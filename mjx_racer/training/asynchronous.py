@@ -23,8 +23,17 @@ from mjx_racer.training.carry import Carry
 from mjx_racer.training.sharding import over_seeds
 from mjx_racer.types import PRNGKey
 
-_ACTOR_FIELDS = ("env_state", "ou", "mask", "is_first", "episode_return", "last_return", "last_laps",
-                 "last_progress", "episodes")
+_ACTOR_FIELDS = (
+  "env_state",
+  "ou",
+  "mask",
+  "is_first",
+  "episode_return",
+  "last_return",
+  "last_laps",
+  "last_progress",
+  "episodes",
+)
 
 
 def acting_state(train_state: TrainState) -> TrainState:
@@ -124,12 +133,16 @@ class Pipeline:
 def async_devices(config) -> tuple:
   """(actor device, learner device) of an asynchronous run; ValueError when there are not two."""
   if jax.process_count() > 1:
-    raise ValueError("asynchronous runs in one process (it has an actor and a learner device); "
-                     f"this is process {jax.process_index()} of {jax.process_count()}")
+    raise ValueError(
+      "asynchronous runs in one process (it has an actor and a learner device); "
+      f"this is process {jax.process_index()} of {jax.process_count()}"
+    )
   local = jax.local_devices()
   if len(local) < 2:
-    raise ValueError(f"asynchronous needs 2 local devices (an actor and a learner), found {len(local)}; on a CPU "
-                     "set XLA_FLAGS=--xla_force_host_platform_device_count=2 before JAX starts (mjx-racer does)")
+    raise ValueError(
+      f"asynchronous needs 2 local devices (an actor and a learner), found {len(local)}; on a CPU "
+      "set XLA_FLAGS=--xla_force_host_platform_device_count=2 before JAX starts (mjx-racer does)"
+    )
   return local[0], local[1]
 
 
@@ -138,10 +151,13 @@ def make_pipeline(config, agent, env, devices: tuple) -> Pipeline:
   actor_device, learner_device = devices
   seeds = config.seeds
   return Pipeline(
-      act_chunk=jax.jit(over_seeds(make_act_chunk(config, agent, env), seeds, extra_args=1), donate_argnums=0),
-      learn_chunk=jax.jit(over_seeds(make_learn_chunk(config, agent), seeds, extra_args=1), donate_argnums=0),
-      insert_chunk=jax.jit(over_seeds(_insert_chunk, seeds, mapped_args=1), donate_argnums=0),
-      split_keys=jax.jit(jax.vmap(_split_chunk_keys)), actor_device=actor_device, learner_device=learner_device)
+    act_chunk=jax.jit(over_seeds(make_act_chunk(config, agent, env), seeds, extra_args=1), donate_argnums=0),
+    learn_chunk=jax.jit(over_seeds(make_learn_chunk(config, agent), seeds, extra_args=1), donate_argnums=0),
+    insert_chunk=jax.jit(over_seeds(_insert_chunk, seeds, mapped_args=1), donate_argnums=0),
+    split_keys=jax.jit(jax.vmap(_split_chunk_keys)),
+    actor_device=actor_device,
+    learner_device=learner_device,
+  )
 
 
 def start_async(pipe: Pipeline, carry: Carry) -> tuple:
@@ -164,6 +180,7 @@ def async_chunk(pipe: Pipeline, actor: Carry, learner: Carry, pending, c: int) -
   if pending is not None:
     learner = pipe.insert_chunk(learner, pending)
   learner, update_summary = pipe.learn_chunk(dataclasses.replace(learner, key=learn_key), np.int32(c))
-  actor = dataclasses.replace(actor, key=next_key,
-                              train_state=jax.device_put(acting_state(learner.train_state), pipe.actor_device))
+  actor = dataclasses.replace(
+    actor, key=next_key, train_state=jax.device_put(acting_state(learner.train_state), pipe.actor_device)
+  )
   return actor, learner, jax.device_put(data, pipe.learner_device), env_summary, update_summary

@@ -71,13 +71,20 @@ def make_init(config, agent, env) -> Callable:
     example = jax.tree_util.tree_map(lambda x: x[0], env_state.obs)
     zeros = jnp.zeros((n,), jnp.float32)
     return Carry(
-        train_state=agent.init(key_agent),
-        buffer=replay.init(config_lib.per_env_capacity(config), n, example,
-                           history_slots=config_lib.history_slots(config)),
-        env_state=env_state, ou=jnp.zeros((n, spec.ACTION_SIZE), jnp.float32),
-        mask=acting.acting_masks(config, key_mask, n),
-        is_first=jnp.ones((n,), bool), episode_return=zeros, last_return=zeros + jnp.nan,
-        last_laps=zeros + jnp.nan, last_progress=zeros + jnp.nan, episodes=jnp.zeros((n,), jnp.int32),
-        key=key)
+      train_state=agent.init(key_agent),
+      buffer=replay.init(
+        config_lib.per_env_capacity(config), n, example, history_slots=config_lib.history_slots(config)
+      ),
+      env_state=env_state,
+      ou=jnp.zeros((n, spec.ACTION_SIZE), jnp.float32),
+      mask=acting.acting_masks(config, key_mask, n),
+      is_first=jnp.ones((n,), bool),
+      episode_return=zeros,
+      last_return=zeros + jnp.nan,
+      last_laps=zeros + jnp.nan,
+      last_progress=zeros + jnp.nan,
+      episodes=jnp.zeros((n,), jnp.int32),
+      key=key,
+    )
 
   return init_carry

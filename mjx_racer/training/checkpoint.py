@@ -91,8 +91,14 @@ def save(path: str, tree, meta: dict) -> None:
     meta: JSON-able dict stored in the manifest.
   """
   leaves = [np.asarray(x) for x in jax.device_get(jax.tree_util.tree_leaves(tree))]
-  manifest = dict(format=FORMAT, paths=_paths(tree), shapes=[list(x.shape) for x in leaves],
-                  dtypes=[x.dtype.str for x in leaves], sha256=[_digest(x) for x in leaves], meta=meta)
+  manifest = dict(
+    format=FORMAT,
+    paths=_paths(tree),
+    shapes=[list(x.shape) for x in leaves],
+    dtypes=[x.dtype.str for x in leaves],
+    sha256=[_digest(x) for x in leaves],
+    meta=meta,
+  )
   arrays = {f"leaf_{i:05d}": x for i, x in enumerate(leaves)}
   arrays[MANIFEST] = np.frombuffer(json.dumps(manifest).encode(), np.uint8)
   write_atomic(path, lambda f: np.savez(f, **arrays))
@@ -101,8 +107,21 @@ def save(path: str, tree, meta: dict) -> None:
     os.unlink(stale)
 
 
-_DAMAGED = (zipfile.BadZipFile, KeyError, OSError, EOFError, ValueError, UnicodeDecodeError, struct.error,
-            zlib.error, TypeError, AttributeError, IndexError, NotImplementedError, RuntimeError)
+_DAMAGED = (
+  zipfile.BadZipFile,
+  KeyError,
+  OSError,
+  EOFError,
+  ValueError,
+  UnicodeDecodeError,
+  struct.error,
+  zlib.error,
+  TypeError,
+  AttributeError,
+  IndexError,
+  NotImplementedError,
+  RuntimeError,
+)
 """What numpy / zipfile / json raise on a damaged file (a missing file is checked first)."""
 
 _HINT = "restore a good checkpoint.npz or start a new run with another --out"
@@ -121,8 +140,10 @@ def read_manifest(path: str) -> dict:
   if fmt != FORMAT:
     raise ValueError(f"{path}: not an mjx_racer checkpoint (format {fmt!r}, expected {FORMAT!r}); {_HINT}")
   fields = ("paths", "shapes", "dtypes", "sha256", "meta")
-  if not all(isinstance(manifest.get(k), dict if k == "meta" else list) for k in fields) or \
-      len({len(manifest[k]) for k in fields[:4]}) != 1:
+  if (
+    not all(isinstance(manifest.get(k), dict if k == "meta" else list) for k in fields)
+    or len({len(manifest[k]) for k in fields[:4]}) != 1
+  ):
     raise ValueError(f"{path}: corrupted checkpoint manifest (needs {', '.join(fields)}); {_HINT}")
   return manifest
 
@@ -145,16 +166,19 @@ def load(path: str, template, expect: dict | None = None, prefix: str | None = N
   meta = manifest["meta"]
   for key, want in (expect or {}).items():
     if meta.get(key) != want:
-      raise ValueError(f"{path}: checkpoint has {key}={meta.get(key)!r} but this run needs {want!r} "
-                       "(a checkpoint from another configuration, architecture or sensor set)")
+      raise ValueError(
+        f"{path}: checkpoint has {key}={meta.get(key)!r} but this run needs {want!r} "
+        "(a checkpoint from another configuration, architecture or sensor set)"
+      )
   index = {p: i for i, p in enumerate(manifest["paths"])}
   paths = [(prefix or "") + p for p in _paths(template)]
   specs = jax.tree_util.tree_leaves(template)
   missing = [p for p in paths if p not in index]
   if missing or (prefix is None and len(paths) != len(index)):
     what = f"lacks {missing[0]}" if missing else f"has {len(index)} leaves, expected {len(paths)}"
-    raise ValueError(f"{path}: checkpoint structure differs from this run's ({what}); "
-                     "it comes from another architecture or sensor set")
+    raise ValueError(
+      f"{path}: checkpoint structure differs from this run's ({what}); it comes from another architecture or sensor set"
+    )
   leaves = []
   try:
     with np.load(path, allow_pickle=False) as data:
@@ -162,8 +186,10 @@ def load(path: str, template, expect: dict | None = None, prefix: str | None = N
         i = index[p]
         x = data[f"leaf_{i:05d}"]
         if tuple(x.shape) != tuple(spec.shape) or x.dtype != np.dtype(spec.dtype):
-          raise _Mismatch(f"{path}: leaf {p} is {x.dtype}{list(x.shape)}, this run needs "
-                          f"{np.dtype(spec.dtype)}{list(spec.shape)} (another architecture or sensor set)")
+          raise _Mismatch(
+            f"{path}: leaf {p} is {x.dtype}{list(x.shape)}, this run needs "
+            f"{np.dtype(spec.dtype)}{list(spec.shape)} (another architecture or sensor set)"
+          )
         if _digest(x) != manifest["sha256"][i]:
           raise _Mismatch(f"{path}: leaf {p} fails its checksum (corrupted checkpoint); {_HINT}")
         leaves.append(x)

@@ -111,8 +111,19 @@ class TrainConfig:
       sensors = spec.check_sensors(self.sensors)
     except ValueError as e:
       raise ValueError(f"sensors: {e}") from None
-    for name in ("max_steps", "eval_max_steps", "eval_episodes", "num_envs", "steps", "updates_per_step", "buffer_capacity",
-                 "seeds", "chunk_steps", "log_every", "noise_decay_steps"):
+    for name in (
+      "max_steps",
+      "eval_max_steps",
+      "eval_episodes",
+      "num_envs",
+      "steps",
+      "updates_per_step",
+      "buffer_capacity",
+      "seeds",
+      "chunk_steps",
+      "log_every",
+      "noise_decay_steps",
+    ):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 1, name, "an int >= 1", value)
     for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
@@ -126,24 +137,40 @@ class TrainConfig:
     per_env = self.buffer_capacity // self.num_envs
     _check(per_env >= 5, "buffer_capacity", f"at least 5 * num_envs = {5 * self.num_envs}", self.buffer_capacity)
     usable = (per_env - 4) * self.num_envs
-    _check(self.agent.batch_size <= usable, "batch_size",
-           f"<= the usable replay size {usable} (buffer_capacity {self.buffer_capacity}, num_envs {self.num_envs})",
-           self.agent.batch_size)
-    _check(self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned",
-           self.warmup_steps)
+    _check(
+      self.agent.batch_size <= usable,
+      "batch_size",
+      f"<= the usable replay size {usable} (buffer_capacity {self.buffer_capacity}, num_envs {self.num_envs})",
+      self.agent.batch_size,
+    )
+    _check(
+      self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned", self.warmup_steps
+    )
     for name in ("noise_start", "noise_end", "ou_sigma"):
-      _check(math.isfinite(getattr(self, name)) and getattr(self, name) >= 0, name, "a finite number >= 0",
-             getattr(self, name))
+      _check(
+        math.isfinite(getattr(self, name)) and getattr(self, name) >= 0,
+        name,
+        "a finite number >= 0",
+        getattr(self, name),
+      )
     _check(0 <= self.ou_theta <= 1, "ou_theta", "in [0, 1]", self.ou_theta)
     _check(-1 <= self.ou_mean_accel <= 1, "ou_mean_accel", "in [-1, 1]", self.ou_mean_accel)
     _check(0 <= self.brake_prob <= 1, "brake_prob", "in [0, 1]", self.brake_prob)
     _check(isinstance(self.brake_anneal, bool), "brake_anneal", "True or False", self.brake_anneal)
-    _check(not self.brake_anneal or self.noise_start > 0, "brake_anneal",
-           "False when noise_start is 0 (it scales brake_prob by noise_scale / noise_start)", self.brake_anneal)
+    _check(
+      not self.brake_anneal or self.noise_start > 0,
+      "brake_anneal",
+      "False when noise_start is 0 (it scales brake_prob by noise_scale / noise_start)",
+      self.brake_anneal,
+    )
     _check(isinstance(self.asynchronous, bool), "asynchronous", "True or False", self.asynchronous)
     _check(isinstance(self.stop_when_lapped, bool), "stop_when_lapped", "True or False", self.stop_when_lapped)
-    _check(not self.stop_when_lapped or self.eval_every > 0, "stop_when_lapped",
-           "False when eval_every is 0 (it stops at an evaluation)", self.stop_when_lapped)
+    _check(
+      not self.stop_when_lapped or self.eval_every > 0,
+      "stop_when_lapped",
+      "False when eval_every is 0 (it stops at an evaluation)",
+      self.stop_when_lapped,
+    )
     try:
       env_lib.EnvConfig(**env_options(self)).validate()
     except ValueError as e:
@@ -163,8 +190,13 @@ def _check(ok, field: str, allowed: str, got) -> None:
 # --- derived values (computed, never stored) --------------------------------------
 def env_options(config: TrainConfig) -> dict:
   """EnvConfig fields of the training env."""
-  return dict(max_steps=config.max_steps, random_start=config.random_start, start_speed=config.start_speed,
-              start_speed_max=config.start_speed_max, start_history=config.start_history)
+  return dict(
+    max_steps=config.max_steps,
+    random_start=config.random_start,
+    start_speed=config.start_speed,
+    start_speed_max=config.start_speed_max,
+    start_history=config.start_history,
+  )
 
 
 def eval_env_options(config: TrainConfig, random_start: bool = False) -> dict:
@@ -209,24 +241,67 @@ def crossed(interval: int, before: int, after: int) -> bool:
 
 # --- presets ------------------------------------------------------------------------
 SMOKE = TrainConfig(
-    track="tiny", sensors=("physical", "laser"), max_steps=300, eval_max_steps=400,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=64, batch_size=64, reward_scale=0.1, tau=0.01,
-                      actor_lr=1e-3, critic_lr=1e-3),
-    num_envs=8, steps=24_000, updates_per_step=2, buffer_capacity=16_000, warmup_steps=2_000,
-    chunk_steps=100, log_every=4_000, eval_every=12_000, checkpoint_every=12_000,
-    noise_start=0.6, noise_end=0.1, noise_decay_steps=16_000, ou_mean_accel=0.3)
+  track="tiny",
+  sensors=("physical", "laser"),
+  max_steps=300,
+  eval_max_steps=400,
+  agent=AgentConfig(
+    algo="ddpg", dropout="sensor", hidden=64, batch_size=64, reward_scale=0.1, tau=0.01, actor_lr=1e-3, critic_lr=1e-3
+  ),
+  num_envs=8,
+  steps=24_000,
+  updates_per_step=2,
+  buffer_capacity=16_000,
+  warmup_steps=2_000,
+  chunk_steps=100,
+  log_every=4_000,
+  eval_every=12_000,
+  checkpoint_every=12_000,
+  noise_start=0.6,
+  noise_end=0.1,
+  noise_decay_steps=16_000,
+  ou_mean_accel=0.3,
+)
 """Tiny track, physical + laser, small networks: a fast end-to-end check."""
 
 CPU_DEFAULT = TrainConfig(
-    track="training", sensors=("physical", "laser", "camera"), max_steps=1000, eval_max_steps=2500,
-    start_speed_max=20.0,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, reward_scale=0.1, tau=0.01,
-                      gamma=0.97, n_step=3, actor_lr=3e-4, critic_lr=1e-3, preact_reg=1e-2,
-                      target_batch_stats=True),
-    num_envs=16, steps=160_000, updates_per_step=1, buffer_capacity=65_536, warmup_steps=4_000,
-    chunk_steps=100, log_every=8_000, eval_every=16_000, eval_episodes=8, checkpoint_every=32_000,
-    noise_start=0.6, noise_end=0.05, noise_decay_steps=160_000, ou_mean_accel=0.0, brake_prob=0.1,
-    brake_anneal=True, stop_when_lapped=True)
+  track="training",
+  sensors=("physical", "laser", "camera"),
+  max_steps=1000,
+  eval_max_steps=2500,
+  start_speed_max=20.0,
+  agent=AgentConfig(
+    algo="ddpg",
+    dropout="sensor",
+    hidden=200,
+    batch_size=16,
+    reward_scale=0.1,
+    tau=0.01,
+    gamma=0.97,
+    n_step=3,
+    actor_lr=3e-4,
+    critic_lr=1e-3,
+    preact_reg=1e-2,
+    target_batch_stats=True,
+  ),
+  num_envs=16,
+  steps=160_000,
+  updates_per_step=1,
+  buffer_capacity=65_536,
+  warmup_steps=4_000,
+  chunk_steps=100,
+  log_every=8_000,
+  eval_every=16_000,
+  eval_episodes=8,
+  checkpoint_every=32_000,
+  noise_start=0.6,
+  noise_end=0.05,
+  noise_decay_steps=160_000,
+  ou_mean_accel=0.0,
+  brake_prob=0.1,
+  brake_anneal=True,
+  stop_when_lapped=True,
+)
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
 - Networks: the paper's fusion; Sensor Dropout masks the actor only, the critic sees every
@@ -242,17 +317,32 @@ CPU_DEFAULT = TrainConfig(
   evaluation in which every episode of every seed laps (stop_when_lapped)."""
 
 CPU_NAF = dataclasses.replace(
-    CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3)
+  CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
+)
 """NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage term, so it
 gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator)."""
 
 PAPER = TrainConfig(
-    track="training", sensors=("physical", "laser", "camera"), max_steps=2000, eval_max_steps=4000,
-    agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, batch_size=16, actor_lr=1e-4, critic_lr=1e-3,
-                      tau=1e-3, gamma=0.99),
-    num_envs=1, steps=2_000_000, updates_per_step=1, buffer_capacity=100_000, warmup_steps=1_000,
-    chunk_steps=1_000, log_every=10_000, eval_every=100_000, checkpoint_every=100_000,
-    noise_start=1.0, noise_end=0.1, noise_decay_steps=1_000_000)
+  track="training",
+  sensors=("physical", "laser", "camera"),
+  max_steps=2000,
+  eval_max_steps=4000,
+  agent=AgentConfig(
+    algo="ddpg", dropout="sensor", hidden=200, batch_size=16, actor_lr=1e-4, critic_lr=1e-3, tau=1e-3, gamma=0.99
+  ),
+  num_envs=1,
+  steps=2_000_000,
+  updates_per_step=1,
+  buffer_capacity=100_000,
+  warmup_steps=1_000,
+  chunk_steps=1_000,
+  log_every=10_000,
+  eval_every=100_000,
+  checkpoint_every=100_000,
+  noise_start=1.0,
+  noise_end=0.1,
+  noise_decay_steps=1_000_000,
+)
 """Supplementary B hyper-parameters: minibatch 16, Adam 1e-4 / 1e-3, one env, OU noise."""
 
 PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
@@ -296,9 +386,16 @@ def _sensor_tuple(sensors) -> tuple:
 
 
 # --- JSON round trip ---------------------------------------------------------------
-_OMITTED_AT_DEFAULT = ("brake_anneal", "eval_episodes", "stop_when_lapped", "start_history", "agent.lr_decay_updates",
-                       "agent.simultaneous_updates", "agent.fusion",
-                       "agent.sd_objective")
+_OMITTED_AT_DEFAULT = (
+  "brake_anneal",
+  "eval_episodes",
+  "stop_when_lapped",
+  "start_history",
+  "agent.lr_decay_updates",
+  "agent.simultaneous_updates",
+  "agent.fusion",
+  "agent.sd_objective",
+)
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'
 cached runs of earlier runs stay valid (from_dict fills the default back in)."""

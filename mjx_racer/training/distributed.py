@@ -22,8 +22,9 @@ def _env_int(name: str) -> int | None:
     raise ValueError(f"{name} must be an integer, got {text!r}") from None
 
 
-def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
-                     process_id: int | None = None) -> bool:
+def init_distributed(
+  coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None
+) -> bool:
   """Host only: jax.distributed.initialize for a multi-process run; must come before JAX uses a device.
 
   Each argument left None is read from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID.
@@ -37,11 +38,14 @@ def init_distributed(coordinator: str | None = None, num_processes: int | None =
     return False
   missing = [k for k, v in given.items() if v is None]
   if missing:
-    raise ValueError(f"a multi-process run needs --coordinator, --num-processes and --process-id (or "
-                     f"JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID); missing {missing[0]}")
+    raise ValueError(
+      f"a multi-process run needs --coordinator, --num-processes and --process-id (or "
+      f"JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID); missing {missing[0]}"
+    )
   if num_processes < 1 or not 0 <= process_id < num_processes:
-    raise ValueError(f"--process-id must be in 0 .. --num-processes - 1 and --num-processes >= 1, "
-                     f"got {process_id} and {num_processes}")
+    raise ValueError(
+      f"--process-id must be in 0 .. --num-processes - 1 and --num-processes >= 1, got {process_id} and {num_processes}"
+    )
   jax.distributed.initialize(coordinator, num_processes, process_id)
   return True
 
@@ -74,8 +78,9 @@ def connect_processes(mesh: Mesh) -> None:
   processes' compile times of the first chunk may differ by; once set up, they wait as long as needed."""
   if jax.process_count() == 1:
     return
-  ones = jax.make_array_from_callback((mesh.size,), NamedSharding(mesh, P(AXIS)),
-                                      lambda index: np.ones(mesh.size, np.int32)[index])
+  ones = jax.make_array_from_callback(
+    (mesh.size,), NamedSharding(mesh, P(AXIS)), lambda index: np.ones(mesh.size, np.int32)[index]
+  )
   jax.block_until_ready(jax.jit(jnp.sum, out_shardings=NamedSharding(mesh, P()))(ones))
 
 

@@ -35,9 +35,14 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
 
   def episode(train_state: TrainState, start: State) -> dict:
     final, _ = run(rollout.step, train_state, rollout.start(start), config.eval_max_steps)
-    return dict(eval_return=final.ret, eval_laps=final.last["laps"], eval_lap_time=final.first_lap_time,
-                eval_progress=final.last["progress"], eval_steps=final.steps.astype(jnp.float32),
-                eval_lapped=(final.first_lap_time > 0).astype(jnp.float32))
+    return dict(
+      eval_return=final.ret,
+      eval_laps=final.last["laps"],
+      eval_lap_time=final.first_lap_time,
+      eval_progress=final.last["progress"],
+      eval_steps=final.steps.astype(jnp.float32),
+      eval_lapped=(final.first_lap_time > 0).astype(jnp.float32),
+    )
 
   def starts() -> State:
     fixed = jax.tree_util.tree_map(lambda x: x[None], eval_env.reset(jax.random.PRNGKey(0)))

@@ -21,10 +21,31 @@ import numpy as np
 
 from mjx_racer.training.checkpoint import write_atomic
 
-COLUMNS = ("seed", "env_steps", "wall_time_s", "steps_per_s", "episodes", "episode_return", "episode_laps",
-           "episode_progress", "reward_mean", "noise_scale", "critic_loss", "actor_loss", "aux_loss", "q_mean",
-           "target_q_mean", "critic_grad_norm", "actor_grad_norm", "eval_return", "eval_laps", "eval_lap_time",
-           "eval_progress", "eval_steps", "nonfinite_steps")
+COLUMNS = (
+  "seed",
+  "env_steps",
+  "wall_time_s",
+  "steps_per_s",
+  "episodes",
+  "episode_return",
+  "episode_laps",
+  "episode_progress",
+  "reward_mean",
+  "noise_scale",
+  "critic_loss",
+  "actor_loss",
+  "aux_loss",
+  "q_mean",
+  "target_q_mean",
+  "critic_grad_norm",
+  "actor_grad_norm",
+  "eval_return",
+  "eval_laps",
+  "eval_lap_time",
+  "eval_progress",
+  "eval_steps",
+  "nonfinite_steps",
+)
 """metrics.csv columns. episode_* are means over envs of each env's last completed episode;
 losses and the gradient norms (before any clipping; NAF: critic = its V-and-L network, actor = mu)
 are means over the interval's updates; eval_* are filled on rows whose interval ran an
@@ -32,16 +53,25 @@ evaluation; steps_per_s counts env steps of all seeds together; nonfinite_steps 
 whose physics turned non-finite (that env was reset and the transition not kept for learning)."""
 
 SUMMED = ("episodes", "nonfinite_steps")
-AVERAGED = ("reward_mean", "critic_loss", "actor_loss", "aux_loss", "q_mean", "target_q_mean", "critic_grad_norm",
-            "actor_grad_norm")
+AVERAGED = (
+  "reward_mean",
+  "critic_loss",
+  "actor_loss",
+  "aux_loss",
+  "q_mean",
+  "target_q_mean",
+  "critic_grad_norm",
+  "actor_grad_norm",
+)
 LATEST = ("episode_return", "episode_laps", "episode_progress", "noise_scale")
 
 
 class Logger:
   """Writes metrics rows, TensorBoard scalars and a carriage-return progress line (host only)."""
 
-  def __init__(self, run_dir: str, seeds: int, total_steps: int, state: dict | None = None,
-               start_time: float | None = None):
+  def __init__(
+    self, run_dir: str, seeds: int, total_steps: int, state: dict | None = None, start_time: float | None = None
+  ):
     self.run_dir, self.seeds, self.total_steps = run_dir, seeds, total_steps
     state = state or {}
     self.rows = int(state.get("rows", 0))
@@ -94,9 +124,11 @@ class Logger:
   def add_eval(self, result: dict) -> None:
     """Records an evaluation ({name: (K,) array}) for the next row and prints it."""
     self.acc["eval"] = {k: [float(x) for x in np.asarray(v)] for k, v in result.items()}
-    parts = [f"seed {k}: return {result['eval_return'][k]:.1f} laps {float(result['eval_laps'][k]):g} "
-             f"lap_time {result['eval_lap_time'][k]:.1f}s progress {result['eval_progress'][k]:.0f}m"
-             for k in range(self.seeds)]
+    parts = [
+      f"seed {k}: return {result['eval_return'][k]:.1f} laps {float(result['eval_laps'][k]):g} "
+      f"lap_time {result['eval_lap_time'][k]:.1f}s progress {result['eval_progress'][k]:.0f}m"
+      for k in range(self.seeds)
+    ]
     print("\r\033[K[eval] " + " | ".join(parts), file=sys.stderr, flush=True)
 
   def write_rows(self, env_steps: int) -> None:
@@ -149,8 +181,10 @@ class Logger:
     eta = (self.total_steps - env_steps) / rate if rate > 0 else math.nan
     seeds = f" ({self.seeds} seeds)" if self.seeds > 1 else ""
     frac = env_steps / max(self.total_steps, 1)
-    return (f"\r\033[K[{100 * frac:5.1f}%] {env_steps}/{self.total_steps} steps  {steps_per_s:7.0f} steps/s{seeds}  "
-            f"ETA {_fmt_time(eta)}  return {_fmt(_mean(episode_return))}  laps {_fmt(_mean(laps))}")
+    return (
+      f"\r\033[K[{100 * frac:5.1f}%] {env_steps}/{self.total_steps} steps  {steps_per_s:7.0f} steps/s{seeds}  "
+      f"ETA {_fmt_time(eta)}  return {_fmt(_mean(episode_return))}  laps {_fmt(_mean(laps))}"
+    )
 
   def close(self) -> None:
     print("", file=sys.stderr, flush=True)

@@ -65,12 +65,21 @@ def _check_finite(summary: dict, before: int, after: int, saved: str) -> None:
   if np.any(np.asarray(summary["train_state_finite"]) < 1):
     bad.insert(0, "parameters")
   if bad:
-    raise TrainingDiverged(f"training diverged: non-finite {', '.join(bad)} in env steps {before}-{after}; "
-                           f"stopped without checkpointing, {saved}")
+    raise TrainingDiverged(
+      f"training diverged: non-finite {', '.join(bad)} in env steps {before}-{after}; "
+      f"stopped without checkpointing, {saved}"
+    )
 
 
-def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: bool = False,
-        on_chunk: Callable | None = None, record: dict | None = None, devices: int | None = None) -> int:
+def run(
+  config: config_lib.TrainConfig,
+  track_json: dict,
+  run_dir: str,
+  resume: bool = False,
+  on_chunk: Callable | None = None,
+  record: dict | None = None,
+  devices: int | None = None,
+) -> int:
   """Trains (or continues) a run in `run_dir`; host code.
 
   Every input is checked (config, track, checkpoint) before anything is written.
@@ -97,8 +106,11 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
   if record is None and not resume:
     record = config_lib.run_record(config, track_json, "")
   track_key = json.dumps(track_json, sort_keys=True)
-  trainer = (trainer_lib.make_trainer(config, track_key) if devices is None
-             else trainer_lib.make_trainer(config, track_key, devices))
+  trainer = (
+    trainer_lib.make_trainer(config, track_key)
+    if devices is None
+    else trainer_lib.make_trainer(config, track_key, devices)
+  )
   distributed.connect_processes(trainer.layout.mesh)
   ckpt_path, meta = os.path.join(run_dir, checkpoint.FILENAME), run_folder.checkpoint_meta(config, track_json)
   if resume and os.path.exists(ckpt_path):
@@ -115,12 +127,16 @@ def run(config: config_lib.TrainConfig, track_json: dict, run_dir: str, resume: 
       run_folder.write_record(run_dir, record)
     logger = Logger(run_dir, config.seeds, total * per_chunk, state=log_state, start_time=t0)
     _announce(config, trainer, track_json, run_dir, total * per_chunk)
-  saved = f"the last good checkpoint ({ckpt_path}, {start * per_chunk} env steps) is kept" if start else \
-      "no checkpoint had been written yet"
+  saved = (
+    f"the last good checkpoint ({ckpt_path}, {start * per_chunk} env steps) is kept"
+    if start
+    else "no checkpoint had been written yet"
+  )
   try:
     best = run_folder.BestKeeper(run_dir, meta, config.seeds, resume)
-    context = LoopContext(config=config, trainer=trainer, logger=logger, meta=meta, best=best,
-                          ckpt_path=ckpt_path, on_chunk=on_chunk)
+    context = LoopContext(
+      config=config, trainer=trainer, logger=logger, meta=meta, best=best, ckpt_path=ckpt_path, on_chunk=on_chunk
+    )
     code = _loop(context, carry, start, saved)
   finally:
     logger.close()
@@ -136,9 +152,13 @@ def _announce(config, trainer: Trainer, track_json: dict, run_dir: str, steps: i
   where = f"{mesh.size} device(s)" + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
   if trainer.pipeline is not None:
     where = f"{trainer.pipeline.actor_device} acting and {trainer.pipeline.learner_device} learning (asynchronous)"
-  print(f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
-        f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs on {where}, "
-        f"{steps} steps -> {run_dir}", file=sys.stderr, flush=True)
+  print(
+    f"training {config.agent.algo} ({config.agent.dropout} dropout) on {track_json['name']} with "
+    f"{','.join(config.sensors)}: {config.seeds} seed(s) x {config.num_envs} envs on {where}, "
+    f"{steps} steps -> {run_dir}",
+    file=sys.stderr,
+    flush=True,
+  )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,8 +211,7 @@ def _loop_async(context: LoopContext, carry, start: int, saved: str) -> int:
   with _SigintFlag() as sigint:
     host = _HostSteps(context, start, saved, sigint)
     for c in range(start, host.total):
-      actor, learner, pending, env_summary, update_summary = asynchronous.async_chunk(pipe, actor, learner,
-                                                                                      pending, c)
+      actor, learner, pending, env_summary, update_summary = asynchronous.async_chunk(pipe, actor, learner, pending, c)
       summary = {**jax.device_get(env_summary), **jax.device_get(update_summary)}
       stop = host.after_chunk(c, summary, lambda: learner.train_state)
       if host.checkpoint_due(c, stop):
@@ -228,27 +247,37 @@ class _HostSteps:
     if config_lib.crossed(config.log_every, before, after) or last or lapped:
       logger.write_rows(after)
     now = time.time()
-    logger.progress(after, (after - self.rate_steps) * config.seeds / max(now - self.rate_t, 1e-9),
-                    summary["episode_return"], summary["episode_laps"])
+    logger.progress(
+      after,
+      (after - self.rate_steps) * config.seeds / max(now - self.rate_t, 1e-9),
+      summary["episode_return"],
+      summary["episode_laps"],
+    )
     self.rate_t, self.rate_steps = now, after
     if self.context.on_chunk is not None:
       self.context.on_chunk(c + 1)
     if distributed.any_process(self.sigint.raised):
       return "interrupted"
     if lapped and jax.process_index() == 0:
-      print(f"\nstopping at {after:,} env steps: every evaluation episode of every seed drove a lap "
-            "(stop_when_lapped); the last checkpoint is this policy", file=sys.stderr, flush=True)
+      print(
+        f"\nstopping at {after:,} env steps: every evaluation episode of every seed drove a lap "
+        "(stop_when_lapped); the last checkpoint is this policy",
+        file=sys.stderr,
+        flush=True,
+      )
     return "lapped" if lapped else None
 
   def checkpoint_due(self, c: int, stop: str | None) -> bool:
     """A checkpoint after chunk c: at checkpoint_every, at the end, and before stopping."""
     before, after = c * self.per_chunk, (c + 1) * self.per_chunk
-    return (config_lib.crossed(self.context.config.checkpoint_every, before, after) or c + 1 == self.total
-            or stop is not None)
+    return (
+      config_lib.crossed(self.context.config.checkpoint_every, before, after) or c + 1 == self.total or stop is not None
+    )
 
   def save(self, c: int, carry) -> None:
     """Writes the checkpoint of the whole carry after chunk c."""
     after, context = (c + 1) * self.per_chunk, self.context
-    run_folder.save_checkpoint(context.ckpt_path, carry, dict(context.meta, chunks_done=c + 1, env_steps=after,
-                                                              logger=context.logger.state()))
+    run_folder.save_checkpoint(
+      context.ckpt_path, carry, dict(context.meta, chunks_done=c + 1, env_steps=after, logger=context.logger.state())
+    )
     self.saved = f"the last good checkpoint ({context.ckpt_path}, {after} env steps) is kept"

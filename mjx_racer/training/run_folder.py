@@ -34,8 +34,9 @@ def read_record(run_dir: str) -> dict:
   """RUN/config.json as it was written (JSON); ValueError if the folder is not a run or the file not JSON."""
   path = os.path.join(run_dir, CONFIG_FILENAME)
   if not os.path.isfile(path):
-    raise ValueError(f"{run_dir}: not a training run (no {CONFIG_FILENAME}); give a folder written by "
-                     "`mjx-racer train --out`")
+    raise ValueError(
+      f"{run_dir}: not a training run (no {CONFIG_FILENAME}); give a folder written by `mjx-racer train --out`"
+    )
   try:
     with open(path, "rb") as f:
       return json.loads(f.read().decode())
@@ -63,9 +64,15 @@ def write_record(run_dir: str, record: dict) -> None:
 
 def checkpoint_meta(config, track_json: dict) -> dict:
   """Manifest entries a checkpoint must match to be resumed or loaded (most telling first)."""
-  return dict(sensors=list(config.sensors), algo=config.agent.algo, dropout=config.agent.dropout,
-              seeds=config.seeds, num_envs=config.num_envs, config=dict(config_lib.to_dict(config), steps=None),
-              config_hash=config_lib.config_hash(config, track_json))
+  return dict(
+    sensors=list(config.sensors),
+    algo=config.agent.algo,
+    dropout=config.agent.dropout,
+    seeds=config.seeds,
+    num_envs=config.num_envs,
+    config=dict(config_lib.to_dict(config), steps=None),
+    config_hash=config_lib.config_hash(config, track_json),
+  )
 
 
 def _first_difference(saved, ours, prefix: str = "") -> tuple | None:
@@ -83,16 +90,24 @@ def _first_difference(saved, ours, prefix: str = "") -> tuple | None:
 
 def _check_compatible(path: str, saved: dict, meta: dict) -> None:
   """ValueError naming the first setting in which the checkpoint's run differs from this run."""
-  found = next(((k, saved[k], meta[k]) for k in ("sensors", "algo", "dropout", "seeds", "num_envs")
-                if k in saved and saved[k] != meta[k]), None)
+  found = next(
+    (
+      (k, saved[k], meta[k])
+      for k in ("sensors", "algo", "dropout", "seeds", "num_envs")
+      if k in saved and saved[k] != meta[k]
+    ),
+    None,
+  )
   if found is None and isinstance(saved.get("config"), dict):
     found = _first_difference(saved["config"], meta["config"])
   if found is None and saved.get("config_hash") != meta["config_hash"]:
     found = ("track or configuration hash", saved.get("config_hash"), meta["config_hash"])
   if found is not None:
     key, theirs, ours = found
-    raise ValueError(f"{path}: checkpoint was made with {key}={theirs!r} but this run has {key}={ours!r}; "
-                     "a checkpoint only continues the run that wrote it (same sensors, architecture and settings)")
+    raise ValueError(
+      f"{path}: checkpoint was made with {key}={theirs!r} but this run has {key}={ours!r}; "
+      "a checkpoint only continues the run that wrote it (same sensors, architecture and settings)"
+    )
 
 
 def _template(trainer: Trainer, config) -> Carry:
@@ -108,8 +123,7 @@ def restore(trainer: Trainer, config, ckpt_path: str, meta: dict) -> tuple:
   if not isinstance(done, int) or isinstance(done, bool) or done < 0:
     raise ValueError(f"{ckpt_path}: corrupted checkpoint manifest (chunks_done={done!r})")
   if done > total:
-    raise ValueError(f"steps must be >= the {saved.get('env_steps')} env steps this run has done, "
-                     f"got {config.steps}")
+    raise ValueError(f"steps must be >= the {saved.get('env_steps')} env steps this run has done, got {config.steps}")
   tree, saved = checkpoint.load(ckpt_path, _template(trainer, config))
   return jax.device_put(tree, trainer.layout.shardings()), done, saved.get("logger")
 
@@ -128,8 +142,7 @@ def _write(path: str, tree, meta: dict, what: str) -> None:
   try:
     checkpoint.save(path, tree, meta)
   except OSError as e:
-    raise OSError(e.errno, f"{e.strerror or e}; the {what} was not written and the previous one is kept",
-                  path) from e
+    raise OSError(e.errno, f"{e.strerror or e}; the {what} was not written and the previous one is kept", path) from e
 
 
 def eval_rank(result: dict) -> tuple:
@@ -160,8 +173,12 @@ class BestKeeper:
   def add(self, result: dict, train_state, env_steps: int) -> None:
     laps = np.asarray(result.get("eval_laps", np.zeros_like(result["eval_return"])), np.float64)
     scores = np.asarray(result["eval_return"], np.float64)
-    better = np.array([b is None or eval_rank(dict(eval_laps=l, eval_return=s)) > eval_rank(b)
-                       for l, s, b in zip(laps, scores, self.best)])
+    better = np.array(
+      [
+        b is None or eval_rank(dict(eval_laps=l, eval_return=s)) > eval_rank(b)
+        for l, s, b in zip(laps, scores, self.best)
+      ]
+    )
     if jax.process_count() > 1:  # process 0's file decides; the others join the gather
       better = np.asarray(multihost_utils.broadcast_one_to_all(better))
     if not better.any():
@@ -181,6 +198,10 @@ class BestKeeper:
 
   def summary(self) -> list:
     """One line per evaluated seed: its best evaluation and where it is kept."""
-    return [f"best evaluation of seed {k}: {b['eval_laps']:g} laps, lap time {b['eval_lap_time']:.1f} s, "
-            f"{b['eval_progress']:,.0f} m, score {b['eval_return']:,.0f} at {b['env_steps']:,} env steps "
-            f"-> {self.path} (--checkpoint best)" for k, b in enumerate(self.best) if b is not None]
+    return [
+      f"best evaluation of seed {k}: {b['eval_laps']:g} laps, lap time {b['eval_lap_time']:.1f} s, "
+      f"{b['eval_progress']:,.0f} m, score {b['eval_return']:,.0f} at {b['env_steps']:,} env steps "
+      f"-> {self.path} (--checkpoint best)"
+      for k, b in enumerate(self.best)
+      if b is not None
+    ]

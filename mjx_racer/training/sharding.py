@@ -54,8 +54,9 @@ class Layout:
   def shardings(self, seed_axis: bool = True) -> Carry:
     """Carry of NamedShardings, with the leading seed axis of the jitted functions' carry or without."""
     lead = (None,) if seed_axis else ()
-    return jax.tree_util.tree_map(lambda s: NamedSharding(self.mesh, P(*lead, *s)), self.specs,
-                                  is_leaf=lambda x: isinstance(x, P))
+    return jax.tree_util.tree_map(
+      lambda s: NamedSharding(self.mesh, P(*lead, *s)), self.specs, is_leaf=lambda x: isinstance(x, P)
+    )
 
 
 def leaf_spec(path, _) -> P:
@@ -82,15 +83,23 @@ def make_mesh(config: config_lib.TrainConfig, devices: int | None = None) -> Mes
     raise ValueError(f"--devices must be between 1 and the {available} available device(s), got {d!r}")
   per_process = d // processes
   if per_process * processes != d or per_process > jax.local_device_count():
-    raise ValueError(f"--devices {d} must be a multiple of the {processes} processes, at most "
-                     f"{jax.local_device_count()} per process")
-  for name, value, what in (("num_envs", config.num_envs, "steps num_envs / devices envs"),
-                            ("batch_size", config.agent.batch_size, "samples batch_size / devices of each minibatch")):
+    raise ValueError(
+      f"--devices {d} must be a multiple of the {processes} processes, at most {jax.local_device_count()} per process"
+    )
+  for name, value, what in (
+    ("num_envs", config.num_envs, "steps num_envs / devices envs"),
+    ("batch_size", config.agent.batch_size, "samples batch_size / devices of each minibatch"),
+  ):
     if value % d:
-      raise ValueError(f"{name} ({value}) must be divisible by the device count {d}: each device {what}; "
-                       f"choose another --devices or --{name.replace('_', '-')}")
-  chosen = [dev for p in range(processes)
-            for dev in sorted((x for x in jax.devices() if x.process_index == p), key=lambda x: x.id)[:per_process]]
+      raise ValueError(
+        f"{name} ({value}) must be divisible by the device count {d}: each device {what}; "
+        f"choose another --devices or --{name.replace('_', '-')}"
+      )
+  chosen = [
+    dev
+    for p in range(processes)
+    for dev in sorted((x for x in jax.devices() if x.process_index == p), key=lambda x: x.id)[:per_process]
+  ]
   return Mesh(np.array(chosen), (AXIS,))
 
 

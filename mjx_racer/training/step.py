@@ -34,6 +34,7 @@ from mjx_racer.training.sharding import AXIS, Layout
 
 def _where_done(done: jax.Array, new, old):
   """Per-env select over a pytree: leaves of `new` where done (N,), else `old`."""
+
   def pick(a, b):
     return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
 
@@ -59,6 +60,7 @@ def make_transition(config, agent, env) -> Callable:
   """One vectorized step of the envs alone: (Carry, StepDraws, t) -> (Carry with every env field
   advanced (the buffer untouched), the step's replay.StepData, per-env (reward, done, non-finite)).
   The Carry's train_state is read (the acting policy), not changed."""
+
   def transition(carry: Carry, draws: StepDraws, t):
     policy = agent.act_batch(carry.train_state, carry.env_state.obs, carry.mask)
     action = exploration_action(policy, draws, t * config.num_envs >= config.warmup_steps)
@@ -67,8 +69,14 @@ def make_transition(config, agent, env) -> Callable:
     done = (state.done > 0) | bad
     reward = jnp.where(bad, 0.0, state.reward)
     data = replay.StepData(
-        obs=carry.env_state.obs, action=action, reward=reward, done=state.info["termination"] > 0,
-        truncation=state.info["truncation"] > 0, is_first=carry.is_first, discard=bad)
+      obs=carry.env_state.obs,
+      action=action,
+      reward=reward,
+      done=state.info["termination"] > 0,
+      truncation=state.info["truncation"] > 0,
+      is_first=carry.is_first,
+      discard=bad,
+    )
     ret = carry.episode_return + reward
 
     def reset_done(s):
@@ -76,12 +84,17 @@ def make_transition(config, agent, env) -> Callable:
 
     env_state = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, state)
     carry = dataclasses.replace(
-        carry, env_state=env_state, ou=exploration.ou_reset(draws.ou, done),
-        mask=jnp.where(done[:, None], draws.masks, carry.mask), is_first=done,
-        episode_return=jnp.where(done, 0.0, ret), last_return=jnp.where(done, ret, carry.last_return),
-        last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
-        last_progress=jnp.where(done, state.metrics["progress"], carry.last_progress),
-        episodes=carry.episodes + done.astype(jnp.int32))
+      carry,
+      env_state=env_state,
+      ou=exploration.ou_reset(draws.ou, done),
+      mask=jnp.where(done[:, None], draws.masks, carry.mask),
+      is_first=done,
+      episode_return=jnp.where(done, 0.0, ret),
+      last_return=jnp.where(done, ret, carry.last_return),
+      last_laps=jnp.where(done, state.metrics["laps"], carry.last_laps),
+      last_progress=jnp.where(done, state.metrics["progress"], carry.last_progress),
+      episodes=carry.episodes + done.astype(jnp.int32),
+    )
     return carry, data, (reward, done, bad)
 
   return transition
@@ -89,8 +102,11 @@ def make_transition(config, agent, env) -> Callable:
 
 def sample_batches(config, buffer: replay.ReplayBuffer, sample_keys: jax.Array, shard, num_shards: int):
   """U minibatch shares (U, B/D, ...) of device `shard` of D (replay.stratified_sample), one per key."""
-  return jax.vmap(lambda k: replay.stratified_sample(buffer, k, config.agent.batch_size, config.agent.gamma,
-                                                     shard, num_shards, config.agent.n_step))(sample_keys)
+  return jax.vmap(
+    lambda k: replay.stratified_sample(
+      buffer, k, config.agent.batch_size, config.agent.gamma, shard, num_shards, config.agent.n_step
+    )
+  )(sample_keys)
 
 
 def make_env_step(config, agent, env, num_shards: int) -> Callable:
@@ -112,6 +128,7 @@ def make_env_step(config, agent, env, num_shards: int) -> Callable:
 
 def make_update_step(config, agent) -> Callable:
   """The gradient-update scan body: (TrainState, (minibatch (B, ...), key)) -> (TrainState, metrics)."""
+
   def update_step(train_state, batch_key):
     batch, key = batch_key
     train_state, metrics = agent.update(train_state, batch, key)
@@ -138,9 +155,13 @@ def run_updates(config, agent, train_state, batches, keys, learning):
 def make_train_step(config, agent, env, layout: Layout) -> Callable:
   """The env-step scan body: (Carry, t) -> (Carry, per-step metrics); t = global vectorized step."""
   mesh, env_spec = layout.mesh, P(AXIS)
-  env_step = jax.shard_map(make_env_step(config, agent, env, mesh.size), mesh=mesh,
-                           in_specs=(layout.specs, env_spec, P(), P()),
-                           out_specs=(layout.specs, P(None, AXIS), env_spec), check_vma=False)
+  env_step = jax.shard_map(
+    make_env_step(config, agent, env, mesh.size),
+    mesh=mesh,
+    in_specs=(layout.specs, env_spec, P(), P()),
+    out_specs=(layout.specs, P(None, AXIS), env_spec),
+    check_vma=False,
+  )
   split_envs, carry_shardings = NamedSharding(mesh, env_spec), layout.shardings(seed_axis=False)
 
   def train_step(carry: Carry, t):
@@ -151,8 +172,9 @@ def make_train_step(config, agent, env, layout: Layout) -> Callable:
     carry, batches, (reward, done, bad) = env_step(carry, draws, t, sample_keys)
     learning = t * config.num_envs >= config.warmup_steps
     train_state, metrics = run_updates(config, agent, carry.train_state, batches, update_keys, learning)
-    carry = jax.lax.with_sharding_constraint(dataclasses.replace(carry, train_state=train_state, key=key),
-                                             carry_shardings)
+    carry = jax.lax.with_sharding_constraint(
+      dataclasses.replace(carry, train_state=train_state, key=key), carry_shardings
+    )
     metrics.update(step_env_metrics(reward, done, bad), learn_steps=learning.astype(jnp.float32))
     return carry, metrics
 
@@ -161,8 +183,11 @@ def make_train_step(config, agent, env, layout: Layout) -> Callable:
 
 def step_env_metrics(reward: jax.Array, done: jax.Array, bad: jax.Array) -> dict:
   """The env side of a step's metrics: episodes ended, mean reward, non-finite steps."""
-  return dict(episodes=jnp.sum(done).astype(jnp.float32), reward_mean=jnp.mean(reward),
-              nonfinite_steps=jnp.sum(bad).astype(jnp.float32))
+  return dict(
+    episodes=jnp.sum(done).astype(jnp.float32),
+    reward_mean=jnp.mean(reward),
+    nonfinite_steps=jnp.sum(bad).astype(jnp.float32),
+  )
 
 
 def _finished_mean(x: jax.Array, episodes: jax.Array) -> jax.Array:
@@ -175,12 +200,14 @@ def env_summary(config, carry: Carry, metrics: dict, chunk) -> dict:
   """The env side of a chunk summary, from the per-step step_env_metrics (chunk_steps,) and the carry."""
   end = (chunk + 1) * config.chunk_steps * config.num_envs
   return dict(
-      episodes=jnp.sum(metrics["episodes"]), reward_mean=jnp.mean(metrics["reward_mean"]),
-      nonfinite_steps=jnp.sum(metrics["nonfinite_steps"]),
-      episode_return=_finished_mean(carry.last_return, carry.episodes),
-      episode_laps=_finished_mean(carry.last_laps, carry.episodes),
-      episode_progress=_finished_mean(carry.last_progress, carry.episodes),
-      noise_scale=exploration.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps))
+    episodes=jnp.sum(metrics["episodes"]),
+    reward_mean=jnp.mean(metrics["reward_mean"]),
+    nonfinite_steps=jnp.sum(metrics["nonfinite_steps"]),
+    episode_return=_finished_mean(carry.last_return, carry.episodes),
+    episode_laps=_finished_mean(carry.last_laps, carry.episodes),
+    episode_progress=_finished_mean(carry.last_progress, carry.episodes),
+    noise_scale=exploration.noise_scale(end, config.noise_start, config.noise_end, config.noise_decay_steps),
+  )
 
 
 def update_summary(train_state: TrainState, metrics: dict, learn: jax.Array) -> dict:
@@ -201,7 +228,9 @@ def make_train_chunk(config, agent, env, layout: Layout) -> Callable:
     carry, metrics = jax.lax.scan(train_step, carry, ts)
     learn = metrics.pop("learn_steps")
     env_metrics = {k: metrics.pop(k) for k in ("episodes", "reward_mean", "nonfinite_steps")}
-    return carry, {**update_summary(carry.train_state, metrics, learn),
-                   **env_summary(config, carry, env_metrics, chunk)}
+    return carry, {
+      **update_summary(carry.train_state, metrics, learn),
+      **env_summary(config, carry, env_metrics, chunk),
+    }
 
   return train_chunk

@@ -62,8 +62,10 @@ def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int |
   config = dataclasses.replace(config, **host_only)
   if config.asynchronous:
     if devices is not None:
-      raise ValueError(f"--devices does not apply to an asynchronous run (it acts on one device and learns on "
-                       f"another), got --devices {devices}")
+      raise ValueError(
+        f"--devices does not apply to an asynchronous run (it acts on one device and learns on "
+        f"another), got --devices {devices}"
+      )
     return _make_trainer(config, track_json, Mesh(np.array([asynchronous.async_devices(config)[1]]), (AXIS,)))
   return _make_trainer(config, track_json, make_mesh(config, devices))
 
@@ -73,8 +75,11 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   track = load_track(json.loads(track_json))
   env = make_env(track, config.sensors, **config_lib.env_options(config))
   eval_env = make_env(track, config.sensors, **config_lib.eval_env_options(config))
-  random_env = (make_env(track, config.sensors, **config_lib.eval_env_options(config, random_start=True))
-                if config.eval_episodes > 1 else None)
+  random_env = (
+    make_env(track, config.sensors, **config_lib.eval_env_options(config, random_start=True))
+    if config.eval_episodes > 1
+    else None
+  )
   agent = agents.make_agent(config.agent, config.sensors)
   init_one = make_init(config, agent, env)
   template = jax.eval_shape(init_one, jax.ShapeDtypeStruct((2,), jnp.uint32))
@@ -83,9 +88,16 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   chunk = over_seeds(make_train_chunk(config, agent, env, layout), config.seeds, extra_args=1)
   evaluate = over_seeds(make_evaluate(config, agent, eval_env, random_env), config.seeds)
   carry, replicated = layout.shardings(), NamedSharding(mesh, P())
-  pipeline = (asynchronous.make_pipeline(config, agent, env, asynchronous.async_devices(config))
-              if config.asynchronous else None)
-  return Trainer(init=jax.jit(init, out_shardings=carry),
-                 chunk=jax.jit(chunk, donate_argnums=0, out_shardings=(carry, replicated)),
-                 evaluate=jax.jit(evaluate, out_shardings=replicated), agent=agent, env=env, eval_env=eval_env,
-                 layout=layout, pipeline=pipeline)
+  pipeline = (
+    asynchronous.make_pipeline(config, agent, env, asynchronous.async_devices(config)) if config.asynchronous else None
+  )
+  return Trainer(
+    init=jax.jit(init, out_shardings=carry),
+    chunk=jax.jit(chunk, donate_argnums=0, out_shardings=(carry, replicated)),
+    evaluate=jax.jit(evaluate, out_shardings=replicated),
+    agent=agent,
+    env=env,
+    eval_env=eval_env,
+    layout=layout,
+    pipeline=pipeline,
+  )

@@ -1,9 +1,9 @@
 """Agents: DDPG and NAF from shared code, chosen by `AgentConfig.algo`.
 
-  agent = make_agent(AgentConfig(algo="naf", dropout="sensor"), ("physical", "laser"))
-  state = agent.init(key)
-  action = agent.act(state, obs, mask)                  # one env, mask (M,) bool
-  state, metrics = agent.update(state, batch, key)      # batch: replay.Transition
+agent = make_agent(AgentConfig(algo="naf", dropout="sensor"), ("physical", "laser"))
+state = agent.init(key)
+action = agent.act(state, obs, mask)                  # one env, mask (M,) bool
+state, metrics = agent.update(state, batch, key)      # batch: replay.Transition
 """
 
 from mjx_racer.learn.agents.common import Agent, AgentConfig, TrainState

@@ -108,8 +108,10 @@ class AgentConfig:
     if self.sd_objective not in SD_OBJECTIVES:
       raise ValueError(f"sd_objective must be one of {', '.join(SD_OBJECTIVES)}, got {self.sd_objective!r}")
     if self.sd_objective == "all" and (self.algo != "ddpg" or self.dropout != "sensor"):
-      raise ValueError("sd_objective='all' is the DDPG actor's loss over every Sensor Dropout configuration; it "
-                       f"needs algo='ddpg' and dropout='sensor', got algo={self.algo!r}, dropout={self.dropout!r}")
+      raise ValueError(
+        "sd_objective='all' is the DDPG actor's loss over every Sensor Dropout configuration; it "
+        f"needs algo='ddpg' and dropout='sensor', got algo={self.algo!r}, dropout={self.dropout!r}"
+      )
     if self.dropout not in ("none", "standard", "sensor"):
       raise ValueError(f"dropout must be 'none', 'standard' or 'sensor', got {self.dropout!r}")
     for name in ("gamma", "tau"):
@@ -118,8 +120,11 @@ class AgentConfig:
     for name in ("actor_lr", "critic_lr", "reward_scale", "naf_min_diag", "head_init_scale"):
       if not getattr(self, name) > 0:
         raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-    if not (isinstance(self.lr_decay_updates, int) and not isinstance(self.lr_decay_updates, bool)
-            and self.lr_decay_updates >= 0):
+    if not (
+      isinstance(self.lr_decay_updates, int)
+      and not isinstance(self.lr_decay_updates, bool)
+      and self.lr_decay_updates >= 0
+    ):
       raise ValueError(f"lr_decay_updates must be an int >= 0, got {self.lr_decay_updates!r}")
     if not (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and 1 <= self.n_step <= 100):
       raise ValueError(f"n_step must be an int in [1, 100], got {self.n_step!r}")
@@ -140,8 +145,10 @@ class AgentConfig:
     if not isinstance(self.simultaneous_updates, bool):
       raise ValueError(f"simultaneous_updates must be True or False, got {self.simultaneous_updates!r}")
     if self.algo == "naf" and self.simultaneous_updates:
-      raise ValueError("simultaneous_updates is a DDPG option (the actor's and the critic's steps); NAF "
-                       "makes one step of all its networks")
+      raise ValueError(
+        "simultaneous_updates is a DDPG option (the actor's and the critic's steps); NAF "
+        "makes one step of all its networks"
+      )
     if not isinstance(self.twin_critic, bool):
       raise ValueError(f"twin_critic must be True or False, got {self.twin_critic!r}")
     if not (math.isfinite(self.target_noise) and self.target_noise >= 0):
@@ -149,13 +156,17 @@ class AgentConfig:
     if not (math.isfinite(self.target_noise_clip) and self.target_noise_clip > 0):
       raise ValueError(f"target_noise_clip must be a finite number > 0, got {self.target_noise_clip}")
     if self.algo == "naf" and (self.twin_critic or self.target_noise > 0):
-      raise ValueError("twin_critic and target_noise are DDPG options (TD3's critic); NAF has no "
-                       f"separate critic, got twin_critic={self.twin_critic}, target_noise={self.target_noise}")
+      raise ValueError(
+        "twin_critic and target_noise are DDPG options (TD3's critic); NAF has no "
+        f"separate critic, got twin_critic={self.twin_critic}, target_noise={self.target_noise}"
+      )
     if not self.preact_reg >= 0:
       raise ValueError(f"preact_reg must be >= 0, got {self.preact_reg}")
     if self.aux_weight > 0 and self.dropout != "sensor":
-      raise ValueError("aux_weight > 0 needs dropout='sensor': the auxiliary loss aligns "
-                       f"Sensor Dropout sub-policies, got dropout={self.dropout!r}")
+      raise ValueError(
+        "aux_weight > 0 needs dropout='sensor': the auxiliary loss aligns "
+        f"Sensor Dropout sub-policies, got dropout={self.dropout!r}"
+      )
     if self.dropout_probs is not None and self.dropout != "sensor":
       raise ValueError(f"dropout_probs is only used with dropout='sensor', got {self.dropout!r}")
     sensor_dropout.config_probs(num_sensors, self.dropout_probs)
@@ -225,8 +236,16 @@ class NetInit:
 def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0):
   """A networks.Network with the config's sizes, BN momentum and dropout rate."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
-  return networks.make_network(sensors, head_size, extra_size, config.hidden, config.bn_momentum,
-                               rate, config.head_init_scale, fusion=config.fusion)
+  return networks.make_network(
+    sensors,
+    head_size,
+    extra_size,
+    config.hidden,
+    config.bn_momentum,
+    rate,
+    config.head_init_scale,
+    fusion=config.fusion,
+  )
 
 
 def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
@@ -242,8 +261,14 @@ def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
   for name, net in nets.items():
     params[name], bn_state[name] = net.init(keys[name])
   opt_state = {name: optim.adam(lrs[name]).init(params[name]) for name in nets}
-  return TrainState(params=params, target_params=params, opt_state=opt_state, bn_state=bn_state,
-                    target_bn_state=bn_state, step=jnp.zeros((), jnp.int32))
+  return TrainState(
+    params=params,
+    target_params=params,
+    opt_state=opt_state,
+    bn_state=bn_state,
+    target_bn_state=bn_state,
+    step=jnp.zeros((), jnp.int32),
+  )
 
 
 def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0, decay_updates: int = 0):
@@ -261,8 +286,10 @@ def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float =
 def update_targets(state: TrainState, tau: float) -> TrainState:
   """Polyak update of target params and target batch-norm statistics."""
   return dataclasses.replace(
-      state, target_params=optim.polyak(state.target_params, state.params, tau),
-      target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau))
+    state,
+    target_params=optim.polyak(state.target_params, state.params, tau),
+    target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau),
+  )
 
 
 def training_masks(key: PRNGKey, config: AgentConfig, num_sensors: int, batch: int) -> jax.Array:
@@ -301,8 +328,9 @@ def weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
   return jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
-def best_config_targets(actions: jax.Array, q: jax.Array, weight: jax.Array,
-                        probs: np.ndarray) -> tuple[jax.Array, jax.Array]:
+def best_config_targets(
+  actions: jax.Array, q: jax.Array, weight: jax.Array, probs: np.ndarray
+) -> tuple[jax.Array, jax.Array]:
   """c* of the auxiliary loss: the configuration whose target sub-policy scores best.
 
   Args:
@@ -321,8 +349,7 @@ def best_config_targets(actions: jax.Array, q: jax.Array, weight: jax.Array,
   return jax.lax.stop_gradient(actions[best]), best
 
 
-def aux_loss(online_actions: jax.Array, target_actions: jax.Array, weight: jax.Array,
-             aux_weight: float) -> jax.Array:
+def aux_loss(online_actions: jax.Array, target_actions: jax.Array, weight: jax.Array, aux_weight: float) -> jax.Array:
   """L_aux = lambda * mean_i ||mu_{c_j}(s_i) - stopgrad(mu~_{c*}(s_i))||^2 (section 4).
 
   A weighted MEAN over the batch replaces the paper's sum (the weight of the term

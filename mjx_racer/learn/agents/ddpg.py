@@ -30,7 +30,7 @@ from mjx_racer.learn import sensor_dropout
 from mjx_racer.learn.agents import common
 from mjx_racer.learn.replay import Transition
 from mjx_racer.sim import spec
-from mjx_racer.types import Metrics, PRNGKey
+from mjx_racer.types import PRNGKey
 
 
 def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
@@ -75,13 +75,16 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     tp, tb = state.target_params, state.target_bn_state
     next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
     c_mask, key = common.critic_inputs(config, mask, key)
-    next_q = jnp.min(q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask,
-                           config.target_batch_stats)[0], axis=0)
+    next_q = jnp.min(
+      q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, config.target_batch_stats)[0], axis=0
+    )
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
     q, new_bn = q_all(critic_params, state.bn_state["critic"], batch.obs, batch.action, c_mask, True, key)
     loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)
-    return loss, (new_bn, dict(q_mean=common.weighted_mean(q[0], batch.weight),
-                               target_q_mean=common.weighted_mean(y, batch.weight)))
+    return loss, (
+      new_bn,
+      dict(q_mean=common.weighted_mean(q[0], batch.weight), target_q_mean=common.weighted_mean(y, batch.weight)),
+    )
 
   def aux_term(actions, state, batch: Transition):
     target, best = aux_target(state, batch)
@@ -93,7 +96,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     b = batch.reward.shape[0]
     feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
     sub = jax.vmap(lambda m: jnp.tanh(actor.trunk(tp["actor"], actor.fuse(feats, m))[0]))(
-        common.all_config_masks(num_sensors, b))  # (N, B, A)
+      common.all_config_masks(num_sensors, b)
+    )  # (N, B, A)
     q_params = first(tp["critic"])
     cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
     fused = critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors))
@@ -107,11 +111,18 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
     actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(first(params["critic"]))
-    q, _ = q_fn(critic_params, first(state.bn_state["critic"]), batch.obs, actions,
-                common.critic_inputs(config, mask, None)[0], True)
+    q, _ = q_fn(
+      critic_params,
+      first(state.bn_state["critic"]),
+      batch.obs,
+      actions,
+      common.critic_inputs(config, mask, None)[0],
+      True,
+    )
     pg_loss = -common.weighted_mean(q, batch.weight)
-    aux, best = (aux_term(actions, state, batch) if config.aux_weight > 0
-                 else (jnp.zeros(()), jnp.full((), -1, jnp.int32)))
+    aux, best = (
+      aux_term(actions, state, batch) if config.aux_weight > 0 else (jnp.zeros(()), jnp.full((), -1, jnp.int32))
+    )
     penalty = common.preact_penalty(pre, batch.weight, config.preact_reg)
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
@@ -125,17 +136,23 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(first(params["critic"]))
     cfeats, _ = critic.extract(critic_params, first(state.bn_state["critic"]), batch.obs, True)
-    q = jax.vmap(lambda a, m: critic.trunk(critic_params, critic.fuse(cfeats, common.critic_inputs(config, m, None)[0]),
-                                           a)[0][:, 0])(actions, masks)  # (N, B)
+    q = jax.vmap(
+      lambda a, m: critic.trunk(critic_params, critic.fuse(cfeats, common.critic_inputs(config, m, None)[0]), a)[0][
+        :, 0
+      ]
+    )(actions, masks)  # (N, B)
     p = jnp.asarray(probs)
     per_config = jax.vmap(common.weighted_mean, in_axes=(0, None))
     pg_loss = -jnp.sum(p * per_config(q, batch.weight))
-    penalty = jnp.sum(p * jax.vmap(common.preact_penalty, in_axes=(0, None, None))(pre, batch.weight, config.preact_reg))
+    penalty = jnp.sum(
+      p * jax.vmap(common.preact_penalty, in_axes=(0, None, None))(pre, batch.weight, config.preact_reg)
+    )
     aux, best = jnp.zeros(()), jnp.full((), -1, jnp.int32)
     if config.aux_weight > 0:
       target, best = aux_target(state, batch)
-      aux = jnp.sum(p * jax.vmap(common.aux_loss, in_axes=(0, None, None, None))(
-          actions, target, batch.weight, config.aux_weight))
+      aux = jnp.sum(
+        p * jax.vmap(common.aux_loss, in_axes=(0, None, None, None))(actions, target, batch.weight, config.aux_weight)
+      )
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
   def update(state: common.TrainState, batch: Transition, key: PRNGKey):
@@ -146,22 +163,42 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     key_critic, key_actor = common.dropout_keys(key_drop, config, 2)
     mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
     (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.params["critic"], state, batch, mask, key_critic, key_smooth)
-    c_params, c_opt, c_norm = common.adam_step(state.params["critic"], c_grads, state.opt_state["critic"],
-                                       config.critic_lr, config.grad_clip, config.lr_decay_updates)
+      state.params["critic"], state, batch, mask, key_critic, key_smooth
+    )
+    c_params, c_opt, c_norm = common.adam_step(
+      state.params["critic"],
+      c_grads,
+      state.opt_state["critic"],
+      config.critic_lr,
+      config.grad_clip,
+      config.lr_decay_updates,
+    )
     before = state
-    state = dataclasses.replace(state, params=dict(state.params, critic=c_params),
-                                opt_state=dict(state.opt_state, critic=c_opt),
-                                bn_state=dict(state.bn_state, critic=c_bn))
+    state = dataclasses.replace(
+      state,
+      params=dict(state.params, critic=c_params),
+      opt_state=dict(state.opt_state, critic=c_opt),
+      bn_state=dict(state.bn_state, critic=c_bn),
+    )
     seen = before if config.simultaneous_updates else state  # the critic the actor's gradient uses
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        seen.params, seen, batch, mask, key_actor)
-    a_params, a_opt, a_norm = common.adam_step(state.params["actor"], a_grads["actor"],
-                                       state.opt_state["actor"], config.actor_lr, config.grad_clip,
-                                       config.lr_decay_updates)
-    state = dataclasses.replace(state, params=dict(state.params, actor=a_params),
-                                opt_state=dict(state.opt_state, actor=a_opt),
-                                bn_state=dict(state.bn_state, actor=a_bn), step=state.step + 1)
+      seen.params, seen, batch, mask, key_actor
+    )
+    a_params, a_opt, a_norm = common.adam_step(
+      state.params["actor"],
+      a_grads["actor"],
+      state.opt_state["actor"],
+      config.actor_lr,
+      config.grad_clip,
+      config.lr_decay_updates,
+    )
+    state = dataclasses.replace(
+      state,
+      params=dict(state.params, actor=a_params),
+      opt_state=dict(state.opt_state, actor=a_opt),
+      bn_state=dict(state.bn_state, actor=a_bn),
+      step=state.step + 1,
+    )
     metrics = dict(critic_loss=c_loss, **c_metrics, **a_metrics, critic_grad_norm=c_norm, actor_grad_norm=a_norm)
     return common.update_targets(state, config.tau), metrics
 
@@ -177,9 +214,14 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return fused, actor.trunk(state.params["actor"], fused)[1]
 
   return common.Agent(
-      init=lambda key: common.init_train_state(key, nets, lrs),
-      act=lambda state, obs, mask: common.unbatched_act(act_batch, state, obs, mask),
-      act_batch=act_batch, update=update, q_value=q_value, policy_features=policy_features,
-      loss_fns=dict(critic=critic_loss, actor=actor_loss), config=config,
-      sensors=actor.sensors, feature_widths=actor.feature_widths)
-
+    init=lambda key: common.init_train_state(key, nets, lrs),
+    act=lambda state, obs, mask: common.unbatched_act(act_batch, state, obs, mask),
+    act_batch=act_batch,
+    update=update,
+    q_value=q_value,
+    policy_features=policy_features,
+    loss_fns=dict(critic=critic_loss, actor=actor_loss),
+    config=config,
+    sensors=actor.sensors,
+    feature_widths=actor.feature_widths,
+  )

@@ -75,7 +75,8 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     full = sensor_dropout.all_on(b, num_sensors)
     feats, _ = mu_net.extract(tp["mu"], tb["mu"], batch.obs, False)
     sub = jax.vmap(lambda m: jnp.tanh(mu_net.trunk(tp["mu"], mu_net.fuse(feats, m))[0]))(
-        common.all_config_masks(num_sensors, b))  # (N, B, A)
+      common.all_config_masks(num_sensors, b)
+    )  # (N, B, A)
     mu_full, _ = policy(tp["mu"], tb["mu"], batch.obs, full, False)
     _, l, _ = value(tp["value"], tb["value"], batch.obs, full, False)
     # Q~ = V~ + A~; V~(s_i) is the same for every configuration, so only A~ is ranked
@@ -94,12 +95,16 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     v, l, v_bn = value(params["value"], bn["value"], batch.obs, v_mask, True, key_value)
     q = v + advantage(batch.action, mu, l)
     td = common.weighted_mean(jnp.square(q - y), batch.weight)
-    aux, best = (aux_term(mu, state, batch) if config.aux_weight > 0
-                 else (jnp.zeros(()), jnp.full((), -1, jnp.int32)))
-    metrics = dict(critic_loss=td, actor_loss=jnp.zeros(()), aux_loss=aux, best_config=best,
-                   q_mean=common.weighted_mean(q, batch.weight),
-                   v_mean=common.weighted_mean(v, batch.weight),
-                   target_q_mean=common.weighted_mean(y, batch.weight))
+    aux, best = aux_term(mu, state, batch) if config.aux_weight > 0 else (jnp.zeros(()), jnp.full((), -1, jnp.int32))
+    metrics = dict(
+      critic_loss=td,
+      actor_loss=jnp.zeros(()),
+      aux_loss=aux,
+      best_config=best,
+      q_mean=common.weighted_mean(q, batch.weight),
+      v_mean=common.weighted_mean(v, batch.weight),
+      target_q_mean=common.weighted_mean(y, batch.weight),
+    )
     penalty = common.preact_penalty(mu_pre, batch.weight, config.preact_reg)
     return td + aux + penalty, ({"mu": mu_bn, "value": v_bn}, metrics)
 
@@ -108,13 +113,14 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     key_mu, key_value = common.dropout_keys(key_drop, config, 2)
     mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
     (_, (new_bn, metrics)), grads = jax.value_and_grad(loss, has_aux=True)(
-        state.params, state, batch, mask, key_mu, key_value)
+      state.params, state, batch, mask, key_mu, key_value
+    )
     params, opt_state, norms = {}, {}, {}
     for name in nets:
       params[name], opt_state[name], norms[name] = common.adam_step(
-          state.params[name], grads[name], state.opt_state[name], lrs[name], config.grad_clip, config.lr_decay_updates)
-    state = dataclasses.replace(state, params=params, opt_state=opt_state, bn_state=new_bn,
-                                step=state.step + 1)
+        state.params[name], grads[name], state.opt_state[name], lrs[name], config.grad_clip, config.lr_decay_updates
+      )
+    state = dataclasses.replace(state, params=params, opt_state=opt_state, bn_state=new_bn, step=state.step + 1)
     metrics = dict(metrics, critic_grad_norm=norms["value"], actor_grad_norm=norms["mu"])
     return common.update_targets(state, config.tau), metrics
 
@@ -137,8 +143,14 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return v, l, act_batch(state, obs, mask)
 
   return common.Agent(
-      init=lambda key: common.init_train_state(key, nets, lrs),
-      act=lambda state, obs, mask: common.unbatched_act(act_batch, state, obs, mask),
-      act_batch=act_batch, update=update, q_value=q_value, policy_features=policy_features,
-      loss_fns=dict(loss=loss, value_terms=value_terms), config=config,
-      sensors=mu_net.sensors, feature_widths=mu_net.feature_widths)
+    init=lambda key: common.init_train_state(key, nets, lrs),
+    act=lambda state, obs, mask: common.unbatched_act(act_batch, state, obs, mask),
+    act_batch=act_batch,
+    update=update,
+    q_value=q_value,
+    policy_features=policy_features,
+    loss_fns=dict(loss=loss, value_terms=value_terms),
+    config=config,
+    sensors=mu_net.sensors,
+    feature_widths=mu_net.feature_widths,
+  )
