@@ -136,11 +136,11 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(first(params["critic"]))
     cfeats, _ = critic.extract(critic_params, first(state.bn_state["critic"]), batch.obs, True)
-    q = jax.vmap(
-      lambda a, m: critic.trunk(critic_params, critic.fuse(cfeats, common.critic_inputs(config, m, None)[0]), a)[0][
-        :, 0
-      ]
-    )(actions, masks)  # (N, B)
+    q_of = lambda f, a: critic.trunk(critic_params, f, a)[0][:, 0]
+    if config.critic_dropout:  # the critic's fused state per configuration
+      q = jax.vmap(q_of)(jax.vmap(lambda m: critic.fuse(cfeats, m))(masks), actions)  # (N, B)
+    else:  # every sensor on: one fused state serves every configuration's action
+      q = jax.vmap(q_of, in_axes=(None, 0))(critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors)), actions)
     p = jnp.asarray(probs)
     per_config = jax.vmap(common.weighted_mean, in_axes=(0, None))
     pg_loss = -jnp.sum(p * per_config(q, batch.weight))
