@@ -2,6 +2,8 @@
 and a clear TrackError naming the file and the field for every kind of bad input."""
 
 import json
+from importlib import resources
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -115,6 +117,20 @@ def test_shipped_tracks_load_by_name_and_path(name, tmp_path):
 
 def test_shipped_names_include_the_four_tracks():
   assert {"tiny", "oval", "training", "testing"} <= set(shipped_tracks())
+
+
+def test_shipped_tracks_are_package_data():
+  """Found through importlib.resources, as an installed wheel finds them, not by a path beside the clone."""
+  packaged = resources.files("mjx_racer") / "tracks"
+  names = sorted(p.name[: -len(".json")] for p in packaged.iterdir() if p.name.endswith(".json"))
+  assert {"tiny", "training", "testing"} <= set(names) and shipped_tracks() == names
+  assert load_track("training").source == str(packaged / "training.json")
+
+
+def test_package_tracks_are_the_top_level_tracks_folder():
+  """mjx_racer/tracks links to tracks/, the one copy of the JSON files (pyproject's package-data ships it)."""
+  repo = Path(__file__).resolve().parent.parent
+  assert (repo / "mjx_racer" / "tracks").resolve() == (repo / "tracks").resolve()
 
 
 def test_widest_allowed_width_loads():

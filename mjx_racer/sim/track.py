@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import os
+from importlib import resources
 from pathlib import Path
 from typing import Callable, Tuple, Union
 
@@ -23,7 +24,15 @@ from scipy.interpolate import CubicSpline
 
 MAX_COORD = 1.0e5  # 100 km: anything beyond this is a unit mistake.
 MAX_WIDTH = 50.0
-TRACKS_DIR = Path(os.environ.get("MJX_RACER_TRACKS", Path(__file__).resolve().parents[2] / "tracks"))
+
+
+def _shipped_dir():
+  """The shipped tracks' folder: package data, so an installed wheel finds them as a clone does."""
+  override = os.environ.get("MJX_RACER_TRACKS")  # another folder of tracks instead
+  return Path(override) if override else resources.files("mjx_racer") / "tracks"
+
+
+TRACKS_DIR = _shipped_dir()
 
 
 class TrackError(ValueError):
@@ -89,8 +98,10 @@ class Track:
 
 
 def shipped_tracks() -> list:
-  """Names of the tracks in the tracks/ folder."""
-  return sorted(p.stem for p in TRACKS_DIR.glob("*.json"))
+  """Names of the shipped tracks (the package's tracks/ folder), sorted."""
+  if not TRACKS_DIR.is_dir():
+    return []
+  return sorted(p.name[: -len(".json")] for p in TRACKS_DIR.iterdir() if p.name.endswith(".json"))
 
 
 def load_track(track: Union[str, os.PathLike, dict, Track]) -> Track:
@@ -114,11 +125,13 @@ def load_track(track: Union[str, os.PathLike, dict, Track]) -> Track:
 
 
 def _read(ref: str) -> Tuple[str, str]:
+  """(text, source) of a track file given by path, or by name among the shipped tracks."""
   path = Path(ref)
   if not path.suffix and not path.exists():
     path = TRACKS_DIR / f"{ref}.json"
   if not path.is_file():
-    raise TrackError(f"track '{ref}': no such file or shipped track (shipped: {', '.join(shipped_tracks())})")
+    shipped = ", ".join(shipped_tracks()) or f"none in {TRACKS_DIR}"
+    raise TrackError(f"track '{ref}': no such file or shipped track (shipped: {shipped})")
   try:
     return path.read_text(), str(path)
   except (OSError, UnicodeDecodeError) as e:
