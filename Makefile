@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test lint format bench experiments experiments-quick bench-gpu track-previews clean
+.PHONY: setup train test wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -24,6 +24,11 @@ train: $(STAMP)
 TEST_WORKERS ?= 2
 test: $(STAMP) lint
 	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
+# The package as a user installs it (.ci/wheel_test.sh): the wheel in a fresh venv, run from a folder
+# outside the clone (track show, the API, a tiny train and eval). CI runs it after `make test`.
+wheel-test:
+	PY=$(PY) bash .ci/wheel_test.sh
 
 # One code style (pyproject's [tool.ruff]): `make format` rewrites, `make lint` (part of `make test`) checks.
 LINT_PATHS := mjx_racer tests experiments

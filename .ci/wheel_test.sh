@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# The package as a user gets it: the wheel built from the clone's files, installed with the gym
+# extra into a fresh venv (not editable, no system site packages), then the command line and the
+# API run from a folder outside the clone, so that nothing is read from the clone by a path.
+# `make wheel-test` runs it; PY names the Python that makes the venv (default python3). About 3
+# minutes on 2 cores, most of it pip installing the dependencies and XLA compiling train and eval.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-python3}
+unset PYTHONPATH
+
+step() { printf '== %s (%ds)\n' "$1" "$SECONDS"; }
+fail() { echo "wheel test: $1" >&2; exit 1; }
+
+install() {
+  local venv=$1 dir=$2
+  step "the wheel from the tracked and untracked, not ignored files (no stale build/ folder)"
+  mkdir "$dir/src"
+  git ls-files -z --cached --others --exclude-standard | tar -cf - --ignore-failed-read --null -T - | tar -xf - -C "$dir/src"
+  "$PY" -m venv "$venv"
+  "$venv/bin/pip" wheel -qq --no-deps -w "$dir/dist" "$dir/src"
+  local wheel
+  wheel=$(ls "$dir"/dist/mjx_racer-*.whl)
+  "$venv/bin/python" -m zipfile -l "$wheel" | grep 'mjx_racer/tracks/training.json' >/dev/null \
+    || fail "$(basename "$wheel") has no mjx_racer/tracks/training.json"
+  step "pip install $(basename "$wheel")[gym]"
+  "$venv/bin/pip" install -qq "$wheel[gym]"
+  rm -rf "$dir/src"  # the installed package alone from here on
+}
+
+check() {
+  local bin=$1/bin
+  mkdir "$2" && cd "$2"
+  step "the installed package, not the clone"
+  "$bin/python" -c "import mjx_racer as m, sys; print(m.__file__); sys.exit('site-packages' not in m.__file__)" \
+    || fail "mjx_racer was not imported from the venv's site-packages"
+  step "mjx-racer track show training"
+  "$bin/mjx-racer" track show training --out training.png
+  test -s training.png || fail "no preview written"
+  step "the API: mjx_racer.make_env and mjx_racer.gym.make_env"
+  "$bin/python" -c "
+import mjx_racer, mjx_racer.gym
+print('shipped tracks:', mjx_racer.shipped_tracks())
+env = mjx_racer.make_env('training')
+mjx_racer.gym.make_env('tiny', ('physical', 'laser'))
+print('env on', env.track.name, 'with', env.action_size, 'actions')
+"
+  step "a tiny mjx-racer train (40 env steps, no evaluation)"
+  "$bin/mjx-racer" train --config smoke --num-envs 2 --chunk-steps 10 --steps 40 --warmup-steps 20 \
+    --buffer-capacity 40 --batch-size 4 --updates-per-step 1 --max-steps 20 --log-every 20 --eval-every 0 \
+    --checkpoint-every 40 --out run
+  test -s run/checkpoint.npz || fail "train wrote no checkpoint"
+  step "mjx-racer eval (one episode)"
+  "$bin/mjx-racer" eval run --episodes 1 --max-steps 15 --failures none --json eval.json
+  test -s eval.json || fail "eval wrote no eval.json"
+  step "the installed wheel passed"
+}
+
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+install "$work/venv" "$work"
+check "$work/venv" "$work/user"
