@@ -29,7 +29,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from mjx_racer.training import checkpoint, config as config_lib, loop, run_folder
+from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder
 from mjx_racer.evaluation import sweep as ev
 from mjx_racer.learn import sensor_dropout
 from mjx_racer.sim.spec import SENSORS
@@ -263,7 +263,7 @@ def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
   if spec.variant == "sd-aux":
     overrides["aux_weight"] = profile.aux_weight
   preset = profile.naf_preset if spec.algo == "naf" and profile.naf_preset else profile.preset
-  return config_lib.resolve(preset, **overrides)
+  return presets.resolve(preset, **overrides)
 
 
 def run_dir(results: str, name: str) -> str:
@@ -595,7 +595,7 @@ def profile_label(profile: Profile) -> str:
 
 def profile_note(profile: Profile, warn: bool = True) -> str:
   """One line on the profile's budgets (with the quick profile's warning when `warn`)."""
-  steps = dict(profile.train).get("steps", config_lib.PRESETS[profile.preset].steps)
+  steps = dict(profile.train).get("steps", presets.PRESETS[profile.preset].steps)
   tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
   text = f"Profile {profile_label(profile)}: {profile.seeds} seed(s) per run, {steps} env steps per seed, {tracks}."
   if warn and profile.name == "quick":

@@ -45,9 +45,9 @@ RTOL = 1e-4
 TRAIN = r"""
 import dataclasses, os, signal, sys
 from mjx_racer import cli
-from mjx_racer.training import config as config_lib, loop
+from mjx_racer.training import loop, presets
 # the smoke preset with a metrics row after every chunk and no evaluation episode (its compile is slow)
-config_lib.PRESETS["smoke"] = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0)
+presets.PRESETS["smoke"] = dataclasses.replace(presets.SMOKE, log_every=800, eval_every=0)
 stop = int(os.environ.get("CTRL_C_AFTER_CHUNK", 0))  # as if Ctrl-C came then: checkpoint and exit 130
 if stop:
   run = loop.run
@@ -61,9 +61,9 @@ import dataclasses, json, re
 import jax
 import numpy as np
 from mjx_racer.sim.track import load_track
-from mjx_racer.training import config as config_lib, trainer as trainer_lib
+from mjx_racer.training import presets, trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
-config = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=0, start_speed_max=10.0, start_history=True)
+config = dataclasses.replace(presets.SMOKE, log_every=800, eval_every=0, start_speed_max=10.0, start_history=True)
 trainer = trainer_lib.make_trainer(config, json.dumps(load_track("tiny").to_json(), sort_keys=True), 2)
 carry = trainer.init(np.asarray(seed_keys(config)))
 shapes = lambda x: sorted({s.data.shape for s in x.addressable_shards})

@@ -14,14 +14,14 @@ from PIL import Image
 
 from conftest import train_run
 from mjx_racer import cli
-from mjx_racer.training import config as config_lib
+from mjx_racer.training import presets
 from mjx_racer.evaluation import sweep as ev, render
 from mjx_racer.evaluation.policy import load_policy
 from mjx_racer.sim.track import load_track
 
 TRACK = load_track("tiny").to_json()
 RUN = dataclasses.replace(
-  config_lib.SMOKE,
+  presets.SMOKE,
   seeds=2,
   num_envs=2,
   chunk_steps=10,
@@ -34,7 +34,8 @@ RUN = dataclasses.replace(
   log_every=20,
   eval_every=0,
   checkpoint_every=40,
-  agent=dataclasses.replace(config_lib.SMOKE.agent, batch_size=4, head_init_scale=1.0),
+  batch_size=4,
+  agent=dataclasses.replace(presets.SMOKE.agent, head_init_scale=1.0),
 )
 STEPS = 15
 NOISE = (0.0, "laser=0.5")

@@ -9,7 +9,7 @@ import pytest
 
 from mjx_racer.cli import options, train as train_cli
 from mjx_racer.learn.agents import AgentConfig
-from mjx_racer.training import config as config_lib
+from mjx_racer.training import config as config_lib, presets
 
 HAND_WRITTEN = ("config", "out", "resume", "devices", "coordinator", "num_processes", "process_id")
 # `mjx-racer train`'s flags before they were generated from the config dataclasses, with their metavars
@@ -106,9 +106,11 @@ def test_flags_parse_to_the_config_they_name(tmp_path):
   config = train_cli.resolve_args(args)[0]
   assert config.sensors == ("physical", "laser") and config.agent.dropout_probs == (0.2, 0.3, 0.5)
   assert config.agent.critic_dropout is False and config.agent.twin_critic is True
-  assert (config.agent.gamma, config.agent.n_step, config.agent.fusion) == (0.9, 3, "balanced")
+  assert (config.gamma, config.n_step, config.agent.fusion) == (0.9, 3, "balanced")
   assert config.eval_every == 800 and config.random_start is True
-  assert config == dataclasses.replace(config_lib.SMOKE, sensors=config.sensors, eval_every=800, agent=config.agent)
+  assert config == dataclasses.replace(
+    presets.SMOKE, sensors=config.sensors, eval_every=800, gamma=0.9, n_step=3, agent=config.agent
+  )
   with pytest.raises(SystemExit):
     _parser().parse_args(["--fusion", "mean"])
   with pytest.raises(ValueError, match="gamma"):
@@ -129,7 +131,7 @@ def test_a_config_json_written_by_465820a_still_loads_with_its_hash():
   with open(OLD_CONFIG) as f:
     record = json.load(f)
   config, track_json = config_lib.from_record(record)
-  expected = config_lib.resolve("cpu-default", track="tiny", sensors="physical,laser", steps=8000, eval_every=4000)
-  assert config == expected
+  expected = presets.resolve("cpu-default", track="tiny", sensors="physical,laser", steps=8000, eval_every=4000)
+  assert config == expected and (config.batch_size, config.gamma, config.n_step) == (16, 0.97, 3)
   assert track_json["name"] == "tiny" and record["preset"] == "cpu-default"
   assert config_lib.config_hash(config, track_json) == "fab13d4c937f85be"  # its hash at 465820a: it resumes

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from conftest import train_run
-from mjx_racer.training import config as config_lib
+from mjx_racer.training import presets
 from mjx_racer.evaluation.policy import load_policy
 from mjx_racer.sim.track import load_track
 
 TRACK = load_track("tiny").to_json()
 # All three sensors (the one camera run of the suite), Sensor Dropout, a few tiny chunks.
 CAMERA = dataclasses.replace(
-  config_lib.SMOKE,
+  presets.SMOKE,
   sensors=("physical", "laser", "camera"),
   num_envs=2,
   chunk_steps=10,
@@ -26,7 +26,8 @@ CAMERA = dataclasses.replace(
   log_every=20,
   eval_every=0,
   checkpoint_every=40,
-  agent=dataclasses.replace(config_lib.SMOKE.agent, batch_size=4, head_init_scale=1.0),
+  batch_size=4,
+  agent=dataclasses.replace(presets.SMOKE.agent, head_init_scale=1.0),
 )
 
 

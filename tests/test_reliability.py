@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer.training import checkpoint, config as config_lib, loop, run_folder
+from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder
 from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
 from mjx_racer import cli
@@ -37,7 +37,7 @@ from mjx_racer.sim.track import load_track
 
 REPO = Path(__file__).resolve().parent.parent
 TRACK = load_track("tiny").to_json()
-SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
+SHORT = dataclasses.replace(presets.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
 EVERY_CHUNK = dataclasses.replace(SHORT, checkpoint_every=800)
 """SHORT with a checkpoint after each of its 4 chunks (host-only change: same compiled chunk)."""
 TIMING = ("wall_time_s", "steps_per_s")
@@ -76,7 +76,7 @@ def reference(tmp_path_factory):
 @pytest.fixture
 def smoke_is_short(monkeypatch):
   """`--config smoke --steps 3200` resolves to EVERY_CHUNK in this process."""
-  monkeypatch.setitem(config_lib.PRESETS, "smoke", dataclasses.replace(EVERY_CHUNK, steps=config_lib.SMOKE.steps))
+  monkeypatch.setitem(presets.PRESETS, "smoke", dataclasses.replace(EVERY_CHUNK, steps=presets.SMOKE.steps))
 
 
 def _cli(capsys, *argv):
@@ -146,16 +146,16 @@ def test_bad_option_one_line_exit_2_and_nothing_written(case, reference, tmp_pat
   assert _snapshot(run_dir) == before
   if overrides is not None:
     with pytest.raises(ValueError) as api:
-      config_lib.resolve("smoke", **overrides)
+      presets.resolve("smoke", **overrides)
     assert str(api.value) == message
 
 
 def test_unknown_preset(tmp_path, capsys):
   message = _one_line_error(
-    *_cli(capsys, "--config", "huge", "--out", tmp_path / "r"), "'huge'", ", ".join(config_lib.PRESETS)
+    *_cli(capsys, "--config", "huge", "--out", tmp_path / "r"), "'huge'", ", ".join(presets.PRESETS)
   )
   with pytest.raises(ValueError) as api:
-    config_lib.resolve("huge")
+    presets.resolve("huge")
   assert str(api.value) == message
   assert not (tmp_path / "r").exists()
 
@@ -336,7 +336,7 @@ def test_nonfinite_parameters_stop_training_and_keep_the_last_checkpoint(tmp_pat
     return dataclasses.replace(trainer, chunk=chunk)
 
   monkeypatch.setattr(trainer_lib, "make_trainer", make_diverging_trainer)
-  monkeypatch.setitem(config_lib.PRESETS, "smoke", dataclasses.replace(SHORT, steps=config_lib.SMOKE.steps))
+  monkeypatch.setitem(presets.PRESETS, "smoke", dataclasses.replace(SHORT, steps=presets.SMOKE.steps))
   code, lines = _cli(capsys, "--config", "smoke", "--steps", 3200, "--out", tmp_path / "run")
   assert code == loop.DIVERGED, lines
   assert "training diverged: non-finite parameters" in lines[-1] and "1600-2400" in lines[-1], lines
@@ -349,9 +349,9 @@ KILLABLE = r"""
 import dataclasses, io, os, sys, time
 import numpy as np
 from mjx_racer import cli
-from mjx_racer.training import config as config_lib
+from mjx_racer.training import presets
 marker = sys.argv[1]
-config_lib.PRESETS["smoke"] = dataclasses.replace(config_lib.SMOKE, log_every=800, eval_every=1600,
+presets.PRESETS["smoke"] = dataclasses.replace(presets.SMOKE, log_every=800, eval_every=1600,
                                                   checkpoint_every=800)
 real_savez, calls = np.savez, []
 def savez(f, **arrays):

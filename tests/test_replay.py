@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_racer.training import config as config_lib
+from mjx_racer.training import config as config_lib, presets
 from mjx_racer.learn import replay
 
 CAPACITY, NUM_ENVS, STACK = 11, 3, 4
@@ -160,12 +160,12 @@ def test_overwritten_start_histories_fall_back_to_the_first_frame():
 
 
 def test_training_keeps_start_histories_only_for_moving_starts_with_stacked_sensors():
-  moving = config_lib.resolve("cpu-default", start_history=True)
+  moving = presets.resolve("cpu-default", start_history=True)
   assert config_lib.history_slots(moving) == 65_536 // 16 // config_lib.HISTORY_EVERY
   for config in (
-    config_lib.resolve("cpu-default"),
-    config_lib.resolve("cpu-default", start_history=True, sensors="physical"),
-    config_lib.resolve("cpu-default", start_history=True, start_speed_max=0.0),
+    presets.resolve("cpu-default"),
+    presets.resolve("cpu-default", start_history=True, sensors="physical"),
+    presets.resolve("cpu-default", start_history=True, start_speed_max=0.0),
   ):
     assert config_lib.history_slots(config) == 0
 

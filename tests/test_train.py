@@ -15,7 +15,7 @@ import pytest
 
 from mjx_racer.cli import train as train_cli
 from mjx_racer.evaluation import rollout
-from mjx_racer.training import acting, checkpoint, config as config_lib, evaluator, loop, run_folder
+from mjx_racer.training import acting, checkpoint, config as config_lib, evaluator, loop, presets, run_folder
 from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
 from mjx_racer.sim.track import load_track
@@ -23,7 +23,7 @@ from mjx_racer.sim.track import load_track
 TIMING = ("wall_time_s", "steps_per_s")
 TRACK = load_track("tiny").to_json()
 # The smoke preset's device-side settings with a short run: every test below shares ONE compile.
-SHORT = dataclasses.replace(config_lib.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
+SHORT = dataclasses.replace(presets.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
 
 
 def _rows(run_dir):
@@ -56,16 +56,16 @@ def _random_eval_return(config, seed=0):
 
 
 def test_smoke_preset_learns_better_than_random(tmp_path):
-  run_dir, status = _train(tmp_path, "smoke", config_lib.SMOKE)
+  run_dir, status = _train(tmp_path, "smoke", presets.SMOKE)
   assert status == 0
   rows = _rows(run_dir)
-  assert int(rows[-1]["env_steps"]) == config_lib.SMOKE.steps
+  assert int(rows[-1]["env_steps"]) == presets.SMOKE.steps
   losses = [float(r[k]) for r in rows[1:] for k in ("critic_loss", "actor_loss", "q_mean")]
   assert np.all(np.isfinite(losses))
   norms = [float(r[k]) for r in rows[1:] for k in ("critic_grad_norm", "actor_grad_norm")]
   assert np.all(np.isfinite(norms)) and min(norms) > 0, norms
   trained = float(rows[-1]["eval_return"])
-  random = max(_random_eval_return(config_lib.SMOKE, s) for s in range(3))
+  random = max(_random_eval_return(presets.SMOKE, s) for s in range(3))
   assert trained > random + 100.0, (trained, random)
 
 
@@ -237,12 +237,21 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
 )
 def test_later_fields_are_recorded_only_when_set(field, value):
   where = (lambda d: d["agent"]) if field in config_lib.AGENT_FIELDS else (lambda d: d)
-  record = config_lib.to_dict(config_lib.SMOKE)
+  record = config_lib.to_dict(presets.SMOKE)
   assert field not in where(record)  # so runs recorded before the field keep their config hash
-  assert config_lib.from_dict(record) == config_lib.SMOKE
-  on = config_lib.resolve("smoke", **{field: value})
+  assert config_lib.from_dict(record) == presets.SMOKE
+  on = presets.resolve("smoke", **{field: value})
   assert where(config_lib.to_dict(on))[field] == value and config_lib.from_dict(config_lib.to_dict(on)) == on
-  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(config_lib.SMOKE, TRACK)
+  assert config_lib.config_hash(on, TRACK) != config_lib.config_hash(presets.SMOKE, TRACK)
+
+
+def test_loop_fields_are_recorded_in_agent_where_earlier_runs_hold_them():
+  config = presets.resolve("smoke", batch_size=32, gamma=0.9, n_step=2)
+  record = json.loads(json.dumps(config_lib.to_dict(config)))
+  assert {k: record["agent"][k] for k in config_lib.RECORDED_IN_AGENT} == dict(batch_size=32, gamma=0.9, n_step=2)
+  assert not set(config_lib.RECORDED_IN_AGENT) & set(record)
+  assert config_lib.from_dict(record) == config
+  assert config_lib.config_hash(config, TRACK) != config_lib.config_hash(presets.SMOKE, TRACK)
 
 
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
@@ -315,25 +324,25 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
 )
 def test_config_validation_names_the_field(overrides, field):
   with pytest.raises(ValueError, match=field):
-    config_lib.resolve("smoke", **overrides)
+    presets.resolve("smoke", **overrides)
 
 
 def test_unknown_preset_and_field():
   with pytest.raises(ValueError, match="config must be one of"):
-    config_lib.resolve("huge")
+    presets.resolve("huge")
   with pytest.raises(ValueError, match="unknown config field"):
-    config_lib.resolve("smoke", learning_rate=1.0)
+    presets.resolve("smoke", learning_rate=1.0)
 
 
 def test_presets_validate_and_record_round_trips():
-  for name, preset in config_lib.PRESETS.items():
+  for name, preset in presets.PRESETS.items():
     preset.validate()
-  assert config_lib.PAPER.agent.batch_size == 16
-  assert (config_lib.PAPER.agent.actor_lr, config_lib.PAPER.agent.critic_lr) == (1e-4, 1e-3)
-  record = json.loads(json.dumps(config_lib.run_record(config_lib.CPU_DEFAULT, TRACK, "cpu-default")))
+  assert presets.PAPER.batch_size == 16
+  assert (presets.PAPER.agent.actor_lr, presets.PAPER.agent.critic_lr) == (1e-4, 1e-3)
+  record = json.loads(json.dumps(config_lib.run_record(presets.CPU_DEFAULT, TRACK, "cpu-default")))
   assert record["track"]["name"] == "tiny" and len(record["track"]["points"]) == len(TRACK["points"])
   config, track_json = config_lib.from_record(record)
-  assert config == config_lib.CPU_DEFAULT and track_json == TRACK
+  assert config == presets.CPU_DEFAULT and track_json == TRACK
   del record["agent"]["critic_dropout"]  # a run recorded before the field existed masked its critic
   assert config_lib.from_record(record)[0].agent.critic_dropout is True
 

@@ -107,7 +107,7 @@ def step_breakdown(config, repeats: int = 5) -> dict:
   trainer, carry = warm_trainer(config)
   one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
   n, length, agent = config.num_envs, config.chunk_steps, trainer.agent
-  batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.agent.batch_size, config.agent.gamma)
+  batch = replay.sample(one.buffer, jax.random.PRNGKey(1), config.batch_size, config.gamma)
 
   def env_steps(state, key):
     def env_step(s, k):
@@ -140,10 +140,10 @@ def multimodal_rows(args, preset: str = "cpu-default"):
   networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
   and the update each timed alone."""
   from mjx_racer.bench import throughput
-  from mjx_racer.training import config as config_lib
+  from mjx_racer.training import presets
 
-  base = config_lib.PRESETS[preset]
-  n, batch, u = base.num_envs, base.agent.batch_size, base.updates_per_step
+  base = presets.PRESETS[preset]
+  n, batch, u = base.num_envs, base.batch_size, base.updates_per_step
   options = dict(hidden=base.agent.hidden, preset=preset)
   rate = throughput.throughput(
     args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u, steps=n * 200, **options
@@ -163,10 +163,10 @@ def multimodal_rows(args, preset: str = "cpu-default"):
 def learn_rows(args):
   """Rows (key, value, goal, format, note) for the learner part of the bench."""
   from mjx_racer.bench import throughput
-  from mjx_racer.training import config as config_lib
+  from mjx_racer.training import presets
 
   rows = []
-  sensors, preset = spec.SENSORS, config_lib.PRESETS["cpu-default"]
+  sensors, preset = spec.SENSORS, presets.PRESETS["cpu-default"]
   for key, config, note in (
     ("replay_bytes_per_transition", preset, "all sensors, cpu-default"),
     (

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from mjx_racer.learn import replay
 from mjx_racer.sim import spec
 from mjx_racer.sim.track import load_track
-from mjx_racer.training import config as config_lib
+from mjx_racer.training import config as config_lib, presets
 from mjx_racer.training.asynchronous import async_chunk, start_async
 from mjx_racer.training.carry import seed_keys
 from mjx_racer.training.trainer import make_trainer
@@ -42,8 +42,8 @@ def throughput_config(
   **overrides,
 ) -> config_lib.TrainConfig:
   """The config `throughput` times: `preset` learning from the first vectorized step, Sensor Dropout, no aux
-  loss; `overrides`: further config fields (config_lib.resolve), e.g. simultaneous_updates=True."""
-  return config_lib.resolve(
+  loss; `overrides`: further config fields (presets.resolve), e.g. simultaneous_updates=True."""
+  return presets.resolve(
     preset,
     track=track,
     sensors=",".join(sensors),

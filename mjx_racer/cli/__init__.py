@@ -87,14 +87,14 @@ def _asynchronous_training(args) -> bool:
     return False
   if args.asynchronous:
     return True
-  from mjx_racer.training import config as config_lib, run_folder  # importing starts no JAX backend
+  from mjx_racer.training import presets, run_folder  # importing starts no JAX backend
 
   if args.resume:
     try:
       return run_folder.read_record(args.resume).get("asynchronous") is True
     except (OSError, ValueError, AttributeError):
       return False  # `train` says what is wrong with the folder
-  preset = config_lib.PRESETS.get(args.config)
+  preset = presets.PRESETS.get(args.config)
   return bool(preset is not None and preset.asynchronous)
 
 

@@ -12,7 +12,7 @@ from mjx_racer.learn import sensor_dropout
 from mjx_racer.learn.agents import AgentConfig
 from mjx_racer.learn.agents.common import SD_OBJECTIVES
 from mjx_racer.sim.track import load_track
-from mjx_racer.training import checkpoint, config as config_lib, distributed, loop, run_folder
+from mjx_racer.training import checkpoint, config as config_lib, distributed, loop, presets, run_folder
 
 
 def _probs(text: str | None) -> tuple | None:
@@ -50,13 +50,13 @@ _FLAG_EXTRA = {
 }
 """Flags not inferred from the field's type alone: text parsed by resolve_args, choices, metavars."""
 _PARSE = {"dropout_probs": _probs}
-"""Fields whose flag's text resolve_args parses (sensors: config_lib.resolve splits the comma list)."""
+"""Fields whose flag's text resolve_args parses (sensors: presets.resolve splits the comma list)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """Options of `mjx-racer train`: one per config field (None = keep the preset's value; checked by
   TrainConfig.validate), then those of the run itself."""
-  parser.add_argument("--config", default="cpu-default", help=f"preset: {', '.join(config_lib.PRESETS)}")
+  parser.add_argument("--config", default="cpu-default", help=f"preset: {', '.join(presets.PRESETS)}")
   train = parser.add_argument_group("training (TrainConfig)")
   options.add_field_options(train, config_lib.TrainConfig, TRAIN_OPTIONS, _FLAG_EXTRA)
   agent = parser.add_argument_group("agent (AgentConfig)")
@@ -98,7 +98,7 @@ def resolve_args(args) -> tuple:
       record = config_lib.run_record(config, track_json, preset)
     return config, track_json, args.resume, True, record
   overrides = {k: _PARSE.get(k, lambda v: v)(getattr(args, k, None)) for k in OPTIONS}
-  config = config_lib.resolve(args.config, **overrides)
+  config = presets.resolve(args.config, **overrides)
   track_json = load_track(config.track).to_json()
   run_dir = args.out or os.path.join("runs", args.config)
   if os.path.exists(os.path.join(run_dir, checkpoint.FILENAME)):

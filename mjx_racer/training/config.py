@@ -1,12 +1,12 @@
-"""Training configuration: one frozen TrainConfig, named presets and validation.
+"""Training configuration: one frozen TrainConfig, its validation, derived values and config.json round trip.
 
-    config = resolve("cpu-default", steps=50_000, algo="naf")   # preset, then overrides
-    config.validate()                                            # ValueError naming the field
+    config = TrainConfig(track="tiny", steps=50_000).validate()   # ValueError naming the field
+    record = to_dict(config); config == from_dict(record)
 
-Resolution order: the preset's TrainConfig, then overrides through
-`dataclasses.replace` (agent fields such as `algo`, `dropout`, `aux_weight`,
-`batch_size` go into the nested AgentConfig). Derived values (chunks, per-env
-buffer capacity) are computed by functions here, never written back.
+TrainConfig holds the loop's settings (envs, steps, minibatch, discount, replay, exploration);
+the nested AgentConfig holds the networks' and losses'. The named presets and `resolve` (a preset
+with overrides) are in training.presets. Derived values (chunks, per-env buffer capacity) are
+computed by functions here, never written back.
 """
 
 from __future__ import annotations
@@ -54,13 +54,19 @@ class TrainConfig:
   which every episode of every seed drove a full lap, so that its last checkpoint is a policy that
   laps; False = always train `steps` env steps."""
   agent: AgentConfig = AgentConfig(algo="ddpg", dropout="sensor")
-  """Agent hyper-parameters; `agent.batch_size` is the minibatch size of every update."""
+  """Network and loss hyper-parameters of the agent."""
   num_envs: int = 16
   """Environments stepped together (vmapped) per seed."""
   steps: int = 300_000
   """Total env steps per seed, summed over envs; rounded UP to whole chunks."""
   updates_per_step: int = 1
   """U: gradient updates after each vectorized step of all num_envs envs."""
+  batch_size: int = 16
+  """Minibatch size of the paper (used by the training loop)."""
+  gamma: float = 0.99
+  """Discount; the training loop passes it to replay.sample (batch.discount)."""
+  n_step: int = 1
+  """n of the n-step returns the replay buffer forms (1 = the paper's one-step targets)."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -118,6 +124,7 @@ class TrainConfig:
       "num_envs",
       "steps",
       "updates_per_step",
+      "batch_size",
       "buffer_capacity",
       "seeds",
       "chunk_steps",
@@ -129,6 +136,8 @@ class TrainConfig:
     for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 0, name, "an int >= 0", value)
+    _check(0 <= self.gamma <= 1, "gamma", "in [0, 1]", self.gamma)
+    _check(_is_int(self.n_step) and 1 <= self.n_step <= 100, "n_step", "an int in [1, 100]", self.n_step)
     _check(isinstance(self.agent, AgentConfig), "agent", "an AgentConfig", type(self.agent).__name__)
     try:
       self.agent.validate(len(sensors))
@@ -138,10 +147,10 @@ class TrainConfig:
     _check(per_env >= 5, "buffer_capacity", f"at least 5 * num_envs = {5 * self.num_envs}", self.buffer_capacity)
     usable = (per_env - 4) * self.num_envs
     _check(
-      self.agent.batch_size <= usable,
+      self.batch_size <= usable,
       "batch_size",
       f"<= the usable replay size {usable} (buffer_capacity {self.buffer_capacity}, num_envs {self.num_envs})",
-      self.agent.batch_size,
+      self.batch_size,
     )
     _check(
       self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned", self.warmup_steps
@@ -239,150 +248,9 @@ def crossed(interval: int, before: int, after: int) -> bool:
   return interval > 0 and after // interval > before // interval
 
 
-# --- presets ------------------------------------------------------------------------
-SMOKE = TrainConfig(
-  track="tiny",
-  sensors=("physical", "laser"),
-  max_steps=300,
-  eval_max_steps=400,
-  agent=AgentConfig(
-    algo="ddpg", dropout="sensor", hidden=64, batch_size=64, reward_scale=0.1, tau=0.01, actor_lr=1e-3, critic_lr=1e-3
-  ),
-  num_envs=8,
-  steps=24_000,
-  updates_per_step=2,
-  buffer_capacity=16_000,
-  warmup_steps=2_000,
-  chunk_steps=100,
-  log_every=4_000,
-  eval_every=12_000,
-  checkpoint_every=12_000,
-  noise_start=0.6,
-  noise_end=0.1,
-  noise_decay_steps=16_000,
-  ou_mean_accel=0.3,
-)
-"""Tiny track, physical + laser, small networks: a fast end-to-end check."""
-
-CPU_DEFAULT = TrainConfig(
-  track="training",
-  sensors=("physical", "laser", "camera"),
-  max_steps=1000,
-  eval_max_steps=2500,
-  start_speed_max=20.0,
-  agent=AgentConfig(
-    algo="ddpg",
-    dropout="sensor",
-    hidden=200,
-    batch_size=16,
-    reward_scale=0.1,
-    tau=0.01,
-    gamma=0.97,
-    n_step=3,
-    actor_lr=3e-4,
-    critic_lr=1e-3,
-    preact_reg=1e-2,
-    target_batch_stats=True,
-  ),
-  num_envs=16,
-  steps=160_000,
-  updates_per_step=1,
-  buffer_capacity=65_536,
-  warmup_steps=4_000,
-  chunk_steps=100,
-  log_every=8_000,
-  eval_every=16_000,
-  eval_episodes=8,
-  checkpoint_every=32_000,
-  noise_start=0.6,
-  noise_end=0.05,
-  noise_decay_steps=160_000,
-  ou_mean_accel=0.0,
-  brake_prob=0.1,
-  brake_anneal=True,
-  stop_when_lapped=True,
-)
-"""DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
-
-- Networks: the paper's fusion; Sensor Dropout masks the actor only, the critic sees every
-  sensor. (`fusion="balanced"` and `start_history=True` are options; see docs/sensor-dropout.md.)
-- Exploring starts: training episodes start at a random centerline point and a random speed in
-  [0, 20] m/s; 10% of steps brake by a uniform amount, a fraction that decays with the noise
-  scale (brake_anneal) to 0.8%.
-- Learning: minibatch 16 after each step of the 16 envs, 3-step returns, gamma 0.97,
-  tau 0.01, a pre-tanh penalty of 1e-2 with unbiased noise (the throttle stays off its bound),
-  and Bellman targets that normalise next states with their own batch statistics.
-- Evaluation: 8 deterministic episodes (the track's start and 7 random starts, speed 0) every
-  16k env steps; best.npz keeps the one with the most laps; the run stops at the first
-  evaluation in which every episode of every seed laps (stop_when_lapped)."""
-
-CPU_NAF = dataclasses.replace(
-  CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
-)
-"""NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage term, so it
-gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator)."""
-
-PAPER = TrainConfig(
-  track="training",
-  sensors=("physical", "laser", "camera"),
-  max_steps=2000,
-  eval_max_steps=4000,
-  agent=AgentConfig(
-    algo="ddpg", dropout="sensor", hidden=200, batch_size=16, actor_lr=1e-4, critic_lr=1e-3, tau=1e-3, gamma=0.99
-  ),
-  num_envs=1,
-  steps=2_000_000,
-  updates_per_step=1,
-  buffer_capacity=100_000,
-  warmup_steps=1_000,
-  chunk_steps=1_000,
-  log_every=10_000,
-  eval_every=100_000,
-  checkpoint_every=100_000,
-  noise_start=1.0,
-  noise_end=0.1,
-  noise_decay_steps=1_000_000,
-)
-"""Supplementary B hyper-parameters: minibatch 16, Adam 1e-4 / 1e-3, one env, OU noise."""
-
-PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
-
 AGENT_FIELDS = frozenset(f.name for f in dataclasses.fields(AgentConfig))
 TRAIN_FIELDS = frozenset(f.name for f in dataclasses.fields(TrainConfig))
-
-
-def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
-  """The preset's config with overrides applied (None values are skipped), validated.
-
-  Args:
-    preset: a name in PRESETS.
-    **overrides: TrainConfig fields or AgentConfig fields (algo, dropout, aux_weight, batch_size, ...).
-  Returns:
-    A validated TrainConfig.
-  """
-  if preset not in PRESETS:
-    raise ValueError(f"config must be one of {', '.join(PRESETS)}, got {preset!r}")
-  overrides = {k: v for k, v in overrides.items() if v is not None}
-  unknown = sorted(set(overrides) - TRAIN_FIELDS - AGENT_FIELDS)
-  if unknown:
-    raise ValueError(f"unknown config field {unknown[0]!r}")
-  agent_over = {k: v for k, v in overrides.items() if k in AGENT_FIELDS and k not in TRAIN_FIELDS}
-  train_over = {k: v for k, v in overrides.items() if k in TRAIN_FIELDS}
-  config = PRESETS[preset]
-  agent = dataclasses.replace(train_over.pop("agent", config.agent), **agent_over)
-  if "sensors" in train_over:
-    train_over["sensors"] = _sensor_tuple(train_over["sensors"])
-  config = dataclasses.replace(config, agent=agent, **train_over)
-  return config.validate()
-
-
-def _sensor_tuple(sensors) -> tuple:
-  if isinstance(sensors, str):
-    sensors = [s.strip() for s in sensors.split(",") if s.strip()]
-  try:
-    return spec.canonical_sensors(sensors)
-  except ValueError as e:
-    raise ValueError(f"sensors: {e}") from None
+"""The field names of the two config dataclasses (training.presets.resolve takes both as overrides)."""
 
 
 # --- JSON round trip ---------------------------------------------------------------
@@ -400,15 +268,23 @@ _OMITTED_AT_DEFAULT = (
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'
 cached runs of earlier runs stay valid (from_dict fills the default back in)."""
 
+RECORDED_IN_AGENT = ("batch_size", "gamma", "n_step")
+"""TrainConfig fields that config.json keeps in its "agent" object, where the runs recorded before they
+were TrainConfig's hold them: to_dict writes them there and from_dict reads them from there, so that
+the config.json, the configuration hash (resume, best.npz) and the experiments' cached runs of earlier
+runs stay valid."""
+
 
 def to_dict(config: TrainConfig) -> dict:
-  """Plain JSON-able dict (agent nested, tuples as lists); `track` is the track reference string."""
+  """Plain JSON-able dict (agent nested, with the RECORDED_IN_AGENT fields; tuples as lists); `track`
+  is the track reference string."""
   data = json.loads(json.dumps(dataclasses.asdict(config)))
   for path in _OMITTED_AT_DEFAULT:
     *parent, name = path.split(".")
     obj, record = (config.agent, data["agent"]) if parent else (config, data)
     if getattr(obj, name) == getattr(type(obj), name):
       del record[name]
+  data["agent"].update({name: data.pop(name) for name in RECORDED_IN_AGENT})
   return data
 
 
@@ -437,6 +313,7 @@ def from_dict(data: dict) -> TrainConfig:
   if agent.get("dropout_probs") is not None:
     agent["dropout_probs"] = tuple(agent["dropout_probs"])
   fields = {k: v for k, v in data.items() if k in TRAIN_FIELDS and k != "agent"}
+  fields.update({name: agent.pop(name) for name in RECORDED_IN_AGENT if name in agent})
   fields["sensors"] = tuple(fields["sensors"])
   unknown = sorted(set(agent) - AGENT_FIELDS)
   if unknown:

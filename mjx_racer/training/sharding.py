@@ -88,7 +88,7 @@ def make_mesh(config: config_lib.TrainConfig, devices: int | None = None) -> Mes
     )
   for name, value, what in (
     ("num_envs", config.num_envs, "steps num_envs / devices envs"),
-    ("batch_size", config.agent.batch_size, "samples batch_size / devices of each minibatch"),
+    ("batch_size", config.batch_size, "samples batch_size / devices of each minibatch"),
   ):
     if value % d:
       raise ValueError(

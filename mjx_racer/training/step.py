@@ -103,9 +103,7 @@ def make_transition(config, agent, env) -> Callable:
 def sample_batches(config, buffer: replay.ReplayBuffer, sample_keys: jax.Array, shard, num_shards: int):
   """U minibatch shares (U, B/D, ...) of device `shard` of D (replay.stratified_sample), one per key."""
   return jax.vmap(
-    lambda k: replay.stratified_sample(
-      buffer, k, config.agent.batch_size, config.agent.gamma, shard, num_shards, config.agent.n_step
-    )
+    lambda k: replay.stratified_sample(buffer, k, config.batch_size, config.gamma, shard, num_shards, config.n_step)
   )(sample_keys)
 
 

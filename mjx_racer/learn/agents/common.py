@@ -17,14 +17,11 @@ SD_OBJECTIVES = ("sampled", "all")
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
-  """Agent hyper-parameters (supplementary "Network Architecture" defaults)."""
+  """Network and loss hyper-parameters (supplementary "Network Architecture" defaults); the minibatch
+  size, the discount and the n-step returns are the training loop's (training.config.TrainConfig)."""
 
   algo: str = "ddpg"
   """'ddpg' (actor-critic) or 'naf' (normalized advantage functions)."""
-  gamma: float = 0.99
-  """Discount; the training loop passes it to replay.sample (batch.discount)."""
-  n_step: int = 1
-  """n of the n-step returns the replay buffer forms (1 = the paper's one-step targets)."""
   tau: float = 1e-3
   """Polyak rate of the target networks (DDPG paper value)."""
   actor_lr: float = 1e-4
@@ -42,8 +39,6 @@ class AgentConfig:
   so XLA can compute them at the same time."""
   hidden: int = 200
   """Units in each of the two fully connected relu layers."""
-  batch_size: int = 16
-  """Minibatch size of the paper (used by the training loop)."""
   dropout: str = "none"
   """'none', 'standard' (Dropout on the fused state) or 'sensor' (Sensor Dropout)."""
   fusion: str = "paper"
@@ -114,9 +109,8 @@ class AgentConfig:
       )
     if self.dropout not in ("none", "standard", "sensor"):
       raise ValueError(f"dropout must be 'none', 'standard' or 'sensor', got {self.dropout!r}")
-    for name in ("gamma", "tau"):
-      if not 0 <= getattr(self, name) <= 1:
-        raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+    if not 0 <= self.tau <= 1:
+      raise ValueError(f"tau must be in [0, 1], got {self.tau}")
     for name in ("actor_lr", "critic_lr", "reward_scale", "naf_min_diag", "head_init_scale"):
       if not getattr(self, name) > 0:
         raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -126,10 +120,8 @@ class AgentConfig:
       and self.lr_decay_updates >= 0
     ):
       raise ValueError(f"lr_decay_updates must be an int >= 0, got {self.lr_decay_updates!r}")
-    if not (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and 1 <= self.n_step <= 100):
-      raise ValueError(f"n_step must be an int in [1, 100], got {self.n_step!r}")
-    if int(self.hidden) < 1 or int(self.batch_size) < 1:
-      raise ValueError(f"hidden and batch_size must be >= 1, got {self.hidden}, {self.batch_size}")
+    if int(self.hidden) < 1:
+      raise ValueError(f"hidden must be >= 1, got {self.hidden}")
     if not 0 <= self.standard_dropout_rate < 1:
       raise ValueError(f"standard_dropout_rate must be in [0, 1), got {self.standard_dropout_rate}")
     if not 0 <= self.bn_momentum < 1:

@@ -1,0 +1,158 @@
+"""The named training presets and `resolve`: a preset's TrainConfig with overrides, validated.
+
+    config = resolve("cpu-default", steps=50_000, algo="naf")   # preset, then overrides
+
+Resolution order: the preset's TrainConfig, then overrides through `dataclasses.replace`
+(agent fields such as `algo`, `dropout`, `aux_weight` go into the nested AgentConfig).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mjx_racer.learn.agents import AgentConfig
+from mjx_racer.sim import spec
+from mjx_racer.training.config import AGENT_FIELDS, TRAIN_FIELDS, TrainConfig
+
+SMOKE = TrainConfig(
+  track="tiny",
+  sensors=("physical", "laser"),
+  max_steps=300,
+  eval_max_steps=400,
+  agent=AgentConfig(
+    algo="ddpg", dropout="sensor", hidden=64, reward_scale=0.1, tau=0.01, actor_lr=1e-3, critic_lr=1e-3
+  ),
+  num_envs=8,
+  steps=24_000,
+  updates_per_step=2,
+  batch_size=64,
+  buffer_capacity=16_000,
+  warmup_steps=2_000,
+  chunk_steps=100,
+  log_every=4_000,
+  eval_every=12_000,
+  checkpoint_every=12_000,
+  noise_start=0.6,
+  noise_end=0.1,
+  noise_decay_steps=16_000,
+  ou_mean_accel=0.3,
+)
+"""Tiny track, physical + laser, small networks: a fast end-to-end check."""
+
+CPU_DEFAULT = TrainConfig(
+  track="training",
+  sensors=("physical", "laser", "camera"),
+  max_steps=1000,
+  eval_max_steps=2500,
+  start_speed_max=20.0,
+  agent=AgentConfig(
+    algo="ddpg",
+    dropout="sensor",
+    hidden=200,
+    reward_scale=0.1,
+    tau=0.01,
+    actor_lr=3e-4,
+    critic_lr=1e-3,
+    preact_reg=1e-2,
+    target_batch_stats=True,
+  ),
+  num_envs=16,
+  steps=160_000,
+  updates_per_step=1,
+  batch_size=16,
+  gamma=0.97,
+  n_step=3,
+  buffer_capacity=65_536,
+  warmup_steps=4_000,
+  chunk_steps=100,
+  log_every=8_000,
+  eval_every=16_000,
+  eval_episodes=8,
+  checkpoint_every=32_000,
+  noise_start=0.6,
+  noise_end=0.05,
+  noise_decay_steps=160_000,
+  ou_mean_accel=0.0,
+  brake_prob=0.1,
+  brake_anneal=True,
+  stop_when_lapped=True,
+)
+"""DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
+
+- Networks: the paper's fusion; Sensor Dropout masks the actor only, the critic sees every
+  sensor. (`fusion="balanced"` and `start_history=True` are options; see docs/sensor-dropout.md.)
+- Exploring starts: training episodes start at a random centerline point and a random speed in
+  [0, 20] m/s; 10% of steps brake by a uniform amount, a fraction that decays with the noise
+  scale (brake_anneal) to 0.8%.
+- Learning: minibatch 16 after each step of the 16 envs, 3-step returns, gamma 0.97,
+  tau 0.01, a pre-tanh penalty of 1e-2 with unbiased noise (the throttle stays off its bound),
+  and Bellman targets that normalise next states with their own batch statistics.
+- Evaluation: 8 deterministic episodes (the track's start and 7 random starts, speed 0) every
+  16k env steps; best.npz keeps the one with the most laps; the run stops at the first
+  evaluation in which every episode of every seed laps (stop_when_lapped)."""
+
+CPU_NAF = dataclasses.replace(
+  CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
+)
+"""NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage term, so it
+gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator)."""
+
+PAPER = TrainConfig(
+  track="training",
+  sensors=("physical", "laser", "camera"),
+  max_steps=2000,
+  eval_max_steps=4000,
+  agent=AgentConfig(algo="ddpg", dropout="sensor", hidden=200, actor_lr=1e-4, critic_lr=1e-3, tau=1e-3),
+  num_envs=1,
+  steps=2_000_000,
+  updates_per_step=1,
+  batch_size=16,
+  gamma=0.99,
+  buffer_capacity=100_000,
+  warmup_steps=1_000,
+  chunk_steps=1_000,
+  log_every=10_000,
+  eval_every=100_000,
+  checkpoint_every=100_000,
+  noise_start=1.0,
+  noise_end=0.1,
+  noise_decay_steps=1_000_000,
+)
+"""Supplementary B hyper-parameters: minibatch 16, Adam 1e-4 / 1e-3, one env, OU noise."""
+
+PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
+
+
+def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
+  """The preset's config with overrides applied (None values are skipped), validated.
+
+  Args:
+    preset: a name in PRESETS.
+    **overrides: TrainConfig fields (steps, batch_size, gamma, ...) or AgentConfig fields (algo, dropout,
+      aux_weight, ...), which go into the nested AgentConfig.
+  Returns:
+    A validated TrainConfig.
+  """
+  if preset not in PRESETS:
+    raise ValueError(f"config must be one of {', '.join(PRESETS)}, got {preset!r}")
+  overrides = {k: v for k, v in overrides.items() if v is not None}
+  unknown = sorted(set(overrides) - TRAIN_FIELDS - AGENT_FIELDS)
+  if unknown:
+    raise ValueError(f"unknown config field {unknown[0]!r}")
+  agent_over = {k: v for k, v in overrides.items() if k in AGENT_FIELDS and k not in TRAIN_FIELDS}
+  train_over = {k: v for k, v in overrides.items() if k in TRAIN_FIELDS}
+  config = PRESETS[preset]
+  agent = dataclasses.replace(train_over.pop("agent", config.agent), **agent_over)
+  if "sensors" in train_over:
+    train_over["sensors"] = _sensor_tuple(train_over["sensors"])
+  config = dataclasses.replace(config, agent=agent, **train_over)
+  return config.validate()
+
+
+def _sensor_tuple(sensors) -> tuple:
+  if isinstance(sensors, str):
+    sensors = [s.strip() for s in sensors.split(",") if s.strip()]
+  try:
+    return spec.canonical_sensors(sensors)
+  except ValueError as e:
+    raise ValueError(f"sensors: {e}") from None
