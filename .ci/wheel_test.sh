@@ -2,8 +2,8 @@
 # The package as a user gets it: the wheel built from the clone's files, installed with the gym
 # extra into a fresh venv (not editable, no system site packages), then the command line and the
 # API run from a folder outside the clone, so that nothing is read from the clone by a path.
-# `make wheel-test` runs it; PY names the Python that makes the venv (default python3). About 3
-# minutes on 2 cores, most of it pip installing the dependencies and XLA compiling train and eval.
+# `make wheel-test` runs it; PY names the Python that makes the venv (default python3). A few
+# minutes, most of them pip installing the dependencies and XLA compiling (docs/commands.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-python3}
