@@ -14,7 +14,8 @@ if "DISPLAY" not in os.environ:  # headless: MuJoCo's offscreen renderer needs E
 with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints a notice when MuJoCo Warp (GPU) is absent
   from mujoco import mjx  # noqa: F401
 
-from mjx_racer.sim.env import EnvConfig, RacerEnv, make_env
+from mjx_racer.sim.env import RacerEnv, make_env
+from mjx_racer.sim.env_config import EnvConfig
 from mjx_racer.sim.spec import SENSORS, EnvConfigError
 from mjx_racer.sim.track import Track, TrackError, load_track, shipped_tracks
 

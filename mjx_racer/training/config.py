@@ -17,7 +17,8 @@ import json
 import math
 
 from mjx_racer.learn import sensor_dropout
-from mjx_racer.sim import env as env_lib, spec
+from mjx_racer.sim import spec
+from mjx_racer.sim.env_config import EnvConfig
 from mjx_racer.learn.agents import AgentConfig
 
 
@@ -181,7 +182,7 @@ class TrainConfig:
       self.stop_when_lapped,
     )
     try:
-      env_lib.EnvConfig(**env_options(self)).validate()
+      EnvConfig(**env_options(self)).validate()
     except ValueError as e:
       raise ValueError(f"env option {e}") from None
     return self
