@@ -270,10 +270,9 @@ they hold their default, so the config.json, the configuration hash (resume) and
 cached runs of earlier runs stay valid (from_dict fills the default back in)."""
 
 RECORDED_IN_AGENT = ("batch_size", "gamma", "n_step")
-"""TrainConfig fields that config.json keeps in its "agent" object, where the runs recorded before they
-were TrainConfig's hold them: to_dict writes them there and from_dict reads them from there, so that
-the config.json, the configuration hash (resume, best.npz) and the experiments' cached runs of earlier
-runs stay valid."""
+"""TrainConfig fields that config.json records inside "agent", as every earlier record holds them:
+to_dict writes them there and from_dict reads them from there, so that the config.json, the
+configuration hash (resume, best.npz) and the experiments' cached runs of earlier runs stay valid."""
 
 
 def to_dict(config: TrainConfig) -> dict:
