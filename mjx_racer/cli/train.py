@@ -11,6 +11,7 @@ from mjx_racer.cli import options
 from mjx_racer.learn import sensor_dropout
 from mjx_racer.learn.agents import AgentConfig
 from mjx_racer.learn.agents.common import SD_OBJECTIVES
+from mjx_racer.sim import spec
 from mjx_racer.sim.track import load_track
 from mjx_racer.training import checkpoint, config as config_lib, distributed, loop, presets, run_folder
 
@@ -38,6 +39,7 @@ _FLAG_EXTRA = {
     metavar="P,P,...",
     help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)",
   ),
+  "critic_sensors": dict(type=str, metavar="SENSORS", help="the critic's sensors, e.g. physical,laser"),
   "fusion": dict(choices=sensor_dropout.FUSIONS),
   "sd_objective": dict(choices=SD_OBJECTIVES),
   "lr_decay_updates": dict(metavar="N"),
@@ -49,7 +51,10 @@ _FLAG_EXTRA = {
   "eval_every": dict(metavar="N"),
 }
 """Flags not inferred from the field's type alone: text parsed by resolve_args, choices, metavars."""
-_PARSE = {"dropout_probs": _probs}
+_PARSE = {
+  "dropout_probs": _probs,
+  "critic_sensors": lambda text: None if text is None else spec.canonical_sensors(text),
+}
 """Fields whose flag's text resolve_args parses (sensors: presets.resolve splits the comma list)."""
 
 

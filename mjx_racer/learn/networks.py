@@ -58,7 +58,8 @@ class Network:
     init: key -> (params, bn_state).
     apply: (params, bn_state, obs, mask, train, *, extra=None, dropout_key=None)
       -> (out (B, head_size), new_bn_state).
-    extract: (params, bn_state, obs, train) -> (features dict of (B, K_i), new_bn_state).
+    extract: (params, bn_state, obs, train) -> (features dict of (B, K_i), new_bn_state); a
+      sensor missing from obs gets zero features (what dropping it gives) and keeps its statistics.
     fuse: (features, mask, dropout_key=None) -> fused state (B, sum K_i).
     trunk: (params, fused, extra=None) -> (out (B, head_size), last hidden (B, hidden)).
     sensors: the sensor names, canonical order.
@@ -297,7 +298,11 @@ def make_network(
 
   def extract(params: Params, bn_state: Params, obs: Obs, train: bool):
     features, new_state = {}, {}
-    for s in sensors:
+    batch = next(iter(obs.values())).shape[0]
+    for s, width in zip(sensors, widths):
+      if s not in obs:  # a sensor left out of the minibatch: zero features (a dropped block), statistics kept
+        features[s], new_state[s] = jnp.zeros((batch, width), jnp.float32), bn_state[s]
+        continue
       x = preprocess(s, obs[s])
       if s == "physical" and normalise_physical:
         x, bn = batch_norm(params[s]["bn0"], bn_state[s]["bn0"], x, train, bn_momentum)

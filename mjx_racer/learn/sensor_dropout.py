@@ -101,6 +101,24 @@ def sample_config_indices(key: PRNGKey, probs: jax.Array, batch: int) -> jax.Arr
   return jax.random.categorical(key, logits, shape=(batch,)).astype(jnp.int32)
 
 
+def restrict_probs(probs: np.ndarray, allowed: Sequence[bool]) -> np.ndarray:
+  """The categorical `probs` conditioned on configurations that use only `allowed` sensors.
+
+  Args:
+    probs: (N,) configuration probabilities, N = 2^M - 1.
+    allowed: (M,) bools, False for a sensor that no configuration may use.
+
+  Returns:
+    (N,) float64 probabilities summing to 1, zero wherever a disallowed sensor is on.
+  """
+  p = np.asarray(probs, np.float64)
+  table = dropping_configs(int(np.log2(p.shape[0] + 1)))
+  keep = ~np.any(table & ~np.asarray(allowed, bool)[None, :], axis=1)
+  if not np.sum(p * keep) > 0:
+    raise ValueError(f"no configuration with only the allowed sensors {list(allowed)} has probability > 0")
+  return p * keep / np.sum(p * keep)
+
+
 def sample_masks(key: PRNGKey, probs: jax.Array, batch: int) -> jax.Array:
   """Draws one dropping configuration per sample.
 

@@ -80,12 +80,12 @@ def make_learn_chunk(config, agent) -> Callable:
   """Learner Carry -> (learner Carry, update summary) for one seed: chunk_steps x U updates on
   minibatches from the carry's buffer, keys split from carry.key. A step learns after warm-up and
   from the second chunk on (the first one's replay is still empty)."""
-  u = config.updates_per_step
+  count = config.updates_per_step + config.camera_free_updates
 
   def learn_step(carry: Carry, t_key):
     t, key = t_key
-    keys = jax.vmap(jax.random.split)(jax.random.split(key, u))  # (U, 2, 2)
-    batches = step_lib.sample_batches(config, carry.buffer, keys[:, 0], 0, 1)
+    keys = jax.vmap(jax.random.split)(jax.random.split(key, count))  # (U + C, 2, 2)
+    batches = step_lib.sample_all(config, carry.buffer, keys[:, 0], 0, 1)
     learning = (t * config.num_envs >= config.warmup_steps) & (t >= config.chunk_steps)
     train_state, metrics = step_lib.run_updates(config, agent, carry.train_state, batches, keys[:, 1], learning)
     return dataclasses.replace(carry, train_state=train_state), dict(metrics, learn_steps=learning.astype(jnp.float32))

@@ -68,6 +68,15 @@ class TrainConfig:
   """Discount; the training loop passes it to replay.sample (batch.discount)."""
   n_step: int = 1
   """n of the n-step returns the replay buffer forms (1 = the paper's one-step targets)."""
+  camera_free_updates: int = 0
+  """Beyond the paper: C extra gradient updates after each vectorized step on minibatches without
+  camera frames (camera_free_batch_size samples): they train the critic and the sub-policies that
+  do not use the camera, with configurations drawn from P restricted to those. A camera update
+  costs several times a camera-free one, so this is how the camera-less sub-policies get many
+  samples per env step. Needs the camera, DDPG with Sensor Dropout, and a camera-free
+  agent.critic_sensors; 0 = off."""
+  camera_free_batch_size: int = 128
+  """Minibatch size of each camera-free update."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -111,6 +120,36 @@ class TrainConfig:
   brake_prob * noise_scale(t) / noise_start at env step t, so that late in the run the car drives
   at the speeds of its own (deterministic) policy; False = brake_prob throughout."""
 
+  def _check_critic_sensors(self, sensors: tuple) -> None:
+    """agent.critic_sensors within the sensors; camera_free_updates' requirements."""
+    critic = self.agent.critic_sensors
+    if critic is not None:
+      _check(set(critic) <= set(sensors), "critic_sensors", f"a subset of sensors {sensors}", critic)
+    if not self.camera_free_updates:
+      return
+    agent = self.agent
+    needs = (
+      "camera" in sensors
+      and agent.algo == "ddpg"
+      and agent.dropout == "sensor"
+      and critic is not None
+      and "camera" not in critic
+      and agent.sd_objective == "sampled"
+      and agent.aux_weight == 0
+    )
+    _check(
+      needs,
+      "camera_free_updates",
+      "0 unless sensors include camera, with algo ddpg, dropout sensor, critic_sensors without camera, "
+      "sd_objective sampled and aux_weight 0",
+      self.camera_free_updates,
+    )
+    free = [s != "camera" for s in sensors]
+    try:
+      sensor_dropout.restrict_probs(sensor_dropout.config_probs(len(sensors), agent.dropout_probs), free)
+    except ValueError as e:
+      raise ValueError(f"camera_free_updates: {e}") from None
+
   def validate(self) -> "TrainConfig":
     """Raises ValueError naming the bad field and what is allowed; returns self."""
     _check(isinstance(self.track, str) and self.track, "track", "a shipped track name or a JSON path", self.track)
@@ -134,7 +173,7 @@ class TrainConfig:
     ):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 1, name, "an int >= 1", value)
-    for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
+    for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed", "camera_free_updates"):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 0, name, "an int >= 0", value)
     _check(0 <= self.gamma <= 1, "gamma", "in [0, 1]", self.gamma)
@@ -144,6 +183,7 @@ class TrainConfig:
       self.agent.validate(len(sensors))
     except ValueError as e:
       raise ValueError(f"agent.{e}") from None
+    self._check_critic_sensors(sensors)
     per_env = self.buffer_capacity // self.num_envs
     _check(per_env >= 5, "buffer_capacity", f"at least 5 * num_envs = {5 * self.num_envs}", self.buffer_capacity)
     usable = (per_env - 4) * self.num_envs
@@ -153,6 +193,13 @@ class TrainConfig:
       f"<= the usable replay size {usable} (buffer_capacity {self.buffer_capacity}, num_envs {self.num_envs})",
       self.batch_size,
     )
+    if self.camera_free_updates:
+      _check(
+        _is_int(self.camera_free_batch_size) and 1 <= self.camera_free_batch_size <= usable,
+        "camera_free_batch_size",
+        f"an int in [1, {usable}] (the usable replay size)",
+        self.camera_free_batch_size,
+      )
     _check(
       self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned", self.warmup_steps
     )
@@ -264,6 +311,9 @@ _OMITTED_AT_DEFAULT = (
   "agent.simultaneous_updates",
   "agent.fusion",
   "agent.sd_objective",
+  "agent.critic_sensors",
+  "camera_free_updates",
+  "camera_free_batch_size",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'
@@ -312,6 +362,8 @@ def from_dict(data: dict) -> TrainConfig:
   agent.setdefault("critic_dropout", True)  # runs recorded before the field existed dropped it too
   if agent.get("dropout_probs") is not None:
     agent["dropout_probs"] = tuple(agent["dropout_probs"])
+  if agent.get("critic_sensors") is not None:
+    agent["critic_sensors"] = tuple(agent["critic_sensors"])
   fields = {k: v for k, v in data.items() if k in TRAIN_FIELDS and k != "agent"}
   fields.update({name: agent.pop(name) for name in RECORDED_IN_AGENT if name in agent})
   fields["sensors"] = tuple(fields["sensors"])

@@ -100,36 +100,56 @@ def make_transition(config, agent, env) -> Callable:
   return transition
 
 
-def sample_batches(config, buffer: replay.ReplayBuffer, sample_keys: jax.Array, shard, num_shards: int):
-  """U minibatch shares (U, B/D, ...) of device `shard` of D (replay.stratified_sample), one per key."""
+def camera_free_sensors(config) -> tuple:
+  """The sensors a camera-free minibatch holds: the run's, less the camera."""
+  return tuple(s for s in config.sensors if s != "camera")
+
+
+def sample_batches(
+  config, buffer: replay.ReplayBuffer, sample_keys: jax.Array, shard, num_shards: int, camera_free: bool = False
+):
+  """Minibatch shares (K, B/D, ...) of device `shard` of D (replay.stratified_sample), one per key:
+  of batch_size with every sensor, or of camera_free_batch_size without the camera frames."""
+  size = config.camera_free_batch_size if camera_free else config.batch_size
+  names = camera_free_sensors(config) if camera_free else None
   return jax.vmap(
-    lambda k: replay.stratified_sample(buffer, k, config.batch_size, config.gamma, shard, num_shards, config.n_step)
+    lambda k: replay.stratified_sample(buffer, k, size, config.gamma, shard, num_shards, config.n_step, names)
   )(sample_keys)
+
+
+def sample_all(config, buffer: replay.ReplayBuffer, sample_keys: jax.Array, shard, num_shards: int) -> tuple:
+  """(U minibatch shares, C camera-free ones or None) for sample keys (U + C, 2): what run_updates takes."""
+  u = config.updates_per_step
+  free = None
+  if config.camera_free_updates:
+    free = sample_batches(config, buffer, sample_keys[u:], shard, num_shards, camera_free=True)
+  return sample_batches(config, buffer, sample_keys[:u], shard, num_shards), free
 
 
 def make_env_step(config, agent, env, num_shards: int) -> Callable:
   """The per-device part of a train step, run inside shard_map on a device's N/D envs and replay slice.
 
-  (Carry, StepDraws, t, sample keys (U, 2)) -> (Carry, minibatch shares (U, B/D, ...), per-env
-  (reward, done, non-finite) (N/D,)); the Carry's train_state is read, not changed.
+  (Carry, StepDraws, t, sample keys (U + C, 2)) -> (Carry, minibatch shares ((U, B/D, ...), camera-free
+  (C, B'/D, ...) or None), per-env (reward, done, non-finite) (N/D,)); the Carry's train_state is read,
+  not changed.
   """
   transition = make_transition(config, agent, env)
 
   def env_step(carry: Carry, draws: StepDraws, t, sample_keys):
     carry, data, out = transition(carry, draws, t)
     carry = dataclasses.replace(carry, buffer=replay.insert(carry.buffer, data))
-    batches = sample_batches(config, carry.buffer, sample_keys, jax.lax.axis_index(AXIS), num_shards)
+    batches = sample_all(config, carry.buffer, sample_keys, jax.lax.axis_index(AXIS), num_shards)
     return carry, batches, out
 
   return env_step
 
 
-def make_update_step(config, agent) -> Callable:
+def make_update_step(config, agent, camera_free: bool = False) -> Callable:
   """The gradient-update scan body: (TrainState, (minibatch (B, ...), key)) -> (TrainState, metrics)."""
 
   def update_step(train_state, batch_key):
     batch, key = batch_key
-    train_state, metrics = agent.update(train_state, batch, key)
+    train_state, metrics = (agent.update_camera_free if camera_free else agent.update)(train_state, batch, key)
     metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items() if k != "best_config"}
     return train_state, metrics
 
@@ -137,13 +157,21 @@ def make_update_step(config, agent) -> Callable:
 
 
 def run_updates(config, agent, train_state, batches, keys, learning):
-  """U updates on batches (U, B, ...) when learning (lax.cond), else the state unchanged and zero metrics."""
+  """The U updates on batches (U, B, ...), then the C camera-free ones on batches[1] (C, B', ...), when
+  learning (lax.cond), else the state unchanged and zero metrics. `batches` = (main, camera-free or
+  None); the metrics are the main updates' means."""
   update_step = make_update_step(config, agent)
+  free_step = make_update_step(config, agent, camera_free=True)
+  u = config.updates_per_step
 
   @jax.jit  # traced once: lax.cond reuses the trace that eval_shape made for the metrics' shapes
   def run(ts, batches, keys):
-    ts, metrics = jax.lax.scan(update_step, ts, (batches, keys))
-    return ts, jax.tree_util.tree_map(jnp.mean, metrics)
+    main, free = batches
+    ts, metrics = jax.lax.scan(update_step, ts, (main, keys[:u]))
+    metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+    if free is not None:
+      ts, _ = jax.lax.scan(free_step, ts, (free, keys[u:]))
+    return ts, metrics
 
   shapes = jax.eval_shape(run, train_state, batches, keys)[1]
   skip = lambda ts, *_: (ts, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
@@ -165,7 +193,8 @@ def make_train_step(config, agent, env, layout: Layout) -> Callable:
   def train_step(carry: Carry, t):
     key, key_draws, key_update = jax.random.split(carry.key, 3)
     draws = jax.lax.with_sharding_constraint(make_draws(config, carry.ou, t, key_draws), split_envs)
-    keys = jax.vmap(jax.random.split)(jax.random.split(key_update, config.updates_per_step))  # (U, 2, 2)
+    count = config.updates_per_step + config.camera_free_updates
+    keys = jax.vmap(jax.random.split)(jax.random.split(key_update, count))  # (U + C, 2, 2)
     sample_keys, update_keys = keys[:, 0], keys[:, 1]
     carry, batches, (reward, done, bad) = env_step(carry, draws, t, sample_keys)
     learning = t * config.num_envs >= config.warmup_steps

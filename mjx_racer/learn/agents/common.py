@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_racer.learn import networks, optim, sensor_dropout
+from mjx_racer.sim import spec
 from mjx_racer.types import Params, PRNGKey
 
 SD_OBJECTIVES = ("sampled", "all")
@@ -62,6 +63,12 @@ class AgentConfig:
   False: only the policy's sub-policies are dropped and the critic always sees every
   sensor, as the auxiliary loss already uses it: each sub-policy mu_c is trained to
   maximise one well-informed Q(s, a). True: the critic gets the same per-sample mask."""
+  critic_sensors: tuple | None = None
+  """Beyond the paper: the sensors the critic sees (canonical order, a subset of the policy's);
+  None = the policy's. With ('physical', 'laser') the critic is an MLP on the low-dimensional
+  state: it costs no convolution, and it can learn from minibatches without camera frames
+  (TrainConfig.camera_free_updates). The critic is used in training only; the policy keeps
+  every sensor."""
   aux_weight: float = 0.0
   """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
   bn_momentum: float = 0.99
@@ -128,6 +135,16 @@ class AgentConfig:
       raise ValueError(f"bn_momentum must be in [0, 1), got {self.bn_momentum}")
     if not isinstance(self.critic_dropout, bool):
       raise ValueError(f"critic_dropout must be True or False, got {self.critic_dropout!r}")
+    if self.critic_sensors is not None:
+      try:
+        spec.check_sensors(self.critic_sensors)
+      except ValueError as e:
+        raise ValueError(f"critic_sensors: {e}") from None
+      if self.algo != "ddpg" or self.critic_dropout:
+        raise ValueError(
+          "critic_sensors is the DDPG critic's own sensor set; it needs algo='ddpg' and critic_dropout=False, "
+          f"got algo={self.algo!r}, critic_dropout={self.critic_dropout}"
+        )
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
     if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
@@ -197,6 +214,9 @@ class Agent:
       unbatched obs dict, mask (M,) bool.
     act_batch: (train_state, obs, mask) -> (B, 2); batched obs, mask (B, M).
     update: (train_state, batch: replay.Transition, key) -> (train_state, metrics).
+    update_camera_free: the same for a minibatch without camera frames: it trains the critic
+      and the sub-policies that do not use the camera; None unless the agent's critic is
+      camera-free (DDPG with Sensor Dropout and critic_sensors without 'camera').
     q_value: (train_state, obs, action, mask) -> (B,) online Q in eval mode.
     policy_features: (train_state, obs, mask) -> (fused (B, sum K), last hidden (B, H))
       of the policy network (actor / mu) in eval mode.
@@ -216,6 +236,7 @@ class Agent:
   config: AgentConfig
   sensors: tuple
   feature_widths: tuple
+  update_camera_free: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,13 +36,25 @@ from mjx_racer.types import PRNGKey
 def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a DDPG agent (config must be validated)."""
   actor = common.make_net(config, sensors, spec.ACTION_SIZE)
-  critic = common.make_net(config, sensors, 1, extra_size=spec.ACTION_SIZE)
+  critic_sensors = sensors if config.critic_sensors is None else spec.check_sensors(config.critic_sensors)
+  if not set(critic_sensors) <= set(sensors):
+    raise ValueError(f"critic_sensors {critic_sensors} must be a subset of the policy's sensors {sensors}")
+  critic = common.make_net(config, critic_sensors, 1, extra_size=spec.ACTION_SIZE)
+  own_critic = critic_sensors != tuple(sensors)
   twin = config.twin_critic
   critic_init = (lambda key: jax.vmap(critic.init)(jax.random.split(key, 2))) if twin else critic.init
   nets = {"actor": actor, "critic": common.NetInit(critic_init)}
   lrs = {"actor": config.actor_lr, "critic": config.critic_lr}
   num_sensors = len(actor.sensors)
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
+  camera_free = "camera" in sensors and config.dropout == "sensor" and "camera" not in critic_sensors
+  free_probs = sensor_dropout.restrict_probs(probs, [s != "camera" for s in sensors]) if camera_free else None
+
+  def critic_mask(mask, key):
+    """(mask, dropout key) of the critic: every sensor of its own set, else common.critic_inputs."""
+    if own_critic:
+      return sensor_dropout.all_on(mask.shape[0], len(critic_sensors)), None
+    return common.critic_inputs(config, mask, key)
 
   def policy(params, bn, obs, mask, train, key=None):
     out, new_bn = actor.apply(params, bn, obs, mask, train, dropout_key=key)
@@ -74,7 +86,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def critic_loss(critic_params, state, batch: Transition, mask, key, smooth_key=None):
     tp, tb = state.target_params, state.target_bn_state
     next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
-    c_mask, key = common.critic_inputs(config, mask, key)
+    c_mask, key = critic_mask(mask, key)
     next_q = jnp.min(
       q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, config.target_batch_stats)[0], axis=0
     )
@@ -100,7 +112,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     )  # (N, B, A)
     q_params = first(tp["critic"])
     cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
-    fused = critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors))
+    fused = critic.fuse(cfeats, sensor_dropout.all_on(b, len(critic_sensors)))
     q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
     return common.best_config_targets(sub, q, batch.weight, probs)
 
@@ -116,7 +128,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       first(state.bn_state["critic"]),
       batch.obs,
       actions,
-      common.critic_inputs(config, mask, None)[0],
+      critic_mask(mask, None)[0],
       True,
     )
     pg_loss = -common.weighted_mean(q, batch.weight)
@@ -140,7 +152,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     if config.critic_dropout:  # the critic's fused state per configuration
       q = jax.vmap(q_of)(jax.vmap(lambda m: critic.fuse(cfeats, m))(masks), actions)  # (N, B)
     else:  # every sensor on: one fused state serves every configuration's action
-      q = jax.vmap(q_of, in_axes=(None, 0))(critic.fuse(cfeats, sensor_dropout.all_on(b, num_sensors)), actions)
+      all_on = sensor_dropout.all_on(b, len(critic_sensors))
+      q = jax.vmap(q_of, in_axes=(None, 0))(critic.fuse(cfeats, all_on), actions)
     p = jnp.asarray(probs)
     per_config = jax.vmap(common.weighted_mean, in_axes=(0, None))
     pg_loss = -jnp.sum(p * per_config(q, batch.weight))
@@ -155,13 +168,17 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       )
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
-  def update(state: common.TrainState, batch: Transition, key: PRNGKey):
+  def update(state: common.TrainState, batch: Transition, key: PRNGKey, config_probs=None):
+    """One update; `config_probs` (N,) replaces P for the per-sample configurations."""
     key_mask, key_drop = jax.random.split(key)
     key_smooth = None
     if config.target_noise > 0:  # static: the paper's configuration draws no smoothing noise
       key_drop, key_smooth = jax.random.split(key_drop)
     key_critic, key_actor = common.dropout_keys(key_drop, config, 2)
-    mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
+    if config_probs is None:
+      mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
+    else:
+      mask = sensor_dropout.sample_masks(key_mask, config_probs, batch.reward.shape[0])
     (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
       state.params["critic"], state, batch, mask, key_critic, key_smooth
     )
@@ -206,7 +223,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return policy(state.params["actor"], state.bn_state["actor"], obs, mask, False)[0]
 
   def q_value(state: common.TrainState, obs, action, mask):
-    return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, mask, False)[0]
+    c_mask = critic_mask(mask, None)[0]
+    return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, c_mask, False)[0]
 
   def policy_features(state: common.TrainState, obs, mask):
     feats, _ = actor.extract(state.params["actor"], state.bn_state["actor"], obs, False)
@@ -224,4 +242,5 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     config=config,
     sensors=actor.sensors,
     feature_widths=actor.feature_widths,
+    update_camera_free=(lambda state, batch, key: update(state, batch, key, free_probs)) if camera_free else None,
   )

@@ -107,11 +107,13 @@ def _slot(buffer: ReplayBuffer, age: jax.Array) -> jax.Array:
   return (buffer.insert_pos - 1 - age) % capacity
 
 
-def _gather_obs(buffer: ReplayBuffer, age: jax.Array, env: jax.Array) -> dict:
-  """Rebuilt observation dict for steps at `age` (B,) of envs `env` (B,)."""
+def _gather_obs(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, names: tuple | None = None) -> dict:
+  """Rebuilt observation dict for steps at `age` (B,) of envs `env` (B,): every stored sensor, or `names`."""
   depths = dict(buffer.stack_depths)
   obs = {}
   for name, store in buffer.frames.items():
+    if names is not None and name not in names:
+      continue
     if name in depths:
       obs[name] = _stack(buffer, name, age, env, depths[name])  # (B, depth, *frame)
     else:
@@ -152,6 +154,7 @@ def stratified_sample(
   shard: int | jax.Array = 0,
   num_shards: int = 1,
   n_step: int = 1,
+  names: tuple | None = None,
 ) -> Transition:
   """Samples a minibatch stratified over envs; a device holding a slice of the envs draws its share.
 
@@ -172,6 +175,7 @@ def stratified_sample(
     shard: index of this shard (traced inside shard_map: lax.axis_index).
     num_shards: number of shards the envs are split into (Python int).
     n_step: n of the n-step returns (see `sample`).
+    names: the sensors to gather (None = all): a minibatch without the camera skips its frames.
 
   Returns:
     Transition with leading dim B/num_shards; every weight is 0 while nothing can be sampled.
@@ -185,7 +189,7 @@ def stratified_sample(
   index = jax.random.randint(key, (batch_size,), 0, jnp.maximum(pairs, 1))
   index = jax.lax.dynamic_slice_in_dim(index, shard * share, share)
   env = (jnp.arange(share) // samples_per) * envs_per + index % envs_per  # local env of each sample
-  return _transitions(buffer, 1 + index // envs_per, env, pairs > 0, gamma, n_step)
+  return _transitions(buffer, 1 + index // envs_per, env, pairs > 0, gamma, n_step, names)
 
 
 def _n_step(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, gamma: float, n_step: int):
@@ -216,17 +220,23 @@ def _n_step(buffer: ReplayBuffer, age: jax.Array, env: jax.Array, gamma: float, 
 
 
 def _transitions(
-  buffer: ReplayBuffer, age: jax.Array, env: jax.Array, any_valid: jax.Array, gamma: float, n_step: int = 1
+  buffer: ReplayBuffer,
+  age: jax.Array,
+  env: jax.Array,
+  any_valid: jax.Array,
+  gamma: float,
+  n_step: int = 1,
+  names: tuple | None = None,
 ) -> Transition:
   """The transitions at ages (B,) >= 1 of envs (B,); weight 0 for truncated ones or when nothing is valid."""
   slot = _slot(buffer, age)
   weight = any_valid & ~buffer.truncation[slot, env]
   reward, discount, horizon = _n_step(buffer, age, env, gamma, n_step)
   return Transition(
-    obs=_gather_obs(buffer, age, env),
+    obs=_gather_obs(buffer, age, env, names),
     action=buffer.action[slot, env],
     reward=reward,
     discount=discount.astype(jnp.float32),
-    next_obs=_gather_obs(buffer, age - jnp.maximum(horizon, 1), env),
+    next_obs=_gather_obs(buffer, age - jnp.maximum(horizon, 1), env, names),
     weight=weight.astype(jnp.float32),
   )

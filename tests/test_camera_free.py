@@ -1,0 +1,162 @@
+"""Tests for the camera-free critic and updates: critic_sensors, update_camera_free, the
+camera-free minibatches of the replay and TrainConfig's checks."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_racer.learn import agents, networks, replay, sensor_dropout
+from mjx_racer.training import config as config_lib, presets
+
+ALL = ("physical", "laser", "camera")
+FREE = ("physical", "laser")
+CONFIG = agents.AgentConfig(dropout="sensor", hidden=16, head_init_scale=1.0, critic_sensors=FREE)
+
+
+def _obs(seed, batch, sensors=ALL):
+  rng = np.random.default_rng(seed)
+  full = dict(
+    physical=rng.uniform(-50, 200, (batch, 10)).astype(np.float32),
+    laser=rng.uniform(0, 100, (batch, 4, 19)).astype(np.float32),
+    camera=rng.integers(0, 256, (batch, 4, 64, 64, 3)).astype(np.uint8),
+  )
+  return {s: full[s] for s in sensors}
+
+
+def _batch(seed, batch=4, sensors=ALL):
+  rng = np.random.default_rng(seed + 100)
+  return replay.Transition(
+    obs=_obs(seed, batch, sensors),
+    action=rng.uniform(-1, 1, (batch, 2)).astype(np.float32),
+    reward=np.ones(batch, np.float32),
+    discount=np.full(batch, 0.97, np.float32),
+    next_obs=_obs(seed + 1, batch, sensors),
+    weight=np.ones(batch, np.float32),
+  )
+
+
+def _changed(a, b):
+  """Per leaf path: whether any value differs."""
+  flat_a, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(a))
+  flat_b = jax.tree_util.tree_leaves(jax.device_get(b))
+  return {jax.tree_util.keystr(p): not np.array_equal(x, y) for (p, x), y in zip(flat_a, flat_b)}
+
+
+def test_a_sensor_missing_from_the_batch_is_a_dropped_block():
+  net = networks.make_network(ALL, 2, hidden=16)
+  params, bn = net.init(jax.random.PRNGKey(0))
+  obs = _obs(0, 4)
+  no_camera = sensor_dropout.all_on(4, 3).at[:, 2].set(False)
+  full, full_bn = net.apply(params, bn, obs, no_camera, True)
+  free, free_bn = net.apply(params, bn, {s: obs[s] for s in FREE}, no_camera, True)
+  np.testing.assert_allclose(np.asarray(free), np.asarray(full), rtol=1e-6, atol=1e-6)
+  assert _leaves_equal(free_bn["camera"], bn["camera"])  # never observed: statistics kept
+  assert _leaves_equal(free_bn["laser"], full_bn["laser"])
+
+
+def _leaves_equal(a, b):
+  a, b = jax.device_get((a, b))
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_restrict_probs_conditions_on_the_allowed_sensors():
+  probs = sensor_dropout.config_probs(3)
+  table = sensor_dropout.dropping_configs(3)
+  free = sensor_dropout.restrict_probs(probs, [True, True, False])
+  assert np.isclose(free.sum(), 1.0) and np.all(free[table[:, 2]] == 0)
+  np.testing.assert_allclose(free[~table[:, 2]], 1 / 3)
+  with pytest.raises(ValueError, match="no configuration"):
+    sensor_dropout.restrict_probs(np.eye(7)[6], [True, True, False])  # all mass on 'all three'
+
+
+def test_camera_free_critic_has_no_camera_and_its_update_leaves_the_camera_path_alone():
+  agent = agents.make_agent(CONFIG, ALL)
+  state = jax.jit(agent.init)(jax.random.PRNGKey(1))
+  assert set(state.params["critic"]) >= set(FREE) and "camera" not in state.params["critic"]
+  assert agent.update_camera_free is not None
+  new, metrics = jax.jit(agent.update_camera_free)(state, _batch(2, sensors=FREE), jax.random.PRNGKey(3))
+  assert np.isfinite(float(metrics["critic_loss"]))
+  changed = _changed(state.params["actor"], new.params["actor"])
+  assert not any(v for k, v in changed.items() if k.startswith("['camera']"))
+  assert any(v for k, v in changed.items() if k.startswith("['laser']"))
+  assert any(_changed(state.params["critic"], new.params["critic"]).values())
+  assert _leaves_equal(new.bn_state["actor"]["camera"], state.bn_state["actor"]["camera"])
+  # the full update trains the camera path too, with the same camera-free critic
+  full, _ = jax.jit(agent.update)(state, _batch(2, batch=16), jax.random.PRNGKey(4))
+  assert any(v for k, v in _changed(state.params["actor"], full.params["actor"]).items() if k.startswith("['camera']"))
+
+
+def test_camera_free_updates_draw_only_camera_free_configurations():
+  agent = agents.make_agent(dataclasses.replace(CONFIG, aux_weight=0.0), ALL)
+  seen = []
+  real = sensor_dropout.sample_masks
+
+  def spy(key, probs, batch):
+    mask = real(key, probs, batch)
+    seen.append(mask)
+    return mask
+
+  sensor_dropout.sample_masks = spy
+  try:
+    state = agent.init(jax.random.PRNGKey(0))
+    agent.update_camera_free(state, _batch(5, batch=64, sensors=FREE), jax.random.PRNGKey(6))
+  finally:
+    sensor_dropout.sample_masks = real
+  mask = np.asarray(seen[-1])
+  assert mask.shape == (64, 3) and not mask[:, 2].any() and mask[:, :2].any(axis=1).all()
+  assert mask[:, 0].any() and mask[:, 1].any() and (mask[:, 0] & mask[:, 1]).any()
+
+
+def test_no_camera_free_update_when_the_critic_sees_the_camera():
+  assert agents.make_agent(dataclasses.replace(CONFIG, critic_sensors=None), ALL).update_camera_free is None
+  with pytest.raises(ValueError, match="subset"):
+    agents.make_agent(dataclasses.replace(CONFIG, critic_sensors=("camera",)), FREE)
+  with pytest.raises(ValueError, match="critic_sensors"):
+    agents.AgentConfig(algo="naf", critic_sensors=FREE).validate()
+
+
+def test_camera_free_minibatch_is_the_full_one_without_the_frames():
+  buffer = replay.init(32, 4, {s: x[0] for s, x in _obs(0, 1).items()})
+  for t in range(10):
+    obs = _obs(t, 4)
+    step = replay.StepData(
+      obs=obs,
+      action=np.zeros((4, 2), np.float32),
+      reward=np.full(4, t, np.float32),
+      done=np.zeros(4, bool),
+      truncation=np.zeros(4, bool),
+      is_first=np.full(4, t == 0),
+      discard=np.zeros(4, bool),
+    )
+    buffer = replay.insert(buffer, step)
+  key = jax.random.PRNGKey(0)
+  full = replay.stratified_sample(buffer, key, 8, 0.97, n_step=3)
+  free = replay.stratified_sample(buffer, key, 8, 0.97, n_step=3, names=FREE)
+  assert set(free.obs) == set(FREE) and set(free.next_obs) == set(FREE)
+  for name in FREE:
+    np.testing.assert_array_equal(free.obs[name], full.obs[name])
+  np.testing.assert_array_equal(free.reward, full.reward)
+
+
+@pytest.mark.parametrize(
+  "overrides, match",
+  [
+    (dict(camera_free_updates=2), "camera_free_updates"),  # critic sees the camera
+    (dict(camera_free_updates=2, critic_sensors=FREE, sensors=FREE), "camera_free_updates"),  # no camera
+    (dict(camera_free_updates=2, critic_sensors=FREE, aux_weight=0.1), "camera_free_updates"),
+    (dict(camera_free_updates=2, critic_sensors=FREE, camera_free_batch_size=0), "camera_free_batch_size"),
+    (dict(critic_sensors=("camera",), sensors=FREE), "critic_sensors"),
+  ],
+)
+def test_train_config_checks_camera_free_updates(overrides, match):
+  with pytest.raises(ValueError, match=match):
+    presets.resolve("cpu-default", **overrides)
+
+
+def test_camera_free_config_round_trips_through_config_json():
+  config = presets.resolve("cpu-default", critic_sensors=FREE, camera_free_updates=4)
+  again = config_lib.from_dict(config_lib.to_dict(config))
+  assert again == config and again.agent.critic_sensors == FREE
+  assert "critic_sensors" not in config_lib.to_dict(presets.resolve("cpu-default"))["agent"]
