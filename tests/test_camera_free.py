@@ -109,6 +109,14 @@ def test_camera_free_updates_draw_only_camera_free_configurations():
   assert mask[:, 0].any() and mask[:, 1].any() and (mask[:, 0] & mask[:, 1]).any()
 
 
+def test_the_auxiliary_loss_runs_in_the_full_updates_only():
+  agent = agents.make_agent(dataclasses.replace(CONFIG, aux_weight=0.5), ALL)
+  state = jax.jit(agent.init)(jax.random.PRNGKey(0))
+  _, free = jax.jit(agent.update_camera_free)(state, _batch(7, sensors=FREE), jax.random.PRNGKey(8))
+  _, full = jax.jit(agent.update)(state, _batch(7, batch=16), jax.random.PRNGKey(8))
+  assert float(free["aux_loss"]) == 0.0 and float(full["aux_loss"]) > 0.0
+
+
 def test_no_camera_free_update_when_the_critic_sees_the_camera():
   assert agents.make_agent(dataclasses.replace(CONFIG, critic_sensors=None), ALL).update_camera_free is None
   with pytest.raises(ValueError, match="subset"):
@@ -145,7 +153,7 @@ def test_camera_free_minibatch_is_the_full_one_without_the_frames():
   [
     (dict(camera_free_updates=2), "camera_free_updates"),  # critic sees the camera
     (dict(camera_free_updates=2, critic_sensors=FREE, sensors=FREE), "camera_free_updates"),  # no camera
-    (dict(camera_free_updates=2, critic_sensors=FREE, aux_weight=0.1), "camera_free_updates"),
+    (dict(camera_free_updates=2, critic_sensors=FREE, sd_objective="all"), "camera_free_updates"),
     (dict(camera_free_updates=2, critic_sensors=FREE, camera_free_batch_size=0), "camera_free_batch_size"),
     (dict(critic_sensors=("camera",), sensors=FREE), "critic_sensors"),
   ],

@@ -100,7 +100,8 @@ def brax_sac_rate(
 def step_breakdown(config, repeats: int = 5) -> dict:
   """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
   chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
-  'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer."""
+  'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer, and
+  with camera_free_updates 'camera_free_update' = one camera-free update (its batch size, no frames)."""
   from mjx_racer.bench.throughput import warm_trainer
   from mjx_racer.learn import replay
 
@@ -122,8 +123,21 @@ def step_breakdown(config, repeats: int = 5) -> dict:
 
     return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
 
+  def free_updates(train_state, key):
+    free = replay.sample(one.buffer, jax.random.PRNGKey(2), config.camera_free_batch_size, config.gamma)
+    strip = lambda obs: {s: x for s, x in obs.items() if s != "camera"}
+    free = dataclasses.replace(free, obs=strip(free.obs), next_obs=strip(free.next_obs))
+
+    def update_step(ts, k):
+      return agent.update_camera_free(ts, free, k)[0], None
+
+    return jax.lax.scan(update_step, train_state, jax.random.split(key, length))[0]
+
+  parts = [("env", env_steps, one.env_state), ("update", updates, one.train_state)]
+  if config.camera_free_updates:
+    parts.append(("camera_free_update", free_updates, one.train_state))
   out = {}
-  for name, fn, arg in (("env", env_steps, one.env_state), ("update", updates, one.train_state)):
+  for name, fn, arg in parts:
     fn = jax.jit(fn)
     jax.block_until_ready(fn(arg, jax.random.PRNGKey(0)))
     best = math.inf
@@ -152,12 +166,24 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options), repeats=args.repeats
   )
   what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
-  return [
+  rows = [
     ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
     ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
     ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
     ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
   ]
+  if base.camera_free_updates:
+    free = base.camera_free_batch_size
+    rows.append(
+      (
+        "multimodal_camera_free_update_ms",
+        parts["camera_free_update"],
+        None,
+        "{:.2f}",
+        f"one camera-free update (batch {free}, no frames) alone; {base.camera_free_updates} per step",
+      )
+    )
+  return rows
 
 
 def learn_rows(args):

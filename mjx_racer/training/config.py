@@ -135,13 +135,12 @@ class TrainConfig:
       and critic is not None
       and "camera" not in critic
       and agent.sd_objective == "sampled"
-      and agent.aux_weight == 0
     )
     _check(
       needs,
       "camera_free_updates",
       "0 unless sensors include camera, with algo ddpg, dropout sensor, critic_sensors without camera, "
-      "sd_objective sampled and aux_weight 0",
+      "sd_objective sampled",
       self.camera_free_updates,
     )
     free = [s != "camera" for s in sensors]

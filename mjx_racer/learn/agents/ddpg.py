@@ -116,8 +116,9 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
     return common.best_config_targets(sub, q, batch.weight, probs)
 
-  def actor_loss(params, state, batch: Transition, mask, key):
-    """Loss of the actor; the critic's parameters are behind stop_gradient."""
+  def actor_loss(params, state, batch: Transition, mask, key, aux_on: bool = True):
+    """Loss of the actor; the critic's parameters are behind stop_gradient. aux_on=False leaves the
+    auxiliary loss out (a camera-free minibatch cannot score the camera's sub-policies)."""
     if config.sd_objective == "all":
       return actor_loss_all(params, state, batch)
     pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
@@ -133,7 +134,9 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     )
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (
-      aux_term(actions, state, batch) if config.aux_weight > 0 else (jnp.zeros(()), jnp.full((), -1, jnp.int32))
+      aux_term(actions, state, batch)
+      if config.aux_weight > 0 and aux_on
+      else (jnp.zeros(()), jnp.full((), -1, jnp.int32))
     )
     penalty = common.preact_penalty(pre, batch.weight, config.preact_reg)
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
@@ -199,7 +202,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     )
     seen = before if config.simultaneous_updates else state  # the critic the actor's gradient uses
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-      seen.params, seen, batch, mask, key_actor
+      seen.params, seen, batch, mask, key_actor, config_probs is None
     )
     a_params, a_opt, a_norm = common.adam_step(
       state.params["actor"],
