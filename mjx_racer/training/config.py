@@ -73,8 +73,8 @@ class TrainConfig:
   camera frames (camera_free_batch_size samples): they train the critic and the sub-policies that
   do not use the camera, with configurations drawn from P restricted to those. A camera update
   costs several times a camera-free one, so this is how the camera-less sub-policies get many
-  samples per env step. Needs the camera, DDPG with Sensor Dropout, and a camera-free
-  agent.critic_sensors; 0 = off."""
+  samples per env step. Needs the camera, DDPG with Sensor Dropout and sd_objective 'sampled', and
+  a camera-free agent.critic_sensors; 0 = off."""
   camera_free_batch_size: int = 128
   """Minibatch size of each camera-free update."""
   buffer_capacity: int = 65_536
@@ -107,9 +107,10 @@ class TrainConfig:
   noise_decay_steps: int = 200_000
   """Env steps (per seed, summed over envs) of the linear noise-scale decay."""
   ou_theta: float = 0.15
-  """Mean reversion of the Ornstein-Uhlenbeck noise (supplementary B)."""
+  """Mean reversion of the Ornstein-Uhlenbeck noise (Lillicrap et al.'s 0.15; the paper's supplementary B
+  names OU noise without its parameters)."""
   ou_sigma: float = 0.2
-  """Volatility of the Ornstein-Uhlenbeck noise."""
+  """Volatility of the Ornstein-Uhlenbeck noise (Lillicrap et al.'s 0.2)."""
   ou_mean_accel: float = 0.0
   """Long-run mean of the OU noise on the accelerator (0 = unbiased; > 0 pushes throttle)."""
   brake_prob: float = 0.0
