@@ -172,18 +172,35 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
     ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
   ]
-  if base.camera_free_updates:
-    free = base.camera_free_batch_size
-    rows.append(
-      (
-        "multimodal_camera_free_update_ms",
-        parts["camera_free_update"],
-        None,
-        "{:.2f}",
-        f"one camera-free update (batch {free}, no frames) alone; {base.camera_free_updates} per step",
-      )
-    )
+  free_config = throughput.throughput_config(
+    args.track, base.sensors, n, batch, u, n * 200, **options, **camera_free_options(base)
+  )
+  free_parts = step_breakdown(free_config, repeats=args.repeats)
+  c, free = free_config.camera_free_updates, free_config.camera_free_batch_size
+  rows += [
+    (
+      "multimodal_update_ms_camera_free_critic",
+      free_parts["update"],
+      None,
+      "{:.2f}",
+      "the same update with --critic-sensors physical,laser (the critic without the camera)",
+    ),
+    (
+      "multimodal_camera_free_update_ms",
+      free_parts["camera_free_update"],
+      None,
+      "{:.2f}",
+      f"one camera-free update (batch {free}, no frames) alone; --camera-free-updates {c} makes {c} per step",
+    ),
+  ]
   return rows
+
+
+def camera_free_options(base) -> dict:
+  """The camera-free critic and updates for the bench: the preset's own, else 4 of 128 samples."""
+  if base.camera_free_updates:
+    return dict(critic_sensors=base.agent.critic_sensors)
+  return dict(critic_sensors=("physical", "laser"), camera_free_updates=4, camera_free_batch_size=128)
 
 
 def learn_rows(args):
