@@ -95,13 +95,14 @@ def test_camera_free_updates_draw_only_camera_free_configurations():
 
   def spy(key, probs, batch):
     mask = real(key, probs, batch)
-    seen.append(mask)
+    jax.debug.callback(lambda m: seen.append(np.asarray(m)), mask)
     return mask
 
   sensor_dropout.sample_masks = spy
   try:
-    state = agent.init(jax.random.PRNGKey(0))
-    agent.update_camera_free(state, _batch(5, batch=64, sensors=FREE), jax.random.PRNGKey(6))
+    state = jax.jit(agent.init)(jax.random.PRNGKey(0))
+    out = jax.jit(agent.update_camera_free)(state, _batch(5, batch=64, sensors=FREE), jax.random.PRNGKey(6))
+    jax.block_until_ready(out)
   finally:
     sensor_dropout.sample_masks = real
   mask = np.asarray(seen[-1])
