@@ -20,10 +20,12 @@ train: $(STAMP)
 	$(BIN)/mjx-racer train --config cpu-default --out runs/default
 
 # Two pytest-xdist workers, one test file at a time each: the suite is mostly XLA compilation,
-# which runs on one core per program. TEST_WORKERS=0 runs it in one process.
+# which runs on one core per program. --no-loadscope-reorder hands out the files in the order
+# tests/conftest.py collects them (the slowest first) instead of xdist's most-tests-first, which
+# started the two slowest files last. TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= 2
 test: $(STAMP) lint
-	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder)
 
 # The package as a user installs it (.ci/wheel_test.sh): the wheel in a fresh venv, run from a folder
 # outside the clone (track show, the API, a tiny train and eval). CI runs it after `make test`.

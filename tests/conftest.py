@@ -35,9 +35,22 @@ OVAL_EPISODE = 3
 TINY_OPTIONS = dict(max_steps=500, stall_steps=20)  # not the defaults: the termination tests see them
 
 
-# The slowest modules first, so that pytest-xdist (`make test` runs 2 workers, one file per
-# worker at a time) starts them at once and the short modules fill in around them.
-SLOW_FIRST = ("test_experiments.py", "test_devices.py")
+# The slowest modules first, slowest to fastest (measured one file at a time), so that
+# pytest-xdist (`make test`: 2 workers, one file per worker at a time, files handed out in this
+# order by --no-loadscope-reorder) starts the two longest at once and the shorter ones fill in
+# around them; the modules not named here take a few seconds to about 25 s each.
+SLOW_FIRST = (
+  "test_experiments.py",
+  "test_devices.py",
+  "test_train.py",
+  "test_agents.py",
+  "test_reliability.py",
+  "test_evaluate.py",
+  "test_env.py",
+  "test_camera_free.py",
+  "test_bench.py",
+  "test_policy.py",
+)
 
 
 def pytest_collection_modifyitems(items):
