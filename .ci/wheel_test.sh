@@ -24,13 +24,16 @@ install() {
   "$venv/bin/python" -m zipfile -l "$wheel" | grep 'mjx_racer/tracks/training.json' >/dev/null \
     || fail "$(basename "$wheel") has no mjx_racer/tracks/training.json"
   step "pip install $(basename "$wheel")[gym]"
-  "$venv/bin/pip" install -qq "$wheel[gym]"
+  # --no-compile: no .pyc for the ~10k modules of the dependencies, a third fewer files to write and
+  # delete; the first command writes those of the modules it imports (check unsets PYTHONDONTWRITEBYTECODE)
+  "$venv/bin/pip" install -qq --no-compile "$wheel[gym]"
   rm -rf "$dir/src"  # the installed package alone from here on
 }
 
 check() {
   local bin=$1/bin
   mkdir "$2" && cd "$2"
+  unset PYTHONDONTWRITEBYTECODE  # else every command compiles the 1.7k modules it imports again (5 s each)
   step "the installed package, not the clone"
   "$bin/python" -c "import mjx_racer as m, sys; print(m.__file__); sys.exit('site-packages' not in m.__file__)" \
     || fail "mjx_racer was not imported from the venv's site-packages"
@@ -45,13 +48,21 @@ env = mjx_racer.make_env('training')
 mjx_racer.gym.make_env('tiny', ('physical', 'laser'))
 print('env on', env.track.name, 'with', env.action_size, 'actions')
 "
-  step "a tiny mjx-racer train (40 env steps, no evaluation)"
-  "$bin/mjx-racer" train --config smoke --num-envs 2 --chunk-steps 10 --steps 40 --warmup-steps 20 \
-    --buffer-capacity 40 --batch-size 4 --updates-per-step 1 --max-steps 20 --log-every 20 --eval-every 0 \
-    --checkpoint-every 40 --out run
+  # Train and eval are XLA compilation: the physical sensor alone and 8 hidden units are the cheapest
+  # programs, and the test suite's two compile-time XLA flags (tests/conftest.py) halve the rest.
+  export XLA_FLAGS="${XLA_FLAGS:-} --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
+  step "a tiny mjx-racer train (2 chunks of 20 env steps: warm-up, then updates; no evaluation)"
+  "$bin/mjx-racer" train --config smoke --sensors physical --hidden 8 --num-envs 2 --chunk-steps 10 --steps 40 \
+    --warmup-steps 20 --buffer-capacity 40 --batch-size 4 --updates-per-step 1 --max-steps 20 --log-every 20 \
+    --eval-every 0 --checkpoint-every 40 --out run
   test -s run/checkpoint.npz || fail "train wrote no checkpoint"
-  step "mjx-racer eval (one episode)"
-  "$bin/mjx-racer" eval run --episodes 1 --max-steps 15 --failures none --json eval.json
+  "$bin/python" -c "
+import csv, math, sys
+last = list(csv.DictReader(open('run/metrics.csv')))[-1]
+sys.exit(not math.isfinite(float(last['critic_loss'])))
+" || fail "the second chunk made no update (no finite critic_loss in run/metrics.csv's last row)"
+  step "mjx-racer eval (one episode of 5 steps)"
+  "$bin/mjx-racer" eval run --episodes 1 --max-steps 5 --failures none --json eval.json
   test -s eval.json || fail "eval wrote no eval.json"
   step "the installed wheel passed"
 }
