@@ -48,8 +48,8 @@ env = mjx_racer.make_env('training')
 mjx_racer.gym.make_env('tiny', ('physical', 'laser'))
 print('env on', env.track.name, 'with', env.action_size, 'actions')
 "
-  # Train and eval are XLA compilation: the physical sensor alone and 8 hidden units are the cheapest
-  # programs, and the test suite's two compile-time XLA flags (tests/conftest.py) halve the rest.
+  # Train and eval are mostly XLA compilation: the physical sensor alone, 8 hidden units and the test
+  # suite's two compile-time XLA flags (tests/conftest.py) take them from 35 s and 21 s to 22 s and 14 s.
   export XLA_FLAGS="${XLA_FLAGS:-} --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
   step "a tiny mjx-racer train (2 chunks of 20 env steps: warm-up, then updates; no evaluation)"
   "$bin/mjx-racer" train --config smoke --sensors physical --hidden 8 --num-envs 2 --chunk-steps 10 --steps 40 \
