@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -286,14 +285,20 @@ def _poison(tree, where: str, row=None):
   return jax.tree_util.tree_map_with_path(leaf, tree)
 
 
+def _on_device(trainer, host_carry):
+  """A host carry back on the device with the loop's shardings (as run_folder.restore puts it), so
+  the chunk compiled for the loop's carry is the one called: another input sharding compiles it again."""
+  return jax.device_put(host_carry, trainer.layout.shardings())
+
+
 def test_nonfinite_physics_resets_only_that_env_and_is_never_learned_from(tmp_path):
   trainer = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
-  carry, _ = trainer.chunk(trainer.init(seed_keys(SHORT)), jnp.int32(0))
+  carry, _ = trainer.chunk(trainer.init(seed_keys(SHORT)), np.int32(0))
   host = jax.device_get(carry)
   # chunk 1 (steps 100..199) is still warm-up: actions do not depend on what env 0 does
-  clean, clean_summary = jax.device_get(trainer.chunk(jax.device_put(host), jnp.int32(1)))
+  clean, clean_summary = jax.device_get(trainer.chunk(_on_device(trainer, host), np.int32(1)))
   poisoned = _poison(host, ".env_state.pipeline_state.data.qvel", row=0)  # env 0 of seed 0 explodes
-  bad, summary = jax.device_get(trainer.chunk(jax.device_put(poisoned), jnp.int32(1)))
+  bad, summary = jax.device_get(trainer.chunk(_on_device(trainer, poisoned), np.int32(1)))
   assert float(summary["nonfinite_steps"][0]) == 1.0 and float(clean_summary["nonfinite_steps"][0]) == 0.0
   buf, ref = bad.buffer, clean.buffer
   slot = 100  # the step that went non-finite (per-env capacity 2000: no wrap yet)
@@ -330,7 +335,7 @@ def test_nonfinite_parameters_stop_training_and_keep_the_last_checkpoint(tmp_pat
     def chunk(carry, c):
       if int(c) == 2:  # after the checkpoint at 1600 steps, the parameters blow up inside chunk 3
         kept.update(bytes=ckpt.read_bytes(), mtime=ckpt.stat().st_mtime_ns)
-        carry = jax.device_put(_poison(jax.device_get(carry), ".train_state.params"))
+        carry = _on_device(trainer, _poison(jax.device_get(carry), ".train_state.params"))
       return trainer.chunk(carry, c)
 
     return dataclasses.replace(trainer, chunk=chunk)
