@@ -146,7 +146,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-  """The parallel training runs: 1 device, 2 devices (stopped after the warm-up, resumed later), 2 processes."""
+  """The parallel training runs: 1 device, 2 devices (stopped after the warm-up, resumed later), 2 processes,
+  asynchronous (stopped after chunk 3; the uninterrupted run is started by its test)."""
   root = tmp_path_factory.mktemp("devices")
   address = f"127.0.0.1:{_free_port()}"
   steps = ["--steps", 3 * CHUNK]
@@ -166,9 +167,6 @@ def runs(tmp_path_factory):
       "proc1",
       SMOKE + steps + ["--out", root / "proc1", "--coordinator", address, "--num-processes", 2, "--process-id", 1],
       CTRL_C_AFTER_CHUNK="3",
-    ),
-    async_full=_start(
-      root, "async_full", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"], devices=2
     ),
     async_part=_start(
       root,
@@ -234,11 +232,14 @@ def test_two_processes_train_together_and_only_process_0_writes(runs):
 
 def test_asynchronous_run_learns_and_resumes_bit_for_bit(runs):
   """--asynchronous acts on cpu:0 and learns on cpu:1; a run stopped by Ctrl-C after chunk 3 (its
-  checkpoint flushes the chunk's steps into the replay) and resumed gives the uninterrupted run's rows."""
+  checkpoint flushes the chunk's steps into the replay) and resumed gives the uninterrupted run's rows.
+  The uninterrupted run starts once the stopped one has compiled (and cached) their programs."""
   root, procs = runs
   code, out = _finish(procs["async_part"])
   assert code == 130 and "acting and" in out and "learning (asynchronous)" in out, out[-3000:]
   assert len(_rows(root / "async_part")) == 3
+  args = SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"]
+  procs["async_full"] = _start(root, "async_full", args, devices=2)  # the fixture ends it if a check fails
   code, out = _finish(_start(root, "async_resumed", ["--resume", root / "async_part"] + ASYNC_STEPS, devices=2))
   assert code == 0, out[-3000:]
   code, out = _finish(procs["async_full"])
