@@ -5,8 +5,6 @@ import dataclasses
 import json
 import os
 import signal
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -41,32 +39,44 @@ def _train(tmp_path, name, config=SHORT, **kw):
   return run_dir, loop.run(config, TRACK, run_dir, **kw)
 
 
-def _random_eval_return(config, seed=0):
-  """Return of the evaluation episode driven by uniform random actions (step t's from fold_in(key, t))."""
+def _random_eval_returns(config, seeds=3):
+  """Returns of the evaluation episode driven by uniform random actions (step t's from fold_in(key, t)),
+  one per seed; the key is an argument, so the episode compiles once for all seeds."""
   trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
   env = trainer.eval_env
   act = lambda key, state: jax.random.uniform(
     jax.random.fold_in(key, state.pipeline_state.steps), (2,), minval=-1.0, maxval=1.0
   )
   episode = rollout.make_rollout(env, act)
-  final = lambda: rollout.run(
-    episode.step, jax.random.PRNGKey(seed), episode.start(env.reset(jax.random.PRNGKey(0))), config.eval_max_steps
-  )[0]
-  return float(jax.jit(final)().ret)
+  final = jax.jit(
+    lambda key: (
+      rollout.run(episode.step, key, episode.start(env.reset(jax.random.PRNGKey(0))), config.eval_max_steps)[0].ret
+    )
+  )
+  return [float(final(jax.random.PRNGKey(seed))) for seed in range(seeds)]
+
+
+LEARN = dataclasses.replace(presets.SMOKE, steps=12_000, log_every=800, eval_every=800, checkpoint_every=12_000)
+"""The smoke preset's first half (its device-side settings: SHORT's compile), evaluated after every
+chunk. Measured on seeds 0-3, against at most 121 for random actions: the evaluation episode scores
+at most 400 up to 4.8k env steps; by 12k each seed's best is 613-2124, and 6 to 10 of its 15
+evaluations beat random by 100 (seed 3 the latest, from 8k). One episode swings by 1000 between
+evaluations (seed 1: 1291 at 8k, 29 at 9.6k), so the check takes the best, the one best.npz keeps."""
 
 
 def test_smoke_preset_learns_better_than_random(tmp_path):
-  run_dir, status = _train(tmp_path, "smoke", presets.SMOKE)
+  run_dir, status = _train(tmp_path, "smoke", LEARN)
   assert status == 0
   rows = _rows(run_dir)
-  assert int(rows[-1]["env_steps"]) == presets.SMOKE.steps
-  losses = [float(r[k]) for r in rows[1:] for k in ("critic_loss", "actor_loss", "q_mean")]
+  assert int(rows[-1]["env_steps"]) == LEARN.steps
+  losses = [float(r[k]) for r in rows[2:] for k in ("critic_loss", "actor_loss", "q_mean")]  # updates from 2k
   assert np.all(np.isfinite(losses))
-  norms = [float(r[k]) for r in rows[1:] for k in ("critic_grad_norm", "actor_grad_norm")]
+  norms = [float(r[k]) for r in rows[2:] for k in ("critic_grad_norm", "actor_grad_norm")]
   assert np.all(np.isfinite(norms)) and min(norms) > 0, norms
-  trained = float(rows[-1]["eval_return"])
-  random = max(_random_eval_return(presets.SMOKE, s) for s in range(3))
-  assert trained > random + 100.0, (trained, random)
+  evals = [float(r["eval_return"]) for r in rows]
+  assert len(evals) == 15
+  random = max(_random_eval_returns(LEARN))
+  assert evals[0] < random + 100.0 < max(evals), (evals, random)  # the untrained policy does not drive
 
 
 def test_same_seed_same_metrics_other_seed_differs(tmp_path):
@@ -106,8 +116,8 @@ def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, caps
   said = capsys.readouterr().err.strip().splitlines()[-1]  # the run's last line names its best evaluation
   assert said.startswith("best evaluation of seed 0:") and f"score {max(evals)[0]:,.0f} at {max(evals)[1]:,}" in said
   trainer = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
-  stacked = jax.tree_util.tree_map(lambda x: x[None], best.train_state)
-  again = jax.device_get(trainer.evaluate(stacked))
+  stacked = jax.tree_util.tree_map(lambda x: x[None], best.train_state)  # on the loop's shardings: no recompile
+  again = jax.device_get(trainer.evaluate(jax.device_put(stacked, trainer.layout.shardings().train_state)))
   np.testing.assert_allclose(again["eval_return"][0], best.evaluation["eval_return"], rtol=1e-5)
   with pytest.raises(ValueError, match="which"):
     load_policy(run_dir, which="first")
@@ -258,19 +268,17 @@ def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics()
   from mjx_racer.sim.env import make_env
 
   config = dataclasses.replace(SHORT, eval_episodes=3)
-  trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  trainer = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))  # the module's compiled init
   random_env = make_env(load_track(TRACK), config.sensors, **config_lib.eval_env_options(config, random_start=True))
   evaluate = evaluator.make_evaluate(config, trainer.agent, trainer.eval_env, random_env)
   starts = jax.jit(evaluate.starts)()
   xy, speed = np.asarray(starts.pipeline_state.data.qpos[:, :2]), np.asarray(starts.pipeline_state.data.qvel[:, :2])
-  fixed = np.asarray(trainer.eval_env.reset(jax.random.PRNGKey(0)).pipeline_state.data.qpos[:2])
+  fixed = np.asarray(jax.jit(trainer.eval_env.reset)(jax.random.PRNGKey(0)).pipeline_state.data.qpos[:2])
   np.testing.assert_array_equal(xy[0], fixed)
   assert np.linalg.norm(xy[1] - xy[0]) > 1.0 and np.linalg.norm(xy[2] - xy[1]) > 1.0 and np.all(speed == 0)
-  train_state = jax.tree_util.tree_map(
-    lambda x: x[0], trainer.init(jax.random.split(jax.random.PRNGKey(0), 1)).train_state
-  )
-  per_episode = jax.device_get(jax.jit(evaluate.episodes)(train_state))
-  summary = jax.device_get(jax.jit(evaluate)(train_state))
+  train_state = jax.tree_util.tree_map(lambda x: x[0], trainer.init(np.asarray(seed_keys(SHORT))).train_state)
+  # one program: the episodes and the summary evaluate reports
+  per_episode, summary = jax.device_get(jax.jit(lambda ts: (evaluate.episodes(ts), evaluate(ts)))(train_state))
   assert per_episode["eval_progress"].shape == (3,)
   assert np.ptp(per_episode["eval_return"]) > 0  # the episodes differ, so the mean is not any one of them
   for name in ("eval_return", "eval_laps", "eval_progress", "eval_steps"):
@@ -388,11 +396,17 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
     (["--resume", "/nonexistent/run"], "config.json"),
   ],
 )
-def test_cli_errors_exit_2_with_one_line(tmp_path, argv, needle):
-  cmd = [sys.executable, "-m", "mjx_racer.cli", "train", "--out", str(tmp_path / "r")] + argv
-  if "--resume" in argv:
-    cmd.remove("--out"), cmd.remove(str(tmp_path / "r"))
-  proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-  lines = [l for l in proc.stderr.splitlines() if l.strip() and "warp" not in l]
-  assert proc.returncode == 2, proc.stderr
-  assert len(lines) == 1 and needle in lines[0], proc.stderr
+def test_cli_errors_exit_2_with_one_line(tmp_path, capsys, argv, needle):
+  """`mjx-racer train ARGV` in this process (test_reliability runs one in a fresh interpreter): status 2,
+  one stderr line, no run folder."""
+  from mjx_racer import cli
+
+  out = [] if "--resume" in argv else ["--out", str(tmp_path / "r")]
+  try:
+    code = cli.main(["train", *out, *argv])
+  except SystemExit as e:  # argparse's errors
+    code = e.code
+  lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+  assert code == 2, lines
+  assert len(lines) == 1 and needle in lines[0], lines
+  assert not (tmp_path / "r").exists()
