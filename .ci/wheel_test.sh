@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The package as a user gets it: the wheel built from the clone's files, installed with the gym
-# extra into a fresh venv (not editable, no system site packages), then the command line and the
+# extra into a fresh venv (not editable, no system site packages; its dependencies linked from .venv
+# when that satisfies them, see install below), then the command line and the
 # API run from a folder outside the clone, so that nothing is read from the clone by a path.
 # `make wheel-test` runs it; PY names the Python that makes the venv (default python3). A few
 # minutes, most of them pip installing the dependencies and XLA compiling (docs/commands.md).
@@ -11,6 +12,9 @@ unset PYTHONPATH
 
 step() { printf '== %s (%ds)\n' "$1" "$SECONDS"; }
 fail() { echo "wheel test: $1" >&2; exit 1; }
+
+site() { "$1/bin/python" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"; }
+where() { "$1/bin/python" -c "import sys, sysconfig; print(sys.version, sysconfig.get_config_var('SOABI'))"; }
 
 install() {
   local venv=$1 dir=$2
@@ -23,10 +27,22 @@ install() {
   wheel=$(ls "$dir"/dist/mjx_racer-*.whl)
   "$venv/bin/python" -m zipfile -l "$wheel" | grep 'mjx_racer/tracks/training.json' >/dev/null \
     || fail "$(basename "$wheel") has no mjx_racer/tracks/training.json"
-  step "pip install $(basename "$wheel")[gym]"
-  # --no-compile: no .pyc for the ~10k modules of the dependencies, a third fewer files to write and
-  # delete; the first command writes those of the modules it imports (check unsets PYTHONDONTWRITEBYTECODE)
-  "$venv/bin/pip" install -qq --no-compile "$wheel[gym]"
+  local deps_from=${WHEEL_TEST_DEPS_FROM-.venv}
+  if [ -n "$deps_from" ] && [ -x "$deps_from/bin/python" ] && [ "$(where "$deps_from")" = "$(where "$venv")" ] \
+    && "$venv/bin/python" .ci/link_deps.py "$wheel" gym "$(site "$deps_from")" "$(site "$venv")"; then
+    # The dependencies `make test` has just installed into .venv from the same pyproject.toml, linked
+    # (only those the wheel declares, with the gym extra, and theirs): pip installing them again took
+    # about 60 of the test's 110-120 s. The wheel itself is installed by pip, not editable.
+    # WHEEL_TEST_DEPS_FROM= (empty) has pip resolve and install them into the fresh venv instead.
+    step "pip install --no-deps $(basename "$wheel"), then pip check"
+    "$venv/bin/pip" install -qq --no-deps --no-compile "$wheel"
+    "$venv/bin/pip" check || fail "the linked dependencies do not satisfy $(basename "$wheel")"
+  else
+    step "pip install $(basename "$wheel")[gym]"
+    # --no-compile: no .pyc for the ~10k modules of the dependencies, a third fewer files to write and
+    # delete; the first command writes those of the modules it imports (check unsets PYTHONDONTWRITEBYTECODE)
+    "$venv/bin/pip" install -qq --no-compile "$wheel[gym]"
+  fi
   rm -rf "$dir/src"  # the installed package alone from here on
 }
 
