@@ -161,7 +161,24 @@ FULL = Profile(
 """The training / testing circuits, 3 seeds, cpu-default budgets (hours on a 2-core CPU). Two runs train
 side by side, as in every full pass measured (2 cores, 23 GB of memory)."""
 
-PROFILES = {"quick": QUICK, "full": FULL}
+TEST = dataclasses.replace(
+  QUICK,
+  name="test",
+  eval_episodes=1,
+  eval_max_steps=20,
+  reference_episodes=2,
+  reference_steps=40,
+  meta_updates=20,
+  meta_batch=16,
+)
+"""The quick profile's 9 runs with shorter analyses (1 evaluation episode of 20 steps, 2 reference
+episodes of 40 steps, 20 meta-controller updates): what tests/test_experiments.py runs end to end.
+After training, the quick profile's experiments took 203 s and this one's 81 s (cold compilation cache,
+2 CPU cores shared with a training run): the sweeps' episodes, 77 s of the quick profile's, take 11 s."""
+
+PROFILES = {"quick": QUICK, "full": FULL, "test": TEST}
+TINY_PROFILES = ("quick", "test")
+"""Profiles whose numbers mean nothing (their pages and REPORT.md say so)."""
 
 
 def narrow(profile: Profile, seeds: Optional[int] = None, algos: Optional[Sequence[str]] = None) -> Profile:
@@ -598,7 +615,7 @@ def profile_note(profile: Profile, warn: bool = True) -> str:
   steps = dict(profile.train).get("steps", presets.PRESETS[profile.preset].steps)
   tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
   text = f"Profile {profile_label(profile)}: {profile.seeds} seed(s) per run, {steps} env steps per seed, {tracks}."
-  if warn and profile.name == "quick":
+  if warn and profile.name in TINY_PROFILES:
     text += " **Tiny budgets: these numbers only show that the pipeline runs; they mean nothing.**"
   return text
 

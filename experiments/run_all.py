@@ -120,7 +120,7 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "side with `--jobs` overlap in time).",
     "",
   ]
-  if profile.name == "quick":
+  if profile.name in common.TINY_PROFILES:
     lines += [
       "> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
       "circuits). These numbers only show that the pipeline works end to end; they mean nothing "

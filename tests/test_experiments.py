@@ -1,8 +1,8 @@
 """Tests for experiments/: the quick pipeline (`make experiments-quick`) end to end, once per module.
 
-The module fixture runs `python -m experiments.run_all --profile quick` into a temporary
-results folder (a few minutes on 2 CPU cores with a warm JAX compilation cache); every
-test then checks what it wrote. Small pure helpers are tested directly.
+The module fixture runs `python -m experiments.run_all --profile test` (common.TEST: the quick
+profile's 9 runs with shorter evaluation sweeps and reference episodes) into a temporary results
+folder; every test then checks what it wrote. Small pure helpers are tested directly.
 """
 
 import csv
@@ -23,10 +23,12 @@ if ROOT not in sys.path:
 
 from experiments import common, plots, run_all  # noqa: E402
 
+PROFILE = common.TEST
+
 
 def _run(args, results):
   """Runs run_all in a subprocess, echoing its output; returns (status, output)."""
-  cmd = [sys.executable, "-m", "experiments.run_all", "--profile", "quick", "--results", results] + args
+  cmd = [sys.executable, "-m", "experiments.run_all", "--profile", PROFILE.name, "--results", results] + args
   t0 = time.time()
   proc = subprocess.Popen(
     cmd,
@@ -62,7 +64,7 @@ def _json(results, stem):
 def test_every_experiment_writes_json_markdown_and_figures(results):
   for number, stem, figures in run_all.EXPERIMENTS:
     data = _json(results, stem)
-    assert data["experiment"] == number and data["profile"] == "quick"
+    assert data["experiment"] == number and data["profile"] == PROFILE.name
     assert data["claims"], f"experiment {number} states no claim"
     for c in data["claims"]:
       assert set(c) == {"claim", "paper", "ours", "holds"} and c["holds"] in (True, False, None)
@@ -81,9 +83,9 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
   with open(os.path.join(results, "REPORT.md")) as f:
     report = f.read()
   assert "Quick profile" in report and "mean nothing" in report
-  seconds, runs = run_all.training_seconds(common.QUICK, results)
+  seconds, runs = run_all.training_seconds(PROFILE, results)
   last_rows = []
-  for name in common.run_specs(common.QUICK):
+  for name in common.run_specs(PROFILE):
     with open(os.path.join(common.run_dir(results, name), "metrics.csv")) as f:
       last_rows.append(list(csv.DictReader(f))[-1])
   assert runs == len(last_rows) == 9 and seconds == pytest.approx(sum(float(r["wall_time_s"]) for r in last_rows))
@@ -99,7 +101,7 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
 
 def test_numbers_are_sane(results):
   curves = _json(results, "01_training_curves")["curves"]
-  assert set(curves) == set(common.run_specs(common.QUICK))
+  assert set(curves) == set(common.run_specs(PROFILE)) == set(common.run_specs(common.QUICK))
   assert _json(results, "01_training_curves")["evaluations"] == {name: {} for name in curves}  # eval_every=0
   for c in curves.values():
     assert len(c["steps"]) == 4 and c["steps"] == sorted(c["steps"])
@@ -126,11 +128,15 @@ def test_numbers_are_sane(results):
         assert 0 <= s["side_share"]["mean"] <= 1 and 0 <= s["edge_overlap"]["mean"] <= 1
 
 
-def test_cached_runs_are_reused_not_retrained(results):
+def test_cached_runs_are_reused_not_retrained(results, capsys):
+  """A second pass (in this process: experiment 1 compiles nothing) finds every run trained."""
   ckpt = os.path.join(common.run_dir(results, "ddpg-multi-sd"), "checkpoint.npz")
   before = os.path.getmtime(ckpt)
-  status, output = _run(["--only", "1"], results)
+  capsys.readouterr()
+  status = run_all.main(["--profile", PROFILE.name, "--results", results, "--only", "1"])
+  output = capsys.readouterr().out
   assert status == 0, output[-3000:]
+  assert "experiment 1 done" in output
   assert "run(s):" not in output and "training ddpg" not in output and os.path.getmtime(ckpt) == before
 
 
