@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mjx_racer.evaluation import rollout
 from mjx_racer.sim.env import make_env
@@ -15,24 +16,25 @@ def _act(params, state):
   return jnp.stack([params, jnp.ones(())])
 
 
-def test_scanned_rollout_matches_a_python_loop_masked_after_done():
+@pytest.mark.parametrize("freeze", [False, True])
+def test_scanned_rollout_matches_a_python_loop_masked_after_done(freeze):
   env = make_env("tiny", ("physical",), max_steps=STEPS, random_start=False)
   sigma = jnp.float32(0.3)
   observe = lambda params, key, obs: dict(obs, physical=obs["physical"] + sigma * jax.random.normal(key, (10,)))
   record = lambda params, before, nxt: (before.alive, nxt.reward)
-  episode = rollout.make_rollout(env, _act, observe, record)
+  episode = rollout.make_rollout(env, _act, observe, record, freeze=freeze)
   key = jax.random.PRNGKey(3)
   start = env.reset(jax.random.PRNGKey(0))
   final, (alive, rewards) = jax.jit(lambda p: rollout.run(episode.step, p, episode.start(start, key), STEPS))(0.8)
 
   step = jax.jit(env.step)
-  state, ret, steps, done_at, last = start, 0.0, 0, None, None
+  state, ret, steps, done_at, last, done_state = start, 0.0, 0, None, None, None
   for t in range(STEPS):  # the same episode by hand: keys split as documented, nothing summed after done
     key, key_obs = jax.random.split(key)
     state = step(state, _act(0.8, state))
     state = state.replace(obs=observe(None, key_obs, state.obs))
     if done_at is None:
-      ret, steps, last = ret + float(state.reward), steps + 1, dict(state.metrics)
+      ret, steps, last, done_state = ret + float(state.reward), steps + 1, dict(state.metrics), state
       done_at = t if float(state.done) else None
   assert done_at is not None and done_at < STEPS - 10, done_at  # the masking is exercised
   assert int(final.steps) == steps == done_at + 1 and not bool(final.alive)
@@ -41,5 +43,8 @@ def test_scanned_rollout_matches_a_python_loop_masked_after_done():
     assert float(final.last[name]) == float(last[name]), name
   assert np.asarray(alive).sum() == steps and np.asarray(alive)[:steps].all()
   np.testing.assert_allclose(np.asarray(rewards)[:steps].sum(), ret, rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(final.state.obs["physical"]), np.asarray(state.obs["physical"]), rtol=1e-5)
+  # freeze: the state of the done step; else the state stepped on to the end (the car kept moving)
+  assert not np.allclose(np.asarray(done_state.obs["physical"]), np.asarray(state.obs["physical"]))
+  expected = done_state if freeze else state
+  np.testing.assert_allclose(np.asarray(final.state.obs["physical"]), np.asarray(expected.obs["physical"]), rtol=1e-5)
   assert float(final.first_lap_time) == 0.0

@@ -8,8 +8,9 @@
 Every episode of the project runs through this step: training's evaluation
 (training/evaluator.py), the `mjx-racer eval` sweep (evaluation/sweep.py, batched
 with vmap under one scan), the experiments' scripted reference episodes and the
-tests. The env state goes on being stepped after done (no auto-reset); only the
-return, the step count and the metrics are frozen at the done step.
+tests. There is no auto-reset: the env state goes on being stepped after done
+(or, with freeze=True, stays as it was at the done step); the return, the step
+count and the metrics are frozen at the done step.
 
 One step (episode_step):
   action = act(params, state)                    # deterministic policy of the episode
@@ -61,6 +62,7 @@ def make_rollout(
   observe: Optional[Callable] = None,
   record: Optional[Callable] = None,
   metrics: Sequence[str] = EPISODE_METRICS,
+  freeze: bool = False,
 ) -> Rollout:
   """The start and the lax.scan body of a done-masked episode.
 
@@ -72,6 +74,10 @@ def make_rollout(
     record: (params, episode before the step, next State) -> pytree recorded per step (the
       scan's output); None = nothing.
     metrics: env metric names kept at the last live step (Episode.last).
+    freeze: keep the env state as it was at the done step instead of stepping it on. Nothing the
+      episode reports depends on it; training's evaluation freezes and the sweep does not, as
+      they did before they shared this rollout: XLA compiles the two programs differently, and
+      each keeps its float rounding, so their numbers stay the same to the digit.
   Returns:
     Rollout(start(state, key=None) -> Episode, step(params, episode) -> (episode, record)).
     The start state is used as given: observing it (noise on the reset obs) is the caller's.
@@ -102,7 +108,7 @@ def make_rollout(
     live = lambda new, old: jnp.where(alive, new, old)
     lapped = alive & (nxt.metrics["laps"] >= 1) & (episode.first_lap_time == 0)
     done = Episode(
-      state=nxt,
+      state=jax.tree_util.tree_map(live, nxt, episode.state) if freeze else nxt,
       key=key,
       alive=alive & (nxt.done == 0),
       ret=episode.ret + jnp.where(alive, nxt.reward, 0.0),

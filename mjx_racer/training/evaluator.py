@@ -31,7 +31,7 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   if extra and random_env is None:
     raise ValueError("eval_episodes > 1 needs random_env, an eval env with random starts")
 
-  rollout = make_rollout(eval_env, lambda train_state, state: agent.act(train_state, state.obs, full))
+  rollout = make_rollout(eval_env, lambda train_state, state: agent.act(train_state, state.obs, full), freeze=True)
 
   def episode(train_state: TrainState, start: State) -> dict:
     final, _ = run(rollout.step, train_state, rollout.start(start), config.eval_max_steps)
