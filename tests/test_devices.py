@@ -2,8 +2,13 @@
 
 XLA_FLAGS must be set before JAX starts, so every run here is a subprocess: the CPU
 is split into 2 host devices (--xla_force_host_platform_device_count=2), or two
-processes of one device each meet through jax.distributed on localhost. The
-training runs start together when the first test needs them and run in parallel.
+processes of one device each meet through jax.distributed on localhost. Five
+interpreters in all: three workers (one of 1 device, two of 2) that each run their
+jobs one after the other (`mjx-racer train` in process, or a script; an interpreter
+costs seconds of start-up and tracing, and a resumed run reuses the trainer jitted
+for the same config), and the two processes of the distributed run. A resumed run
+is never resumed in the worker that trained it. The jobs start when the first test
+needs them; the workers run in parallel.
 Each is the smoke preset on the tiny track with the physical sensor alone (the
 cheapest program to compile) and a metrics row per chunk of 800 env steps: chunks
 1-2 are warm-up (random actions, no update), chunk 3 makes 100 gradient updates
@@ -33,6 +38,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -53,6 +59,41 @@ if stop:
   run = loop.run
   loop.run = lambda *a, **kw: run(*a, on_chunk=lambda c: c == stop and signal.raise_signal(signal.SIGINT), **kw)
 sys.exit(cli.main(["train"] + sys.argv[1:]))
+"""
+WORKER = r"""
+import dataclasses, json, os, signal, sys, traceback
+from mjx_racer import cli
+from mjx_racer.training import loop, presets
+run, smoke = loop.run, presets.PRESETS["smoke"]
+for line in sys.stdin:  # a job a line: {"log", "argv", "stop"} or {"log", "argv", "script"}
+  job = json.loads(line)
+  sys.stdout.flush(), sys.stderr.flush()
+  saved = os.dup(1), os.dup(2)
+  with open(job["log"], "w") as out, open(job["log"] + ".err", "w") as err:
+    os.dup2(out.fileno(), 1), os.dup2(err.fileno(), 2)  # everything the job writes, C++ included
+    try:
+      if "script" in job:
+        presets.PRESETS["smoke"], loop.run, sys.argv = smoke, run, ["-c"] + job["argv"]
+        exec(compile(job["script"], "<script>", "exec"), {"__name__": "__main__"})
+        code = 0
+      else:
+        # TRAIN's smoke preset and Ctrl-C after chunk job["stop"] (0: none)
+        presets.PRESETS["smoke"] = dataclasses.replace(smoke, log_every=800, eval_every=0) if job["stop"] >= 0 else smoke
+        stop = job["stop"]
+        hook = lambda c, stop=stop: c == stop and signal.raise_signal(signal.SIGINT)
+        loop.run = (lambda *a, **kw: run(*a, on_chunk=hook, **kw)) if stop > 0 else run
+        code = cli.main(job["argv"])
+    except SystemExit as e:
+      code = e.code if isinstance(e.code, int) else 1
+    except BaseException:
+      traceback.print_exc()
+      code = 1
+    finally:
+      sys.stdout.flush(), sys.stderr.flush()
+      os.dup2(saved[0], 1), os.dup2(saved[1], 2)
+  with open(job["log"] + ".tmp", "w") as f:
+    f.write(str(code))
+  os.replace(job["log"] + ".tmp", job["log"] + ".status")
 """
 SMOKE = ["--config", "smoke", "--track", "tiny", "--sensors", "physical"]
 
@@ -144,16 +185,79 @@ def _free_port() -> int:
     return s.getsockname()[1]
 
 
+class Worker:
+  """A WORKER subprocess on `devices` host devices; its own output goes to ROOT/NAME.log."""
+
+  def __init__(self, root, name: str, devices: int):
+    self.root = root
+    with open(os.path.join(root, f"{name}.log"), "w") as log:
+      env = _env(devices)
+      if devices == 1:  # stated: `train --asynchronous` would otherwise ask for a device per core
+        env["XLA_FLAGS"] = f"{env['XLA_FLAGS']} --xla_force_host_platform_device_count=1".strip()
+      self.proc = subprocess.Popen(
+        [sys.executable, "-c", WORKER], stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=env, text=True
+      )
+    self.log_path = log.name
+
+  def train(self, name: str, args, stop: int = 0, smoke: bool = True) -> str:
+    """Queues `mjx-racer train ARGS` (TRAIN's smoke preset unless not `smoke`; Ctrl-C after chunk `stop`)."""
+    return self._submit(name, ["train"] + list(args), stop=stop if smoke else -1)
+
+  def script(self, name: str, script: str, args=()) -> str:
+    """Queues a script run as `python -c SCRIPT ARGS`."""
+    return self._submit(name, list(args), script=script)
+
+  def _submit(self, name: str, argv, **job) -> str:
+    log = os.path.join(self.root, f"{name}.log")
+    self.proc.stdin.write(json.dumps(dict(job, log=log, argv=[str(a) for a in argv])) + "\n")
+    self.proc.stdin.flush()
+    return log
+
+  def finish(self, log: str, timeout: float = 600) -> tuple:
+    """(exit status, stdout + stderr) of a queued job, waiting up to `timeout` seconds; (None, the
+    worker's output) if the worker died or the job did not end in time."""
+    deadline = time.monotonic() + timeout
+    while not os.path.exists(log + ".status"):
+      if self.proc.poll() is not None or time.monotonic() > deadline:
+        with open(self.log_path) as f:
+          return None, f"job {log} did not finish; worker (status {self.proc.poll()}):\n{f.read()}"
+      time.sleep(0.2)
+    with open(log + ".status") as f, open(log) as out, open(log + ".err") as err:
+      return int(f.read()), out.read() + err.read()
+
+  def stderr(self, log: str) -> str:
+    with open(log + ".err") as f:
+      return f.read()
+
+  def close(self):
+    self.proc.stdin.close()
+    try:
+      self.proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+      self.proc.kill()
+      self.proc.wait()
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-  """The parallel training runs: 1 device, 2 devices (stopped after the warm-up, resumed later), 2 processes,
-  asynchronous (stopped after chunk 3; the uninterrupted run is started by its test)."""
+  """The workers and the training runs, started at once: on `one` (1 device) the 1-device run; on `two`
+  (2 devices) the 2-device run, stopped after the warm-up and resumed later by the others; on `third`
+  (2 devices) the asynchronous run stopped after chunk 3, then the uninterrupted one; the 2 processes."""
   root = tmp_path_factory.mktemp("devices")
   address = f"127.0.0.1:{_free_port()}"
   steps = ["--steps", 3 * CHUNK]
+  workers = dict(one=Worker(root, "worker1", 1), two=Worker(root, "worker2", 2), third=Worker(root, "worker3", 2))
+  jobs = dict(
+    one=workers["one"].train("one", SMOKE + steps + ["--out", root / "one"]),
+    two=workers["two"].train("two", SMOKE + steps + ["--devices", 2, "--out", root / "two"], stop=2),
+    async_part=workers["third"].train(
+      "async_part", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_part"], stop=3
+    ),
+    async_full=workers["third"].train(
+      "async_full", SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"]
+    ),
+  )
   procs = dict(
-    one=_start(root, "one", SMOKE + steps + ["--out", root / "one"]),
-    two=_start(root, "two", SMOKE + steps + ["--devices", 2, "--out", root / "two"], devices=2, CTRL_C_AFTER_CHUNK="2"),
     proc0=_start(
       root,
       "proc0",
@@ -168,15 +272,10 @@ def runs(tmp_path_factory):
       SMOKE + steps + ["--out", root / "proc1", "--coordinator", address, "--num-processes", 2, "--process-id", 1],
       CTRL_C_AFTER_CHUNK="3",
     ),
-    async_part=_start(
-      root,
-      "async_part",
-      SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_part"],
-      devices=2,
-      CTRL_C_AFTER_CHUNK="3",
-    ),
   )
-  yield root, procs
+  yield root, workers, jobs, procs
+  for worker in workers.values():
+    worker.close()
   for proc in procs.values():
     if proc.poll() is None:
       proc.kill()
@@ -186,26 +285,31 @@ def runs(tmp_path_factory):
 def test_two_devices_train_like_one_and_their_checkpoint_resumes_on_one(runs):
   """A 2-device run stopped by Ctrl-C after the warm-up continues on 1 device (default --devices)
   exactly as the 1-device run, and on 2 devices to RTOL of it."""
-  root, procs = runs
-  code, out = _finish(procs["two"])
+  root, workers, jobs, _ = runs
+  code, out = workers["two"].finish(jobs["two"])
   assert code == 130 and "on 2 device(s)" in out, out[-3000:]
   assert len(_rows(root / "two")) == 2
   shutil.copytree(root / "two", root / "two_on_two")
   more = ["--steps", 3 * CHUNK]
-  on_one = _start(root, "two_on_one", ["--resume", root / "two"] + more)
-  on_two = _start(root, "two_on_two", ["--resume", root / "two_on_two", "--devices", 2] + more, devices=2)
-  for proc, where in ((procs["one"], "on 1 device(s)"), (on_one, "on 1 device(s)"), (on_two, "on 2 device(s)")):
-    code, out = _finish(proc)
+  on_one = workers["one"].train("two_on_one", ["--resume", root / "two"] + more)
+  on_two = workers["third"].train("two_on_two", ["--resume", root / "two_on_two", "--devices", 2] + more)
+  for worker, log, where in (
+    (workers["one"], jobs["one"], "on 1 device(s)"),
+    (workers["one"], on_one, "on 1 device(s)"),
+    (workers["third"], on_two, "on 2 device(s)"),
+  ):
+    code, out = worker.finish(log)
     assert code == 0 and where in out, out[-3000:]
   ref = _rows(root / "one")
   _assert_same_run(_rows(root / "two"), ref, exact=True)
   _assert_same_run(_rows(root / "two_on_two"), ref)
 
 
-def test_sharded_layout_and_data_parallel_update(tmp_path):
+def test_sharded_layout_and_data_parallel_update(runs):
   """Each device holds 4 of the 8 envs and their replay ring (start histories included); parameters are replicated; the
   compiled chunk all-reduces (gradients, batch statistics) and never gathers envs, ring or minibatch."""
-  code, out = _finish(_start(tmp_path, "layout", [], devices=2, script=LAYOUT))
+  _, workers, _, _ = runs
+  code, out = workers["two"].finish(workers["two"].script("layout", LAYOUT))
   assert code == 0, out[-3000:]
   found = json.loads(out.strip().splitlines()[-1])
   assert found["devices"] == 2
@@ -219,30 +323,29 @@ def test_sharded_layout_and_data_parallel_update(tmp_path):
 def test_two_processes_train_together_and_only_process_0_writes(runs):
   """Process 0 (JAX_* variables) and 1 (flags) train one run like the 1-device one; process 1's
   Ctrl-C after the last chunk makes both stop with status 130; process 1 writes nothing."""
-  root, procs = runs
+  root, workers, jobs, procs = runs
   (code0, out0), (code1, out1) = _finish(procs["proc0"]), _finish(procs["proc1"])
   assert code0 == 130 and code1 == 130, (out0[-2000:], out1[-2000:])
   assert "on 2 device(s) of 2 processes" in out0
   assert os.path.isfile(root / "proc0" / "checkpoint.npz")
   assert not os.path.exists(root / "proc1")  # process 1 was given its own --out: it writes nothing
-  code, out = _finish(procs["one"])
+  code, out = workers["one"].finish(jobs["one"])
   assert code == 0, out[-3000:]
   _assert_same_run(_rows(root / "proc0"), _rows(root / "one"))
 
 
 def test_asynchronous_run_learns_and_resumes_bit_for_bit(runs):
   """--asynchronous acts on cpu:0 and learns on cpu:1; a run stopped by Ctrl-C after chunk 3 (its
-  checkpoint flushes the chunk's steps into the replay) and resumed gives the uninterrupted run's rows.
-  The uninterrupted run starts once the stopped one has compiled (and cached) their programs."""
-  root, procs = runs
-  code, out = _finish(procs["async_part"])
+  checkpoint flushes the chunk's steps into the replay) and resumed (in another worker) gives the
+  uninterrupted run's rows. The uninterrupted run follows the stopped one in its worker."""
+  root, workers, jobs, _ = runs
+  code, out = workers["third"].finish(jobs["async_part"])
   assert code == 130 and "acting and" in out and "learning (asynchronous)" in out, out[-3000:]
   assert len(_rows(root / "async_part")) == 3
-  args = SMOKE + ASYNC_STEPS + ["--asynchronous", "--out", root / "async_full"]
-  procs["async_full"] = _start(root, "async_full", args, devices=2)  # the fixture ends it if a check fails
-  code, out = _finish(_start(root, "async_resumed", ["--resume", root / "async_part"] + ASYNC_STEPS, devices=2))
+  resumed = workers["two"].train("async_resumed", ["--resume", root / "async_part"] + ASYNC_STEPS)
+  code, out = workers["two"].finish(resumed)
   assert code == 0, out[-3000:]
-  code, out = _finish(procs["async_full"])
+  code, out = workers["third"].finish(jobs["async_full"])
   assert code == 0, out[-3000:]
   full = _rows(root / "async_full")
   assert _rows(root / "async_part") == full
@@ -251,26 +354,17 @@ def test_asynchronous_run_learns_and_resumes_bit_for_bit(runs):
   assert json.load(open(root / "async_full" / "config.json"))["asynchronous"] is True
 
 
-def test_asynchronous_needs_two_devices(tmp_path):
-  proc = subprocess.run(
-    [
-      sys.executable,
-      "-m",
-      "mjx_racer.cli",
-      "train",
-      "--config",
-      "smoke",
-      "--asynchronous",
-      "--out",
-      str(tmp_path / "run"),
-    ],
-    capture_output=True,
-    text=True,
-    timeout=120,
-    env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=1"),
+def test_asynchronous_needs_two_devices(runs, tmp_path):
+  """`mjx-racer train --asynchronous` on 1 device (the 1-device worker, the preset as shipped): status 2,
+  one stderr line, no run folder."""
+  _, workers, _, _ = runs
+  log = workers["one"].train(
+    "async_one_device", ["--config", "smoke", "--asynchronous", "--out", tmp_path / "run"], smoke=False
   )
-  lines = [l for l in proc.stderr.splitlines() if l.strip() and "warp" not in l]
-  assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+  code, out = workers["one"].finish(log, timeout=120)
+  stderr = workers["one"].stderr(log)
+  lines = [l for l in stderr.splitlines() if l.strip() and "warp" not in l]
+  assert code == 2 and len(lines) == 1, out
   assert "asynchronous needs 2 local devices (an actor and a learner), found 1" in lines[0]
   assert not (tmp_path / "run").exists()
 
@@ -298,13 +392,13 @@ for i, argv in enumerate(settings):
 """
 
 
-def test_bad_device_settings_exit_2_with_one_line(tmp_path):
-  """`mjx-racer train` on 2 devices with each bad setting (one interpreter tries them all, one after
-  the other): status 2, one stderr line, no run folder."""
+def test_bad_device_settings_exit_2_with_one_line(runs, tmp_path):
+  """`mjx-racer train` on 2 devices (the 2-device worker) with each bad setting, one after the other:
+  status 2, one stderr line, no run folder."""
+  _, workers, _, _ = runs
   argvs = [argv for argv, _ in BAD_SETTINGS]
-  code, out = _finish(
-    _start(tmp_path, "bad", [tmp_path, json.dumps(argvs)], devices=2, script=BAD_SETTINGS_SCRIPT), timeout=120
-  )
+  log = workers["two"].script("bad", BAD_SETTINGS_SCRIPT, [tmp_path, json.dumps(argvs)])
+  code, out = workers["two"].finish(log, timeout=300)
   assert code == 0, out[-3000:]
   results = [json.loads(line[len("RESULT ") :]) for line in out.splitlines() if line.startswith("RESULT ")]
   assert len(results) == len(BAD_SETTINGS), out[-3000:]
