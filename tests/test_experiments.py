@@ -26,6 +26,13 @@ from experiments import common, plots, run_all  # noqa: E402
 PROFILE = common.TEST
 
 
+def _xla_flags() -> str:
+  """conftest's XLA flags with LLVM's optimization level 0 instead of 1: the profile's short runs
+  spend most of their time compiling (a camera training run of it, cold cache: 40 -> 32 s of CPU)."""
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level")]
+  return " ".join(flags + ["--xla_backend_optimization_level=0"])
+
+
 def _run(args, results):
   """Runs run_all in a subprocess, echoing its output; returns (status, output)."""
   cmd = [sys.executable, "-m", "experiments.run_all", "--profile", PROFILE.name, "--results", results] + args
@@ -36,7 +43,7 @@ def _run(args, results):
     stdout=subprocess.PIPE,
     stderr=subprocess.STDOUT,
     text=True,
-    env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl")),
+    env=dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), XLA_FLAGS=_xla_flags()),
   )
   lines = []
   for line in proc.stdout:
