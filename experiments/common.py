@@ -172,9 +172,8 @@ TEST = dataclasses.replace(
   meta_batch=16,
 )
 """The quick profile's 9 runs with shorter analyses (1 evaluation episode of 20 steps, 2 reference
-episodes of 40 steps, 20 meta-controller updates): what tests/test_experiments.py runs end to end.
-After training, the quick profile's experiments took 203 s and this one's 81 s (cold compilation cache,
-2 CPU cores shared with a training run): the sweeps' episodes, 77 s of the quick profile's, take 11 s."""
+episodes of 40 steps, 20 meta-controller updates): what tests/test_experiments.py runs end to end,
+every experiment, claim and figure included, with a fraction of the quick profile's episode time."""
 
 PROFILES = {"quick": QUICK, "full": FULL, "test": TEST}
 TINY_PROFILES = ("quick", "test")

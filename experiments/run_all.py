@@ -122,7 +122,7 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
   ]
   if profile.name in common.TINY_PROFILES:
     lines += [
-      "> **Quick profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
+      f"> **{profile.name.capitalize()} profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
       "circuits). These numbers only show that the pipeline works end to end; they mean nothing "
       "about the paper's claims. Run `make experiments` for the full profile.**",
       "",

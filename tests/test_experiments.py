@@ -89,7 +89,7 @@ def test_every_experiment_writes_json_markdown_and_figures(results):
 def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
   with open(os.path.join(results, "REPORT.md")) as f:
     report = f.read()
-  assert "Quick profile" in report and "mean nothing" in report
+  assert f"{PROFILE.name.capitalize()} profile: tiny budgets" in report and "mean nothing" in report
   seconds, runs = run_all.training_seconds(PROFILE, results)
   last_rows = []
   for name in common.run_specs(PROFILE):
