@@ -212,3 +212,29 @@ def test_drive_trace_summarises_one_deterministic_episode(run_dir, capsys):
   out = capsys.readouterr().out
   assert f"{len(t['done'])} steps" in out and "braking steps (accel < 0): " in out
   assert len(out.strip().splitlines()) == 2 + 1 + min(5, len(t["done"]))
+
+
+def test_discounted_returns_mask_the_episode_end_and_print_a_row_per_checkpoint(run_dir, capsys):
+  import os
+  import sys
+
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  from experiments import discounted_returns as dr
+
+  np.testing.assert_allclose(dr.discounted(np.array([[1.0, 1.0, 1.0, 0.0], [2.0, 0.0, 0.0, 4.0]]), 0.5), [1.75, 2.5])
+  policy = load_policy(run_dir)
+  out = dr.make_episodes(policy, STEPS)(policy.train_state, dr.start_keys(3))
+  assert out["reward"].shape == (3, STEPS)
+  for i in range(3):
+    assert not out["reward"][i, out["steps"][i] :].any()  # nothing after the done step
+    assert out["ended"][i] or out["steps"][i] == STEPS
+  np.testing.assert_allclose(dr.discounted(out["reward"], 1.0), out["ret"], rtol=1e-5)  # the rollout's own sum
+  row = dr.summary(out, (0.5, 0.9))
+  assert row["gamma=0.5"] == pytest.approx(dr.discounted(out["reward"], 0.5).mean())
+  assert (
+    dr.main([run_dir, "--checkpoint", "last", "--gammas", "0.5", "0.9", "--episodes", "3", "--steps", str(STEPS)]) == 0
+  )
+  lines = capsys.readouterr().out.strip().splitlines()
+  assert len(lines) == 1 + RUN.seeds and lines[1].split()[:2] == ["0", "last"]
+  with pytest.raises(SystemExit):
+    dr.main([run_dir, "--gammas", "1.5"])
