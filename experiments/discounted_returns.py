@@ -25,8 +25,9 @@ import numpy as np
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from mjx_racer.evaluation.policy import WHICH, load_policy  # noqa: E402
-from mjx_racer.learn import agents  # noqa: E402
 from mjx_racer.evaluation.rollout import make_rollout, run  # noqa: E402
+from mjx_racer.learn import agents  # noqa: E402
+from mjx_racer.training import run_folder  # noqa: E402
 
 GAMMAS = (0.97, 0.99, 0.995, 0.999)
 
@@ -93,22 +94,22 @@ def main(argv=None) -> int:
     parser.error(f"--gammas must lie in (0, 1), got {args.gammas}")
   if args.episodes < 1 or args.steps < 1:
     parser.error("--episodes and --steps must be >= 1")
-  from mjx_racer.training import run_folder
-
-  seeds = run_folder.read_run(args.run)[0].seeds
+  try:
+    seeds = run_folder.read_run(args.run)[0].seeds
+    policies = [(load_policy(args.run, seed, which), which) for seed in range(seeds) for which in args.checkpoint]
+  except (OSError, ValueError) as e:  # no such run, a damaged or missing checkpoint
+    parser.error(str(e))
   drive, keys = None, start_keys(args.episodes, args.seed)
   header = "".join(f"{'g=' + str(g):>9}" for g in args.gammas)
   print(f"seed checkpoint {header}   ended  speed_m/s  distance_m")
-  for seed in range(seeds):
-    for which in args.checkpoint:
-      policy = load_policy(args.run, seed, which)
-      drive = drive or make_episodes(policy, args.steps)
-      row = summary(drive(policy.train_state, keys), args.gammas)
-      values = "".join(f"{row[f'gamma={g}']:9.0f}" for g in args.gammas)
-      print(
-        f"{seed:4d} {which:10s} {values}   {row['ended']:5.2f}  {row['speed']:9.1f}  {row['distance']:10.0f}",
-        flush=True,
-      )
+  for policy, which in policies:
+    drive = drive or make_episodes(policy, args.steps)
+    row = summary(drive(policy.train_state, keys), args.gammas)
+    values = "".join(f"{row[f'gamma={g}']:9.0f}" for g in args.gammas)
+    print(
+      f"{policy.seed:4d} {which:10s} {values}   {row['ended']:5.2f}  {row['speed']:9.1f}  {row['distance']:10.0f}",
+      flush=True,
+    )
   return 0
 
 

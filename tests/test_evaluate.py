@@ -236,5 +236,7 @@ def test_discounted_returns_mask_the_episode_end_and_print_a_row_per_checkpoint(
   )
   lines = capsys.readouterr().out.strip().splitlines()
   assert len(lines) == 1 + RUN.seeds and lines[1].split()[:2] == ["0", "last"]
-  with pytest.raises(SystemExit):
-    dr.main([run_dir, "--gammas", "1.5"])
+  for bad in (["--gammas", "1.5"], ["--checkpoint", "best"]):  # the run has no best.npz (no evaluation)
+    with pytest.raises(SystemExit) as exit_info:
+      dr.main([run_dir] + bad)
+    assert exit_info.value.code == 2
