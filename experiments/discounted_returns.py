@@ -48,14 +48,13 @@ def make_episodes(policy, steps: int):
   record = lambda _, episode, nxt: dict(
     reward=jnp.where(episode.alive, nxt.reward, 0.0),
     ended=episode.alive & (nxt.info["termination"] > 0),
-    speed=nxt.metrics["speed"],
+    speed=jnp.where(episode.alive, nxt.metrics["speed"], 0.0),
   )
   rollout = make_rollout(env, act=lambda train_state, state: agent.act(train_state, state.obs, full), record=record)
 
   def drive(train_state, key):
     episode, out = run(rollout.step, train_state, rollout.start(env.reset(key)), length=steps)
-    live = jnp.arange(steps) < episode.steps
-    speed = jnp.sum(jnp.where(live, out["speed"], 0.0)) / jnp.maximum(episode.steps, 1)
+    speed = jnp.sum(out["speed"]) / jnp.maximum(episode.steps, 1)
     return dict(
       reward=out["reward"],
       ret=episode.ret,
