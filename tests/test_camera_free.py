@@ -1,5 +1,5 @@
-"""Tests for the camera-free critic and updates: critic_sensors, update_camera_free, the
-camera-free minibatches of the replay and TrainConfig's checks."""
+"""Tests for the camera-free critic and updates: critic_sensors, free_critic, update_camera_free,
+the camera-free minibatches of the replay and TrainConfig's checks."""
 
 import dataclasses
 
@@ -88,6 +88,46 @@ def test_camera_free_critic_has_no_camera_and_its_update_leaves_the_camera_path_
   assert any(v for k, v in _changed(state.params["actor"], full.params["actor"]).items() if k.startswith("['camera']"))
 
 
+def test_free_critic_serves_the_camera_free_updates_and_the_full_critic_the_full_ones():
+  config = dataclasses.replace(CONFIG, critic_sensors=None, free_critic=True)
+  agent = agents.make_agent(config, ALL)
+  state = jax.jit(agent.init)(jax.random.PRNGKey(1))
+  assert "camera" in state.params["critic"] and "camera" not in state.params["free_critic"]
+  assert set(state.params["free_critic"]) >= set(FREE)
+  free, _ = jax.jit(agent.update_camera_free)(state, _batch(2, sensors=FREE), jax.random.PRNGKey(3))
+  assert _leaves_equal(free.params["critic"], state.params["critic"])  # the full critic untouched
+  assert any(_changed(state.params["free_critic"], free.params["free_critic"]).values())
+  changed = _changed(state.params["actor"], free.params["actor"])
+  assert not any(v for k, v in changed.items() if k.startswith("['camera']"))
+  assert any(v for k, v in changed.items() if k.startswith("['laser']"))
+  full, _ = jax.jit(agent.update)(state, _batch(2, batch=16), jax.random.PRNGKey(4))
+  assert _leaves_equal(full.params["free_critic"], state.params["free_critic"])
+  assert any(_changed(state.params["critic"], full.params["critic"]).values())
+  assert any(v for k, v in _changed(state.params["actor"], full.params["actor"]).items() if k.startswith("['camera']"))
+
+
+def test_free_critic_equals_a_camera_free_agent_on_the_camera_free_update():
+  """The camera-free update with free_critic is the camera-free critic's update, network for network."""
+  one = agents.make_agent(dataclasses.replace(CONFIG, critic_sensors=FREE), ALL)
+  two = agents.make_agent(dataclasses.replace(CONFIG, critic_sensors=None, free_critic=True), ALL)
+  s2 = jax.jit(two.init)(jax.random.PRNGKey(1))
+  rename = lambda d: {"actor": d["actor"], "critic": d["free_critic"]}
+  s1 = dataclasses.replace(
+    s2,
+    params=rename(s2.params),
+    target_params=rename(s2.target_params),
+    opt_state=rename(s2.opt_state),
+    bn_state=rename(s2.bn_state),
+    target_bn_state=rename(s2.target_bn_state),
+  )
+  batch, key = _batch(2, sensors=FREE), jax.random.PRNGKey(3)
+  new1, m1 = jax.jit(one.update_camera_free)(s1, batch, key)
+  new2, m2 = jax.jit(two.update_camera_free)(s2, batch, key)
+  np.testing.assert_allclose(float(m1["critic_loss"]), float(m2["critic_loss"]), rtol=1e-6)
+  for a, b in zip(jax.tree_util.tree_leaves(rename(new2.params)), jax.tree_util.tree_leaves(new1.params)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
 def test_camera_free_updates_draw_only_camera_free_configurations():
   agent = agents.make_agent(dataclasses.replace(CONFIG, aux_weight=0.0), ALL)
   seen = []
@@ -157,6 +197,10 @@ def test_camera_free_minibatch_is_the_full_one_without_the_frames():
     (dict(camera_free_updates=2, critic_sensors=FREE, sd_objective="all"), "camera_free_updates"),
     (dict(camera_free_updates=2, critic_sensors=FREE, camera_free_batch_size=0), "camera_free_batch_size"),
     (dict(critic_sensors=("camera",), sensors=FREE), "critic_sensors"),
+    (dict(free_critic=True), "free_critic"),  # never trained without camera-free updates
+    (dict(free_critic=True, camera_free_updates=2, sensors=FREE), "free_critic"),  # no camera
+    (dict(free_critic=True, camera_free_updates=2, critic_sensors=FREE), "free_critic"),
+    (dict(free_critic=True, camera_free_updates=2, algo="naf"), "free_critic"),
   ],
 )
 def test_train_config_checks_camera_free_updates(overrides, match):
@@ -169,3 +213,6 @@ def test_camera_free_config_round_trips_through_config_json():
   again = config_lib.from_dict(config_lib.to_dict(config))
   assert again == config and again.agent.critic_sensors == FREE
   assert "critic_sensors" not in config_lib.to_dict(presets.resolve("cpu-default"))["agent"]
+  config = presets.resolve("cpu-default", free_critic=True, camera_free_updates=4)
+  assert config_lib.from_dict(config_lib.to_dict(config)) == config
+  assert "free_critic" not in config_lib.to_dict(presets.resolve("cpu-default"))["agent"]

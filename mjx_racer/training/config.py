@@ -74,7 +74,7 @@ class TrainConfig:
   do not use the camera, with configurations drawn from P restricted to those. A camera update
   costs several times a camera-free one, so this is how the camera-less sub-policies get many
   samples per env step. Needs the camera, DDPG with Sensor Dropout and sd_objective 'sampled', and
-  a camera-free agent.critic_sensors; 0 = off."""
+  a camera-free agent.critic_sensors or agent.free_critic; 0 = off."""
   camera_free_batch_size: int = 128
   """Minibatch size of each camera-free update."""
   buffer_capacity: int = 65_536
@@ -122,8 +122,14 @@ class TrainConfig:
   at the speeds of its own (deterministic) policy; False = brake_prob throughout."""
 
   def _check_critic_sensors(self, sensors: tuple) -> None:
-    """agent.critic_sensors within the sensors; camera_free_updates' requirements."""
+    """agent.critic_sensors within the sensors; camera_free_updates' and agent.free_critic's requirements."""
     critic = self.agent.critic_sensors
+    _check(
+      not self.agent.free_critic or (self.camera_free_updates > 0 and "camera" in sensors and len(sensors) > 1),
+      "free_critic",
+      "False unless camera_free_updates > 0 and sensors hold the camera and another sensor",
+      self.agent.free_critic,
+    )
     if critic is not None:
       _check(set(critic) <= set(sensors), "critic_sensors", f"a subset of sensors {sensors}", critic)
     if not self.camera_free_updates:
@@ -133,15 +139,14 @@ class TrainConfig:
       "camera" in sensors
       and agent.algo == "ddpg"
       and agent.dropout == "sensor"
-      and critic is not None
-      and "camera" not in critic
+      and ((critic is not None and "camera" not in critic) or agent.free_critic)
       and agent.sd_objective == "sampled"
     )
     _check(
       needs,
       "camera_free_updates",
-      "0 unless sensors include camera, with algo ddpg, dropout sensor, critic_sensors without camera, "
-      "sd_objective sampled",
+      "0 unless sensors include camera, with algo ddpg, dropout sensor, critic_sensors without camera "
+      "or free_critic, sd_objective sampled",
       self.camera_free_updates,
     )
     free = [s != "camera" for s in sensors]
@@ -312,6 +317,7 @@ _OMITTED_AT_DEFAULT = (
   "agent.fusion",
   "agent.sd_objective",
   "agent.critic_sensors",
+  "agent.free_critic",
   "camera_free_updates",
   "camera_free_batch_size",
 )

@@ -69,6 +69,12 @@ class AgentConfig:
   state: it costs no convolution, and it can learn from minibatches without camera frames
   (TrainConfig.camera_free_updates). The critic is used in training only; the policy keeps
   every sensor."""
+  free_critic: bool = False
+  """DDPG only, beyond the paper: a second critic, on every sensor but the camera, that the
+  camera-free updates (TrainConfig.camera_free_updates) train and that the camera-less
+  sub-policies maximise there; the full updates keep the critic with every sensor
+  (critic_sensors None). The camera's sub-policies thus learn from a critic that sees the camera,
+  and the camera-less ones from many cheap samples per env step. False = one critic."""
   aux_weight: float = 0.0
   """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
   bn_momentum: float = 0.99
@@ -145,6 +151,14 @@ class AgentConfig:
           "critic_sensors is the DDPG critic's own sensor set; it needs algo='ddpg' and critic_dropout=False, "
           f"got algo={self.algo!r}, critic_dropout={self.critic_dropout}"
         )
+    if not isinstance(self.free_critic, bool):
+      raise ValueError(f"free_critic must be True or False, got {self.free_critic!r}")
+    if self.free_critic and (self.algo != "ddpg" or self.dropout != "sensor" or self.critic_sensors is not None):
+      raise ValueError(
+        "free_critic is a second DDPG critic for the camera-free updates; it needs algo='ddpg', "
+        f"dropout='sensor' and critic_sensors None, got algo={self.algo!r}, dropout={self.dropout!r}, "
+        f"critic_sensors={self.critic_sensors}"
+      )
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
     if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
@@ -215,8 +229,9 @@ class Agent:
     act_batch: (train_state, obs, mask) -> (B, 2); batched obs, mask (B, M).
     update: (train_state, batch: replay.Transition, key) -> (train_state, metrics).
     update_camera_free: the same for a minibatch without camera frames: it trains the critic
-      and the sub-policies that do not use the camera; None unless the agent's critic is
-      camera-free (DDPG with Sensor Dropout and critic_sensors without 'camera').
+      (or the free critic) and the sub-policies that do not use the camera; None unless the agent
+      has a camera-free critic (DDPG with Sensor Dropout, and critic_sensors without 'camera' or
+      free_critic).
     q_value: (train_state, obs, action, mask) -> (B,) online Q in eval mode.
     policy_features: (train_state, obs, mask) -> (fused (B, sum K), last hidden (B, H))
       of the policy network (actor / mu) in eval mode.

@@ -39,41 +39,51 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   critic_sensors = sensors if config.critic_sensors is None else spec.check_sensors(config.critic_sensors)
   if not set(critic_sensors) <= set(sensors):
     raise ValueError(f"critic_sensors {critic_sensors} must be a subset of the policy's sensors {sensors}")
-  critic = common.make_net(config, critic_sensors, 1, extra_size=spec.ACTION_SIZE)
-  own_critic = critic_sensors != tuple(sensors)
+  free_sensors = tuple(s for s in sensors if s != "camera")
+  if config.free_critic and (free_sensors == tuple(sensors) or not free_sensors):
+    raise ValueError(f"free_critic needs the camera and another sensor, got sensors {sensors}")
+  critic_sets = {"critic": critic_sensors, **({"free_critic": free_sensors} if config.free_critic else {})}
+  critics = {name: common.make_net(config, s, 1, extra_size=spec.ACTION_SIZE) for name, s in critic_sets.items()}
+  critic = critics["critic"]
   twin = config.twin_critic
-  critic_init = (lambda key: jax.vmap(critic.init)(jax.random.split(key, 2))) if twin else critic.init
-  nets = {"actor": actor, "critic": common.NetInit(critic_init)}
-  lrs = {"actor": config.actor_lr, "critic": config.critic_lr}
+  nets = {"actor": actor}
+  for name, net in critics.items():
+    nets[name] = common.NetInit(
+      (lambda n: lambda key: jax.vmap(n.init)(jax.random.split(key, 2)))(net) if twin else net.init
+    )
+  lrs = {name: config.actor_lr if name == "actor" else config.critic_lr for name in nets}
   num_sensors = len(actor.sensors)
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
-  camera_free = "camera" in sensors and config.dropout == "sensor" and "camera" not in critic_sensors
+  camera_free = (
+    "camera" in sensors and config.dropout == "sensor" and ("camera" not in critic_sensors or config.free_critic)
+  )
   free_probs = sensor_dropout.restrict_probs(probs, [s != "camera" for s in sensors]) if camera_free else None
+  free_name = "free_critic" if config.free_critic else "critic"  # the critic of the camera-free updates
 
-  def critic_mask(mask, key):
-    """(mask, dropout key) of the critic: every sensor of its own set, else common.critic_inputs."""
-    if own_critic:
-      return sensor_dropout.all_on(mask.shape[0], len(critic_sensors)), None
+  def critic_mask(mask, key, name="critic"):
+    """(mask, dropout key) of critic `name`: every sensor of its own set, else common.critic_inputs."""
+    if critic_sets[name] != tuple(sensors):
+      return sensor_dropout.all_on(mask.shape[0], len(critic_sets[name])), None
     return common.critic_inputs(config, mask, key)
 
   def policy(params, bn, obs, mask, train, key=None):
     out, new_bn = actor.apply(params, bn, obs, mask, train, dropout_key=key)
     return jnp.tanh(out), new_bn
 
-  def q_fn(params, bn, obs, action, mask, train, key=None):
-    out, new_bn = critic.apply(params, bn, obs, mask, train, extra=action, dropout_key=key)
+  def q_fn(params, bn, obs, action, mask, train, key=None, name="critic"):
+    out, new_bn = critics[name].apply(params, bn, obs, mask, train, extra=action, dropout_key=key)
     return out[:, 0], new_bn
 
   def first(tree):
     """The first critic's parameters or statistics (the only one without twin_critic)."""
     return jax.tree_util.tree_map(lambda x: x[0], tree) if twin else tree
 
-  def q_all(params, bn, obs, action, mask, train, key=None):
-    """(K, B) values of all K critics (K = 2 with twin_critic, else 1) and their new BN state."""
+  def q_all(params, bn, obs, action, mask, train, key=None, name="critic"):
+    """(K, B) values of critic `name`'s K twins (K = 2 with twin_critic, else 1) and their new BN state."""
     if not twin:
-      q, new_bn = q_fn(params, bn, obs, action, mask, train, key)
+      q, new_bn = q_fn(params, bn, obs, action, mask, train, key, name)
       return q[None], new_bn
-    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key))(params, bn)
+    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key, name))(params, bn)
 
   def target_action(tp, tb, obs, mask, smooth_key):
     """mu~(s'), plus TD3's clipped Gaussian noise when target_noise > 0."""
@@ -83,15 +93,15 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     eps = config.target_noise * jax.random.normal(smooth_key, action.shape, action.dtype)
     return jnp.clip(action + jnp.clip(eps, -config.target_noise_clip, config.target_noise_clip), -1.0, 1.0)
 
-  def critic_loss(critic_params, state, batch: Transition, mask, key, smooth_key=None):
+  def critic_loss(critic_params, state, batch: Transition, mask, key, smooth_key=None, name="critic"):
     tp, tb = state.target_params, state.target_bn_state
     next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
-    c_mask, key = critic_mask(mask, key)
+    c_mask, key = critic_mask(mask, key, name)
     next_q = jnp.min(
-      q_all(tp["critic"], tb["critic"], batch.next_obs, next_a, c_mask, config.target_batch_stats)[0], axis=0
+      q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, config.target_batch_stats, name=name)[0], axis=0
     )
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
-    q, new_bn = q_all(critic_params, state.bn_state["critic"], batch.obs, batch.action, c_mask, True, key)
+    q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, True, key, name)
     loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)
     return loss, (
       new_bn,
@@ -116,21 +126,16 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
     return common.best_config_targets(sub, q, batch.weight, probs)
 
-  def actor_loss(params, state, batch: Transition, mask, key, aux_on: bool = True):
-    """Loss of the actor; the critic's parameters are behind stop_gradient. aux_on=False leaves the
-    auxiliary loss out (a camera-free minibatch cannot score the camera's sub-policies)."""
+  def actor_loss(params, state, batch: Transition, mask, key, aux_on: bool = True, name="critic"):
+    """Loss of the actor against critic `name`, whose parameters are behind stop_gradient. aux_on=False
+    leaves the auxiliary loss out (a camera-free minibatch cannot score the camera's sub-policies)."""
     if config.sd_objective == "all":
       return actor_loss_all(params, state, batch)
     pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
     actions = jnp.tanh(pre)
-    critic_params = jax.lax.stop_gradient(first(params["critic"]))
+    critic_params = jax.lax.stop_gradient(first(params[name]))
     q, _ = q_fn(
-      critic_params,
-      first(state.bn_state["critic"]),
-      batch.obs,
-      actions,
-      critic_mask(mask, None)[0],
-      True,
+      critic_params, first(state.bn_state[name]), batch.obs, actions, critic_mask(mask, None, name)[0], True, name=name
     )
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (
@@ -171,8 +176,9 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       )
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
-  def update(state: common.TrainState, batch: Transition, key: PRNGKey, config_probs=None):
-    """One update; `config_probs` (N,) replaces P for the per-sample configurations."""
+  def update(state: common.TrainState, batch: Transition, key: PRNGKey, config_probs=None, name="critic"):
+    """One update of the actor and critic `name`; `config_probs` (N,) replaces P for the per-sample
+    configurations."""
     key_mask, key_drop = jax.random.split(key)
     key_smooth = None
     if config.target_noise > 0:  # static: the paper's configuration draws no smoothing noise
@@ -183,12 +189,12 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     else:
       mask = sensor_dropout.sample_masks(key_mask, config_probs, batch.reward.shape[0])
     (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-      state.params["critic"], state, batch, mask, key_critic, key_smooth
+      state.params[name], state, batch, mask, key_critic, key_smooth, name
     )
     c_params, c_opt, c_norm = common.adam_step(
-      state.params["critic"],
+      state.params[name],
       c_grads,
-      state.opt_state["critic"],
+      state.opt_state[name],
       config.critic_lr,
       config.grad_clip,
       config.lr_decay_updates,
@@ -196,13 +202,13 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     before = state
     state = dataclasses.replace(
       state,
-      params=dict(state.params, critic=c_params),
-      opt_state=dict(state.opt_state, critic=c_opt),
-      bn_state=dict(state.bn_state, critic=c_bn),
+      params={**state.params, name: c_params},
+      opt_state={**state.opt_state, name: c_opt},
+      bn_state={**state.bn_state, name: c_bn},
     )
     seen = before if config.simultaneous_updates else state  # the critic the actor's gradient uses
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-      seen.params, seen, batch, mask, key_actor, config_probs is None
+      seen.params, seen, batch, mask, key_actor, config_probs is None, name
     )
     a_params, a_opt, a_norm = common.adam_step(
       state.params["actor"],
@@ -245,5 +251,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     config=config,
     sensors=actor.sensors,
     feature_widths=actor.feature_widths,
-    update_camera_free=(lambda state, batch, key: update(state, batch, key, free_probs)) if camera_free else None,
+    update_camera_free=(lambda state, batch, key: update(state, batch, key, free_probs, free_name))
+    if camera_free
+    else None,
   )
