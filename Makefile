@@ -8,14 +8,15 @@ export MUJOCO_GL ?= egl
 
 .PHONY: setup train test wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
 
-# --no-compile: pip byte-compiles every module of the dependencies otherwise (64 -> 39 s of CPU for
-# this install on the 2-core machine); Python writes the .pyc of those a command imports, once, so
-# PYTHONDONTWRITEBYTECODE is not passed on (with it, every process would compile them again).
+# uv installs the dependencies (resolved as pip does, from the same pyproject.toml) in about half
+# pip's time on the 2-core machine, and writes no .pyc for them: Python writes those of the modules
+# a command imports, once, so PYTHONDONTWRITEBYTECODE is not passed on (with it, every process would
+# compile them again).
 unexport PYTHONDONTWRITEBYTECODE
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet --no-compile -e ".[dev]"
+	$(BIN)/pip install --quiet uv
+	$(BIN)/uv pip install --quiet --python $(BIN)/python -e ".[dev]"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -48,23 +48,31 @@ CHUNK = 800  # env steps per chunk of the smoke preset (100 steps x 8 envs); war
 TIMING = ("wall_time_s", "steps_per_s")
 RTOL = 1e-4
 
-TRAIN = r"""
-import dataclasses, os, signal, sys
-from mjx_racer import cli
+SETUP = r"""
+import dataclasses, signal
 from mjx_racer.training import loop, presets
-# the smoke preset with a metrics row after every chunk and no evaluation episode (its compile is slow)
-presets.PRESETS["smoke"] = dataclasses.replace(presets.SMOKE, log_every=800, eval_every=0)
-stop = int(os.environ.get("CTRL_C_AFTER_CHUNK", 0))  # as if Ctrl-C came then: checkpoint and exit 130
-if stop:
-  run = loop.run
-  loop.run = lambda *a, **kw: run(*a, on_chunk=lambda c: c == stop and signal.raise_signal(signal.SIGINT), **kw)
+SMOKE, RUN = presets.PRESETS["smoke"], loop.run
+def configure(stop, rows=True):
+  # the smoke preset with a metrics row per chunk and no evaluation episode (its compile is slow)
+  # when rows, else as shipped; as if Ctrl-C came after chunk `stop` (checkpoint, exit 130), 0 = never
+  presets.PRESETS["smoke"] = dataclasses.replace(SMOKE, log_every=800, eval_every=0) if rows else SMOKE
+  hook = lambda c: c == stop and signal.raise_signal(signal.SIGINT)
+  loop.run = (lambda *a, **kw: RUN(*a, on_chunk=hook, **kw)) if stop > 0 else RUN
+"""
+TRAIN = (
+  SETUP
+  + r"""
+import os, sys
+from mjx_racer import cli
+configure(int(os.environ.get("CTRL_C_AFTER_CHUNK", 0)))
 sys.exit(cli.main(["train"] + sys.argv[1:]))
 """
-WORKER = r"""
-import dataclasses, json, os, signal, sys, traceback
+)
+WORKER = (
+  SETUP
+  + r"""
+import json, os, sys, traceback
 from mjx_racer import cli
-from mjx_racer.training import loop, presets
-run, smoke = loop.run, presets.PRESETS["smoke"]
 for line in sys.stdin:  # a job a line: {"log", "argv", "stop"} or {"log", "argv", "script"}
   job = json.loads(line)
   sys.stdout.flush(), sys.stderr.flush()
@@ -73,15 +81,12 @@ for line in sys.stdin:  # a job a line: {"log", "argv", "stop"} or {"log", "argv
     os.dup2(out.fileno(), 1), os.dup2(err.fileno(), 2)  # everything the job writes, C++ included
     try:
       if "script" in job:
-        presets.PRESETS["smoke"], loop.run, sys.argv = smoke, run, ["-c"] + job["argv"]
+        configure(0, rows=False)
+        sys.argv = ["-c"] + job["argv"]
         exec(compile(job["script"], "<script>", "exec"), {"__name__": "__main__"})
         code = 0
-      else:
-        # TRAIN's smoke preset and Ctrl-C after chunk job["stop"] (0: none)
-        presets.PRESETS["smoke"] = dataclasses.replace(smoke, log_every=800, eval_every=0) if job["stop"] >= 0 else smoke
-        stop = job["stop"]
-        hook = lambda c, stop=stop: c == stop and signal.raise_signal(signal.SIGINT)
-        loop.run = (lambda *a, **kw: run(*a, on_chunk=hook, **kw)) if stop > 0 else run
+      else:  # TRAIN's setup; stop -1: the smoke preset as shipped
+        configure(job["stop"], rows=job["stop"] >= 0)
         code = cli.main(job["argv"])
     except SystemExit as e:
       code = e.code if isinstance(e.code, int) else 1
@@ -95,6 +100,7 @@ for line in sys.stdin:  # a job a line: {"log", "argv", "stop"} or {"log", "argv
     f.write(str(code))
   os.replace(job["log"] + ".tmp", job["log"] + ".status")
 """
+)
 SMOKE = ["--config", "smoke", "--track", "tiny", "--sensors", "physical"]
 
 LAYOUT = r"""
