@@ -8,8 +8,8 @@ export MUJOCO_GL ?= egl
 
 .PHONY: setup train test wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
 
-# uv installs the dependencies (the same versions pip resolves from pyproject.toml) in about half
-# pip's time on the 2-core machine (42 s against 87 s, measured side by side); where uv cannot be
+# uv installs the dependencies (the same versions pip resolves from pyproject.toml) in a quarter of
+# pip's time (22 s against 92 s for a fresh `make setup` on an idle 2-core machine); where uv cannot be
 # installed or reach the index, pip does it (--no-compile). Neither writes .pyc files for them:
 # Python writes those of the modules a command imports, once, so PYTHONDONTWRITEBYTECODE is not
 # passed on (with it, every process would compile them again).
