@@ -46,18 +46,19 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   critics = {name: common.make_net(config, s, 1, extra_size=spec.ACTION_SIZE) for name, s in critic_sets.items()}
   critic = critics["critic"]
   twin = config.twin_critic
-  nets = {"actor": actor}
-  for name, net in critics.items():
-    nets[name] = common.NetInit(
-      (lambda n: lambda key: jax.vmap(n.init)(jax.random.split(key, 2)))(net) if twin else net.init
-    )
+
+  def critic_init(net):
+    """init(key) of one critic, or of its two twins stacked on a leading axis."""
+    return (lambda key: jax.vmap(net.init)(jax.random.split(key, 2))) if twin else net.init
+
+  nets = {"actor": actor, **{name: common.NetInit(critic_init(net)) for name, net in critics.items()}}
   lrs = {name: config.actor_lr if name == "actor" else config.critic_lr for name in nets}
   num_sensors = len(actor.sensors)
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
   camera_free = (
     "camera" in sensors and config.dropout == "sensor" and ("camera" not in critic_sensors or config.free_critic)
   )
-  free_probs = sensor_dropout.restrict_probs(probs, [s != "camera" for s in sensors]) if camera_free else None
+  free_probs = sensor_dropout.restrict_probs(probs, [s in free_sensors for s in sensors]) if camera_free else None
   free_name = "free_critic" if config.free_critic else "critic"  # the critic of the camera-free updates
 
   def critic_mask(mask, key, name="critic"):
