@@ -146,7 +146,8 @@ def _sub_policy_fn(agent, agent_config, sensors):
 
 
 def _block_grad_fn(agent, agent_config, sensors):
-  net = agent_common.make_net(agent_config, sensors, spec.ACTION_SIZE)
+  split_on = "camera" if getattr(agent_config, "split_trunk", False) else None
+  net = agent_common.make_net(agent_config, sensors, spec.ACTION_SIZE, split_on=split_on)
   splits = np.cumsum(net.feature_widths)[:-1]
 
   def block_gradient_norms(ts, obs):
@@ -155,7 +156,7 @@ def _block_grad_fn(agent, agent_config, sensors):
     params = ts.params[POLICY_PARAMS[agent_config.algo]]
 
     def mu(f):  # (sum K,) -> (2,)
-      return jnp.tanh(net.trunk(params, f[None])[0][0])
+      return jnp.tanh(net.trunk(params, f[None], mask=sensor_dropout.all_on(1, len(sensors)))[0][0])
 
     jac = jax.vmap(jax.jacrev(mu))(fused)  # (B, 2, sum K)
     blocks = jnp.split(jac, splits, axis=-1)

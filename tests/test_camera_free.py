@@ -1,5 +1,5 @@
-"""Tests for the camera-free critic and updates: critic_sensors, free_critic, update_camera_free,
-the camera-free minibatches of the replay and TrainConfig's checks."""
+"""Tests for the camera-free critic and updates: critic_sensors, free_critic, split_trunk,
+update_camera_free, the camera-free minibatches of the replay and TrainConfig's checks."""
 
 import dataclasses
 
@@ -189,6 +189,54 @@ def test_camera_free_minibatch_is_the_full_one_without_the_frames():
   np.testing.assert_array_equal(free.reward, full.reward)
 
 
+def test_a_split_network_runs_each_sample_through_its_group_trunk():
+  """split_on='camera': rows with the camera get the 'on' trunk, the others the 'off' one, each
+  equal to an unsplit network holding that trunk; trunk needs the mask."""
+  split = networks.make_network(ALL, 2, hidden=16, head_init_scale=1.0, split_on="camera")
+  plain = networks.make_network(ALL, 2, hidden=16, head_init_scale=1.0)
+  params, bn = split.init(jax.random.PRNGKey(0))
+  assert set(params["off"]) == {"fc0", "fc1", "head"}
+  on_params = {k: v for k, v in params.items() if k != "off"}
+  off_params = {**on_params, **params["off"]}
+  mask = np.asarray(sensor_dropout.sample_masks(jax.random.PRNGKey(1), sensor_dropout.config_probs(3), 32))
+  assert mask[:, 2].any() and not mask[:, 2].all()
+  obs = _obs(0, 32)
+  out, _ = split.apply(params, bn, obs, mask, False)
+  want_on, _ = plain.apply(on_params, bn, obs, mask, False)
+  want_off, _ = plain.apply(off_params, bn, obs, mask, False)
+  want = np.where(mask[:, 2:3], np.asarray(want_on), np.asarray(want_off))
+  np.testing.assert_allclose(np.asarray(out), want, rtol=1e-6, atol=1e-6)
+  assert not np.allclose(np.asarray(want_on), np.asarray(want_off))  # two different trunks
+  with pytest.raises(ValueError, match="needs the mask"):
+    split.trunk(params, np.zeros((1, sum(split.feature_widths)), np.float32))
+  with pytest.raises(ValueError, match="split_on"):
+    networks.make_network(FREE, 2, split_on="camera")
+
+
+def test_split_trunk_keeps_the_camera_trunk_out_of_the_camera_free_updates():
+  config = dataclasses.replace(CONFIG, critic_sensors=None, free_critic=True, split_trunk=True)
+  agent = agents.make_agent(config, ALL)
+  state = jax.jit(agent.init)(jax.random.PRNGKey(1))
+  free, _ = jax.jit(agent.update_camera_free)(state, _batch(2, sensors=FREE), jax.random.PRNGKey(3))
+  changed = _changed(state.params["actor"], free.params["actor"])
+  trunk = ("['fc0']", "['fc1']", "['head']", "['camera']")
+  assert not any(v for k, v in changed.items() if k.startswith(trunk))  # the camera group's trunk untouched
+  assert any(v for k, v in changed.items() if k.startswith("['off']"))
+  assert any(v for k, v in changed.items() if k.startswith("['laser']"))
+  full, _ = jax.jit(agent.update)(state, _batch(2, batch=16), jax.random.PRNGKey(4))
+  changed = _changed(state.params["actor"], full.params["actor"])
+  assert any(v for k, v in changed.items() if k.startswith("['fc0']"))
+  # the sub-policies' outputs come from their own trunk: camera-less rows ignore the 'on' trunk
+  no_camera = sensor_dropout.all_on(4, 3).at[:, 2].set(False)
+  obs = _obs(5, 4)
+  moved = dataclasses.replace(
+    state, params={**state.params, "actor": {**state.params["actor"], "head": free.params["actor"]["off"]["head"]}}
+  )
+  np.testing.assert_array_equal(
+    np.asarray(agent.act_batch(state, obs, no_camera)), np.asarray(agent.act_batch(moved, obs, no_camera))
+  )
+
+
 @pytest.mark.parametrize(
   "overrides, match",
   [
@@ -201,6 +249,9 @@ def test_camera_free_minibatch_is_the_full_one_without_the_frames():
     (dict(free_critic=True, camera_free_updates=2, sensors=FREE), "free_critic"),  # no camera
     (dict(free_critic=True, camera_free_updates=2, critic_sensors=FREE), "free_critic"),
     (dict(free_critic=True, camera_free_updates=2, algo="naf"), "free_critic"),
+    (dict(split_trunk=True, sensors=FREE), "split_trunk"),  # no camera to split on
+    (dict(split_trunk=True, algo="naf"), "split_trunk"),
+    (dict(split_trunk=True, dropout="none"), "split_trunk"),
   ],
 )
 def test_train_config_checks_camera_free_updates(overrides, match):
@@ -216,3 +267,6 @@ def test_camera_free_config_round_trips_through_config_json():
   config = presets.resolve("cpu-default", free_critic=True, camera_free_updates=4)
   assert config_lib.from_dict(config_lib.to_dict(config)) == config
   assert "free_critic" not in config_lib.to_dict(presets.resolve("cpu-default"))["agent"]
+  config = presets.resolve("cpu-default", split_trunk=True)
+  assert config_lib.from_dict(config_lib.to_dict(config)) == config
+  assert "split_trunk" not in config_lib.to_dict(presets.resolve("cpu-default"))["agent"]

@@ -61,7 +61,8 @@ class Network:
     extract: (params, bn_state, obs, train) -> (features dict of (B, K_i), new_bn_state); a
       sensor missing from obs gets zero features (what dropping it gives) and keeps its statistics.
     fuse: (features, mask, dropout_key=None) -> fused state (B, sum K_i).
-    trunk: (params, fused, extra=None) -> (out (B, head_size), last hidden (B, hidden)).
+    trunk: (params, fused, extra=None, mask=None) -> (out (B, head_size), last hidden (B, hidden));
+      a network split on a sensor needs the mask (B, M).
     sensors: the sensor names, canonical order.
     feature_widths: K_i per sensor (Python ints).
     head_size: output width.
@@ -94,12 +95,13 @@ def feature_width(sensor: str) -> int:
 
 
 def _param_specs(
-  sensors, convs, n_fused: int, n_extra: int, hidden: int, head_size: int, head_init_scale: float
+  sensors, convs, n_fused: int, n_extra: int, hidden: int, head_size: int, head_init_scale: float, split: bool
 ) -> list:
   """Static list of (path, shape, uniform bound) for every random weight.
 
   Convolutions use He-uniform bounds sqrt(6 / fan_in); dense layers the DDPG
   U(-1/sqrt(fan_in), 1/sqrt(fan_in)); the head U(-head_init_scale, head_init_scale).
+  With `split`, a second trunk follows under "off".
   """
   specs = []
   for s in sensors:
@@ -110,9 +112,12 @@ def _param_specs(
       fan_in = kernel**ndim * in_channels
       specs.append(((s, f"conv{i}", "w"), (kernel,) * ndim + (in_channels, filters), np.sqrt(6.0 / fan_in)))
       in_channels = filters
-  for name, n_in, n_out in (("fc0", n_fused, hidden), ("fc1", hidden + n_extra, hidden)):
-    specs += [((name, "w"), (n_in, n_out), 1 / np.sqrt(n_in)), ((name, "b"), (n_out,), 1 / np.sqrt(n_in))]
-  specs += [(("head", "w"), (hidden, head_size), head_init_scale), (("head", "b"), (head_size,), head_init_scale)]
+  for prefix in ((), ("off",)) if split else ((),):
+    for name, n_in, n_out in (("fc0", n_fused, hidden), ("fc1", hidden + n_extra, hidden)):
+      bound = 1 / np.sqrt(n_in)
+      specs += [(prefix + (name, "w"), (n_in, n_out), bound), (prefix + (name, "b"), (n_out,), bound)]
+    specs += [(prefix + ("head", "w"), (hidden, head_size), head_init_scale)]
+    specs += [(prefix + ("head", "b"), (head_size,), head_init_scale)]
   return specs
 
 
@@ -257,6 +262,7 @@ def make_network(
   head_init_scale: float = 3e-3,
   stack: int = spec.STACK,
   fusion: str = "paper",
+  split_on: str | None = None,
 ) -> Network:
   """Builds a multimodal network.
 
@@ -272,6 +278,10 @@ def make_network(
     head_init_scale: head weights start in U(-scale, scale).
     stack: frames per stacked sensor (input channels of the extractors).
     fusion: "paper" or "balanced" (module docstring; sensor_dropout.block_scales).
+    split_on: None, or a sensor of `sensors`: two trunks, one (params "fc0", "fc1", "head") for the
+      samples whose mask has that sensor on, one (params["off"]) for those without it; `trunk`
+      then needs the mask. The configurations with and without it then share only the feature
+      extractors.
 
   Returns:
     Network.
@@ -283,11 +293,15 @@ def make_network(
     raise ValueError(f"bn_momentum must be in [0, 1), got {bn_momentum}")
   if fusion not in sensor_dropout.FUSIONS:
     raise ValueError(f"fusion must be one of {sensor_dropout.FUSIONS}, got {fusion!r}")
+  if split_on is not None and split_on not in sensors:
+    raise ValueError(f"split_on must be one of the sensors {sensors} or None, got {split_on!r}")
   normalise_physical = fusion == "balanced"
   widths = tuple(feature_width(s) for s in sensors)
   convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
 
-  specs = _param_specs(sensors, convs, sum(widths), extra_size, hidden, head_size, head_init_scale)
+  specs = _param_specs(
+    sensors, convs, sum(widths), extra_size, hidden, head_size, head_init_scale, split_on is not None
+  )
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
     params, bn_state = _bn_init(sensors, convs, normalise_physical)
@@ -323,16 +337,25 @@ def make_network(
       fused = jnp.where(keep, fused / (1.0 - dropout_rate), 0.0)
     return fused
 
-  def trunk(params: Params, fused: jax.Array, extra: jax.Array | None = None):
+  def dense(params: Params, fused: jax.Array, extra: jax.Array | None):
     x = jax.nn.relu(fused @ params["fc0"]["w"] + params["fc0"]["b"])
     if extra is not None:  # the action joins after the first layer, beside 200 units, not 574 features
       x = jnp.concatenate([x, extra], axis=-1)  # (B, hidden + E)
     last = jax.nn.relu(x @ params["fc1"]["w"] + params["fc1"]["b"])
     return last @ params["head"]["w"] + params["head"]["b"], last
 
+  def trunk(params: Params, fused: jax.Array, extra: jax.Array | None = None, mask: jax.Array | None = None):
+    if split_on is None:
+      return dense(params, fused, extra)
+    if mask is None:
+      raise ValueError(f"a network split on {split_on!r} needs the mask to choose each sample's trunk")
+    on = mask[:, sensors.index(split_on), None] > 0  # (B, 1)
+    (out_on, last_on), (out_off, last_off) = dense(params, fused, extra), dense(params["off"], fused, extra)
+    return jnp.where(on, out_on, out_off), jnp.where(on, last_on, last_off)
+
   def apply(params, bn_state, obs, mask, train, *, extra=None, dropout_key=None):
     features, new_state = extract(params, bn_state, obs, train)
-    out, _ = trunk(params, fuse(features, mask, dropout_key), extra)
+    out, _ = trunk(params, fuse(features, mask, dropout_key), extra, mask)
     return out, new_state
 
   return Network(

@@ -122,13 +122,20 @@ class TrainConfig:
   at the speeds of its own (deterministic) policy; False = brake_prob throughout."""
 
   def _check_critic_sensors(self, sensors: tuple) -> None:
-    """agent.critic_sensors within the sensors; camera_free_updates' and agent.free_critic's requirements."""
+    """agent.critic_sensors within the sensors; camera_free_updates', agent.free_critic's and
+    agent.split_trunk's requirements."""
     critic = self.agent.critic_sensors
     _check(
       not self.agent.free_critic or (self.camera_free_updates > 0 and "camera" in sensors and len(sensors) > 1),
       "free_critic",
       "False unless camera_free_updates > 0 and sensors hold the camera and another sensor",
       self.agent.free_critic,
+    )
+    _check(
+      not self.agent.split_trunk or ("camera" in sensors and len(sensors) > 1),
+      "split_trunk",
+      "False unless sensors hold the camera and another sensor",
+      self.agent.split_trunk,
     )
     if critic is not None:
       _check(set(critic) <= set(sensors), "critic_sensors", f"a subset of sensors {sensors}", critic)
@@ -318,6 +325,7 @@ _OMITTED_AT_DEFAULT = (
   "agent.sd_objective",
   "agent.critic_sensors",
   "agent.free_critic",
+  "agent.split_trunk",
   "camera_free_updates",
   "camera_free_batch_size",
 )

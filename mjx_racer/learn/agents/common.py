@@ -75,6 +75,12 @@ class AgentConfig:
   sub-policies maximise there; the full updates keep the critic with every sensor
   (critic_sensors None). The camera's sub-policies thus learn from a critic that sees the camera,
   and the camera-less ones from many cheap samples per env step. False = one critic."""
+  split_trunk: bool = False
+  """DDPG with dropout='sensor' and the camera, beyond the paper: the actor keeps one feature
+  extractor per sensor but two trunks (networks.make_network's split_on='camera'), one for the
+  configurations with the camera and one for those without, so that the updates of one group
+  (above all the camera-free updates' many samples) do not move the other's fully connected
+  layers. False = one trunk, as in the paper."""
   aux_weight: float = 0.0
   """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
   bn_momentum: float = 0.99
@@ -158,6 +164,13 @@ class AgentConfig:
         "free_critic is a second DDPG critic for the camera-free updates; it needs algo='ddpg', "
         f"dropout='sensor' and critic_sensors None, got algo={self.algo!r}, dropout={self.dropout!r}, "
         f"critic_sensors={self.critic_sensors}"
+      )
+    if not isinstance(self.split_trunk, bool):
+      raise ValueError(f"split_trunk must be True or False, got {self.split_trunk!r}")
+    if self.split_trunk and (self.algo != "ddpg" or self.dropout != "sensor"):
+      raise ValueError(
+        f"split_trunk splits a DDPG actor by the camera's mask; it needs algo='ddpg' and dropout='sensor', "
+        f"got algo={self.algo!r}, dropout={self.dropout!r}"
       )
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
@@ -261,8 +274,8 @@ class NetInit:
   init: Callable
 
 
-def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0):
-  """A networks.Network with the config's sizes, BN momentum and dropout rate."""
+def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, split_on=None):
+  """A networks.Network with the config's sizes, BN momentum and dropout rate (split_on: networks.make_network's)."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
   return networks.make_network(
     sensors,
@@ -273,6 +286,7 @@ def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0):
     rate,
     config.head_init_scale,
     fusion=config.fusion,
+    split_on=split_on,
   )
 
 

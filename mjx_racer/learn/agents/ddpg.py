@@ -35,7 +35,7 @@ from mjx_racer.types import PRNGKey
 
 def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a DDPG agent (config must be validated)."""
-  actor = common.make_net(config, sensors, spec.ACTION_SIZE)
+  actor = common.make_net(config, sensors, spec.ACTION_SIZE, split_on="camera" if config.split_trunk else None)
   critic_sensors = sensors if config.critic_sensors is None else spec.check_sensors(config.critic_sensors)
   if not set(critic_sensors) <= set(sensors):
     raise ValueError(f"critic_sensors {critic_sensors} must be a subset of the policy's sensors {sensors}")
@@ -118,7 +118,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     tp, tb = state.target_params, state.target_bn_state
     b = batch.reward.shape[0]
     feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
-    sub = jax.vmap(lambda m: jnp.tanh(actor.trunk(tp["actor"], actor.fuse(feats, m))[0]))(
+    sub = jax.vmap(lambda m: jnp.tanh(actor.trunk(tp["actor"], actor.fuse(feats, m), mask=m)[0]))(
       common.all_config_masks(num_sensors, b)
     )  # (N, B, A)
     q_params = first(tp["critic"])
@@ -153,7 +153,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     b = batch.reward.shape[0]
     feats, new_bn = actor.extract(params["actor"], state.bn_state["actor"], batch.obs, True)
     masks = common.all_config_masks(num_sensors, b)  # (N, B, M)
-    pre = jax.vmap(lambda m: actor.trunk(params["actor"], actor.fuse(feats, m))[0])(masks)  # (N, B, A)
+    pre = jax.vmap(lambda m: actor.trunk(params["actor"], actor.fuse(feats, m), mask=m)[0])(masks)  # (N, B, A)
     actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(first(params["critic"]))
     cfeats, _ = critic.extract(critic_params, first(state.bn_state["critic"]), batch.obs, True)
@@ -239,7 +239,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def policy_features(state: common.TrainState, obs, mask):
     feats, _ = actor.extract(state.params["actor"], state.bn_state["actor"], obs, False)
     fused = actor.fuse(feats, mask)
-    return fused, actor.trunk(state.params["actor"], fused)[1]
+    return fused, actor.trunk(state.params["actor"], fused, mask=mask)[1]
 
   return common.Agent(
     init=lambda key: common.init_train_state(key, nets, lrs),

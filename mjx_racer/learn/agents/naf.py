@@ -74,7 +74,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     b = batch.reward.shape[0]
     full = sensor_dropout.all_on(b, num_sensors)
     feats, _ = mu_net.extract(tp["mu"], tb["mu"], batch.obs, False)
-    sub = jax.vmap(lambda m: jnp.tanh(mu_net.trunk(tp["mu"], mu_net.fuse(feats, m))[0]))(
+    sub = jax.vmap(lambda m: jnp.tanh(mu_net.trunk(tp["mu"], mu_net.fuse(feats, m), mask=m)[0]))(
       common.all_config_masks(num_sensors, b)
     )  # (N, B, A)
     mu_full, _ = policy(tp["mu"], tb["mu"], batch.obs, full, False)
@@ -135,7 +135,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def policy_features(state: common.TrainState, obs, mask):
     feats, _ = mu_net.extract(state.params["mu"], state.bn_state["mu"], obs, False)
     fused = mu_net.fuse(feats, mask)
-    return fused, mu_net.trunk(state.params["mu"], fused)[1]
+    return fused, mu_net.trunk(state.params["mu"], fused, mask=mask)[1]
 
   def value_terms(state: common.TrainState, obs, mask):
     """(V (B,), L (B, A, A), mu (B, A)) of the online networks in eval mode."""
