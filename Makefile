@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
+.PHONY: setup train test test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
 
 # uv installs the dependencies (the same versions pip resolves from pyproject.toml) in a quarter of
 # pip's time (22 s against 92 s for a fresh `make setup` on an idle 2-core machine); where uv cannot be
@@ -32,6 +32,20 @@ train: $(STAMP)
 TEST_WORKERS ?= 2
 test: $(STAMP) lint
 	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder)
+
+# Stable-Baselines3 and sbx for real (tests/test_sb3.py, skipped by `make test`): a venv of its own with
+# the sb3 extra, whose torch (the build PyPI serves, with CUDA) makes it about 6.4 GB; not run by CI
+# (docs/sb3.md). The import check first, so that the target cannot pass by skipping the tests.
+SB3_VENV := .venv-sb3
+$(SB3_VENV)/.installed: pyproject.toml
+	$(PY) -m venv $(SB3_VENV)
+	($(SB3_VENV)/bin/pip install --quiet uv && $(SB3_VENV)/bin/uv pip install --quiet --python $(SB3_VENV)/bin/python -e ".[dev,sb3]") \
+	  || $(SB3_VENV)/bin/pip install --quiet --no-compile -e ".[dev,sb3]"
+	touch $@
+
+test-sb3: $(SB3_VENV)/.installed
+	$(SB3_VENV)/bin/python -c "import stable_baselines3, sbx"
+	$(SB3_VENV)/bin/python -m pytest tests/test_sb3.py
 
 # The package as a user installs it (.ci/wheel_test.sh): the wheel in a fresh venv, run from a folder
 # outside the clone (track show, the API, a tiny train and eval). CI runs it after `make test`.

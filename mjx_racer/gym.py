@@ -16,6 +16,13 @@ laps, lap_time, off_track, ...), one (num_envs,) array each with its `_name`
 mask; wrap with `gymnasium.wrappers.vector.RecordEpisodeStatistics` for
 returns and lengths.
 
+Layouts (`layout=`): "stacked" (default) keeps the env's arrays, laser (4, 19) and camera
+(4, H, W, 3), frames first; "flat" gives the laser as one vector (76,) and the camera as one
+image (H, W, 12), the 4 frames' RGB as 12 channels (frame-major, as the networks stack them);
+"flat-chw" the camera channels first, (12, H, W). The flat layouts are what Stable-Baselines3
+expects: its `check_env` then gives no warning, and its `MultiInputPolicy` reads the camera with a
+CNN and the rest with an MLP (`mjx_racer.sb3`).
+
 Seeding: `reset(seed=s)` gives sub-environment i the JAX key `PRNGKey(s + i)`,
 like Gymnasium's SyncVectorEnv, so it matches `make_env(...).reset(seed=s + i)`.
 Every later episode of sub-environment i, by `reset()` or by autoreset, takes
@@ -46,6 +53,8 @@ from mjx_racer.sim.spec import ACTION_SIZE, SENSORS
 from mjx_racer.types import PRNGKey
 
 SEED_LIMIT = 2**32  # JAX's PRNGKey takes a uint32 seed here
+LAYOUTS = ("stacked", "flat", "flat-chw")
+"""Observation layouts of the adapters (module docstring)."""
 
 
 @jax.tree_util.register_dataclass
@@ -126,6 +135,44 @@ def observation_space(env: Env) -> spaces.Dict:
   )
 
 
+def check_layout(layout) -> str:
+  """layout if it is one of LAYOUTS, else ValueError."""
+  if layout not in LAYOUTS:
+    raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+  return layout
+
+
+def layout_space(space: spaces.Dict, layout: str) -> spaces.Dict:
+  """The Dict space of one observation in `layout` (see layout_obs)."""
+  if layout == "stacked":
+    return space
+  boxes = dict(space.spaces)
+  if "laser" in boxes:
+    box = boxes["laser"]
+    boxes["laser"] = spaces.Box(0.0, float(box.high.max()), (int(np.prod(box.shape)),), box.dtype)
+  if "camera" in boxes:
+    frames, h, w, rgb = boxes["camera"].shape
+    shape = (frames * rgb, h, w) if layout == "flat-chw" else (h, w, frames * rgb)
+    boxes["camera"] = spaces.Box(0, 255, shape, np.uint8)
+  return spaces.Dict(boxes)
+
+
+def layout_obs(obs: Dict[str, np.ndarray], layout: str) -> Dict[str, np.ndarray]:
+  """Batched observations (N, ...) in `layout`: the laser (N, 4 * 19), the camera (N, H, W, 4 * 3)
+  or (N, 4 * 3, H, W), channel f * 3 + c holding colour c of frame f; "stacked" leaves them."""
+  if layout == "stacked":
+    return obs
+  out = dict(obs)
+  if "laser" in out:
+    out["laser"] = out["laser"].reshape(len(out["laser"]), -1)
+  if "camera" in out:
+    n, frames, h, w, rgb = out["camera"].shape
+    order = (0, 1, 4, 2, 3) if layout == "flat-chw" else (0, 2, 3, 1, 4)
+    image = out["camera"].transpose(order)
+    out["camera"] = image.reshape((n, frames * rgb, h, w) if layout == "flat-chw" else (n, h, w, frames * rgb))
+  return out
+
+
 def action_space() -> spaces.Box:
   """[steer, accel] in [-1, 1]^2, float32."""
   return spaces.Box(-1.0, 1.0, (ACTION_SIZE,), np.float32)
@@ -134,12 +181,19 @@ def action_space() -> spaces.Box:
 class RacerVectorEnv(VectorEnv):
   """`num_envs` cars of one brax env (e.g. `mjx_racer.make_env(...)`), batched on the device."""
 
-  def __init__(self, env: Env, num_envs: int, autoreset_mode: Union[str, AutoresetMode] = AutoresetMode.NEXT_STEP):
+  def __init__(
+    self,
+    env: Env,
+    num_envs: int,
+    autoreset_mode: Union[str, AutoresetMode] = AutoresetMode.NEXT_STEP,
+    layout: str = "stacked",
+  ):
     self.num_envs = check_num_envs(num_envs)
     self.autoreset_mode = check_autoreset_mode(autoreset_mode)
+    self.layout = check_layout(layout)
     self.metadata = {"render_modes": [], "autoreset_mode": self.autoreset_mode}
     self.env = env
-    self.single_observation_space = observation_space(env)
+    self.single_observation_space = layout_space(observation_space(env), self.layout)
     self.single_action_space = action_space()
     self.observation_space = batch_space(self.single_observation_space, self.num_envs)
     self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -168,7 +222,7 @@ class RacerVectorEnv(VectorEnv):
     self._batch = batch
     self._ended = self._ended & ~mask if mask is not None else np.zeros(self.num_envs, bool)
     host = jax.device_get(out)
-    return _copy_obs(host.obs), metric_info(host.metrics)
+    return self._obs(host.obs), metric_info(host.metrics)
 
   def step(self, actions) -> Tuple[Dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, Dict[str, Any]]:
     """Steps every car; actions (num_envs, 2). Returns obs, rewards, terminations, truncations, info."""
@@ -179,16 +233,20 @@ class RacerVectorEnv(VectorEnv):
       fresh, _ = self._fns.reset(self._batch.keys)
       batch, out = self._fns.select(self._ended, fresh, batch)
     host = jax.device_get(out)
-    obs, info = _copy_obs(host.obs), metric_info(host.metrics)
+    obs, info = self._obs(host.obs), metric_info(host.metrics)
     ended = host.terminated | host.truncated
     if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
       fresh, _ = self._fns.reset(batch.keys)
       batch, out_reset = self._fns.select(ended, fresh, batch)
       host_reset = jax.device_get(out_reset)
-      obs, info = _copy_obs(host_reset.obs), metric_info(host_reset.metrics)
-      info.update(final_info(obs=_copy_obs(host.obs), metrics=host.metrics, ended=ended))
+      final = obs
+      obs, info = self._obs(host_reset.obs), metric_info(host_reset.metrics)
+      info.update(final_info(obs=final, metrics=host.metrics, ended=ended))
     self._batch, self._ended = batch, ended
     return (obs, np.asarray(host.reward, np.float64), np.array(host.terminated), np.array(host.truncated), info)
+
+  def _obs(self, obs) -> Dict[str, np.ndarray]:
+    return _copy_obs(layout_obs(obs, self.layout))
 
   def _start_keys(self, seed) -> PRNGKey:
     if seed is None and self._batch is not None:
@@ -217,8 +275,8 @@ class RacerGymEnv(gymnasium.Env):
 
   metadata = {"render_modes": []}
 
-  def __init__(self, env: Env):
-    self._vector = RacerVectorEnv(env, 1, AutoresetMode.DISABLED)
+  def __init__(self, env: Env, layout: str = "stacked"):
+    self._vector = RacerVectorEnv(env, 1, AutoresetMode.DISABLED, layout)
     self.env = env
     self.observation_space = self._vector.single_observation_space
     self.action_space = self._vector.single_action_space
@@ -322,6 +380,7 @@ def make_vector_env(
   num_envs: int = 1,
   *,
   autoreset_mode: Union[str, AutoresetMode] = AutoresetMode.NEXT_STEP,
+  layout: str = "stacked",
   **env_options,
 ) -> RacerVectorEnv:
   """Builds a Gymnasium vector env of `num_envs` cars.
@@ -331,15 +390,17 @@ def make_vector_env(
     sensors: any non-empty subset of ("physical", "laser", "camera"): the Dict space's keys.
     num_envs: sub-environments, an int >= 1.
     autoreset_mode: a gymnasium.vector.AutoresetMode (or its value); NEXT_STEP by default.
+    layout: one of LAYOUTS (module docstring); "stacked" by default.
     **env_options: fields of mjx_racer.EnvConfig (max_steps, random_start, image_size, ...).
   Returns:
     A gymnasium.vector.VectorEnv; observations are dicts of (num_envs, ...) NumPy arrays.
   """
   num_envs = check_num_envs(num_envs)
   mode = check_autoreset_mode(autoreset_mode)
-  return RacerVectorEnv(make_brax_env(track, sensors, **env_options), num_envs, mode)
+  layout = check_layout(layout)
+  return RacerVectorEnv(make_brax_env(track, sensors, **env_options), num_envs, mode, layout)
 
 
-def make_env(track, sensors: Sequence[str] = SENSORS, **env_options) -> RacerGymEnv:
+def make_env(track, sensors: Sequence[str] = SENSORS, *, layout: str = "stacked", **env_options) -> RacerGymEnv:
   """Builds one car as a gymnasium.Env (what Stable-Baselines3 wraps); arguments as make_vector_env."""
-  return RacerGymEnv(make_brax_env(track, sensors, **env_options))
+  return RacerGymEnv(make_brax_env(track, sensors, **env_options), check_layout(layout))

@@ -179,3 +179,42 @@ def test_camera_observations():
   obs, _ = envs.reset(seed=0)  # reset only: compiling a camera step too would double the cost
   assert obs["camera"].dtype == np.uint8 and obs["camera"].shape == (2, 4, 16, 16, 3)
   assert obs in envs.observation_space and obs["camera"].max() > obs["camera"].min()
+
+
+def test_flat_layouts_are_the_networks_channel_stack():
+  """layout_obs: the laser as one vector, the camera as one image whose channel f * 3 + c is colour c
+  of frame f, channels last ("flat", as networks.preprocess stacks them) or first ("flat-chw")."""
+  from mjx_racer.learn import networks
+
+  rng = np.random.default_rng(0)
+  obs = dict(
+    physical=rng.normal(size=(2, 10)).astype(np.float32),
+    laser=rng.uniform(0, 100, (2, 4, 19)).astype(np.float32),
+    camera=rng.integers(0, 256, (2, 4, 16, 16, 3)).astype(np.uint8),
+  )
+  flat = racer_gym.layout_obs(obs, "flat")
+  chw = racer_gym.layout_obs(obs, "flat-chw")
+  np.testing.assert_array_equal(flat["physical"], obs["physical"])
+  np.testing.assert_array_equal(flat["laser"], obs["laser"].reshape(2, 76))
+  assert flat["camera"].shape == (2, 16, 16, 12) and chw["camera"].shape == (2, 12, 16, 16)
+  np.testing.assert_array_equal(flat["camera"][1, 3, 5, 2 * 3 + 1], obs["camera"][1, 2, 3, 5, 1])
+  np.testing.assert_array_equal(chw["camera"], flat["camera"].transpose(0, 3, 1, 2))
+  scaled = np.asarray(networks.preprocess("camera", obs["camera"]))
+  np.testing.assert_allclose(scaled * 255.0, flat["camera"].astype(np.float32), atol=1e-3)
+  assert racer_gym.layout_obs(obs, "stacked") is obs
+  with pytest.raises(ValueError, match="layout"):
+    racer_gym.make_vector_env("tiny", SENSORS, 2, layout="nchw")
+
+
+def test_flat_layout_env_passes_the_checker_and_matches_the_stacked_one(vector):
+  envs = racer_gym.RacerVectorEnv(vector.env, NUM_ENVS, layout="flat")
+  assert envs.single_observation_space["laser"].shape == (76,)
+  flat, _ = envs.reset(seed=2)
+  stacked, _ = vector.reset(seed=2)
+  assert flat in envs.observation_space
+  assert_obs_equal(flat, racer_gym.layout_obs(stacked, "flat"))
+  single = racer_gym.RacerGymEnv(vector.env, layout="flat")
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    check_env(single, skip_render_check=True)
+  assert [m for m in map(str, (w.message for w in caught)) if "WARN" in m and "infinity" not in m] == []
