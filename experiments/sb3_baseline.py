@@ -5,7 +5,8 @@
 
 Trains one model with the library's defaults (MultiInputPolicy, CPU) on `make_vec_env(track,
 sensors, num_envs, max_steps=...)` under VecMonitor, then prints the env steps per second, the
-share of the wall time spent stepping the env, and the episodes' returns, laps and lengths
+share of the wall time spent stepping the env (both after the env's programs are compiled; the
+library's own start-up, sbx's compilation included, counts), and the episodes' returns, laps and lengths
 (the last 10). It needs the sb3 extra (`make test-sb3` builds such a venv).
 """
 
@@ -56,6 +57,9 @@ def run(args) -> dict:
 
   sensors = tuple(args.sensors.split(","))
   venv = sb3.make_vec_env(args.track, sensors, args.num_envs, max_steps=args.max_steps)
+  venv.reset()  # compile the env's reset and step first: the timings below are of running them
+  venv.step_async(np.zeros((args.num_envs, 2), np.float32))
+  venv.step_wait()
   timed, clock = make_timed(venv)
   env = VecMonitor(timed, info_keywords=("laps", "progress"))
   model = build(args.algo, env, args.seed)
