@@ -25,7 +25,7 @@ import numpy as np
 from mjx_racer.learn import agents, meta_controller, optim, sensor_dropout
 from mjx_racer.training import config as config_lib
 from mjx_racer.evaluation import rollout as rollout_lib, sweep as ev
-from mjx_racer.sim import scene, spec
+from mjx_racer.sim import scene
 from mjx_racer.learn.agents import common as agent_common
 from mjx_racer.sim.env import make_env
 from mjx_racer.evaluation.policy import Policy
@@ -146,8 +146,7 @@ def _sub_policy_fn(agent, agent_config, sensors):
 
 
 def _block_grad_fn(agent, agent_config, sensors):
-  split_on = "camera" if getattr(agent_config, "split_trunk", False) else None
-  net = agent_common.make_net(agent_config, sensors, spec.ACTION_SIZE, split_on=split_on)
+  net = agent_common.make_policy_net(agent_config, sensors)
   splits = np.cumsum(net.feature_widths)[:-1]
 
   def block_gradient_norms(ts, obs):

@@ -274,6 +274,11 @@ class NetInit:
   init: Callable
 
 
+def make_policy_net(config: AgentConfig, sensors):
+  """The policy's network mu(s) (DDPG's actor, NAF's mu): split on the camera with split_trunk."""
+  return make_net(config, sensors, spec.ACTION_SIZE, split_on="camera" if config.split_trunk else None)
+
+
 def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, split_on=None):
   """A networks.Network with the config's sizes, BN momentum and dropout rate (split_on: networks.make_network's)."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0

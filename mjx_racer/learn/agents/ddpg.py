@@ -35,7 +35,7 @@ from mjx_racer.types import PRNGKey
 
 def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a DDPG agent (config must be validated)."""
-  actor = common.make_net(config, sensors, spec.ACTION_SIZE, split_on="camera" if config.split_trunk else None)
+  actor = common.make_policy_net(config, sensors)
   critic_sensors = sensors if config.critic_sensors is None else spec.check_sensors(config.critic_sensors)
   if not set(critic_sensors) <= set(sensors):
     raise ValueError(f"critic_sensors {critic_sensors} must be a subset of the policy's sensors {sensors}")

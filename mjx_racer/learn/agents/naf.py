@@ -55,7 +55,7 @@ def advantage(action: jax.Array, mu: jax.Array, l: jax.Array) -> jax.Array:
 def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a NAF agent (config must be validated)."""
   n_l = len(_ROWS)
-  mu_net = common.make_net(config, sensors, spec.ACTION_SIZE)
+  mu_net = common.make_policy_net(config, sensors)
   value_net = common.make_net(config, sensors, 1 + n_l)
   nets, lrs = {"mu": mu_net, "value": value_net}, {"mu": config.actor_lr, "value": config.critic_lr}
   num_sensors = len(mu_net.sensors)
