@@ -21,11 +21,12 @@ import numpy as np
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from mjx_racer.evaluation.policy import WHICH, load_policy  # noqa: E402
+from mjx_racer.training import config as config_lib  # noqa: E402
 
 
 def trace(policy, steps: int) -> dict:
   """Per-step arrays of one episode (fixed start, speed 0, all sensors), cut where it ended."""
-  env = policy.make_env(random_start=False, start_speed=0.0, max_steps=steps + 1)  # done = a real ending
+  env = policy.make_env(**config_lib.eval_env_options(policy.config, max_steps=steps + 1))  # done = a real ending
   full = jnp.ones(len(policy.sensors), bool)
 
   def drive_step(state, _):

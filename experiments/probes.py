@@ -311,7 +311,7 @@ def sweep_meta(
     {level name: {'score' (K, E), 'laps', 'progress', 'off_track'}} host arrays.
   """
   first = uni_seeds[0][0]
-  options = {**config_lib.env_options(first.config), "max_steps": max_steps, "random_start": True, "start_speed": 0.0}
+  options = {**config_lib.env_options(first.config), **config_lib.eval_env_options(first.config, True, max_steps)}
   env = make_env(track, SENSORS, **options)
   uni_agents = [arch_agent(seeds[0]) for seeds in uni_seeds]
   policy = make_meta_policy(uni_agents, meta)

@@ -5,6 +5,7 @@ the same shapes (2 seeds x 12 episodes of 15 steps), so the sweep compiles once.
 """
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -16,7 +17,7 @@ from conftest import train_run
 from mjx_racer import cli
 from mjx_racer.training import presets
 from mjx_racer.evaluation import sweep as ev, render
-from mjx_racer.evaluation.policy import load_policy
+from mjx_racer.evaluation.policy import load_policy, run_env
 from mjx_racer.sim.track import load_track
 
 TRACK = load_track("tiny").to_json()
@@ -126,6 +127,18 @@ def test_random_failures_match_the_fixed_subset_episodes(policies, swept):
     for e in range(2):  # episode e has the same key in both sweeps
       name = drawn[seed][e]
       assert cells["random"]["raw"]["score"][seed][e] == pytest.approx(fixed[name]["raw"]["score"][seed][e], rel=1e-5)
+
+
+def test_sweeps_start_standing_whatever_start_speeds_the_run_trained_with(policies):
+  trained = dataclasses.replace(policies[0].config, start_speed_max=20.0)  # training drew 0-20 m/s
+  policy = dataclasses.replace(policies[0], config=trained, make_env=functools.partial(run_env, trained, TRACK))
+  assert policy.make_env().config.start_speed_max == 20.0
+  keys = jax.random.split(jax.random.PRNGKey(0), 6)
+  for start in ev.STARTS:
+    env = ev.eval_env(policy, None, STEPS, start)
+    speed = jax.vmap(env.reset)(keys).obs["physical"][:, 0]  # forward speed, m/s
+    np.testing.assert_array_equal(speed, 0.0)
+    assert env.config.max_steps == STEPS and env.config.random_start == (start == "random")
 
 
 def test_bad_input(policies, run_dir, tmp_path, capsys):

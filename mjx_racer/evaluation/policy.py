@@ -10,6 +10,7 @@ action = jax.jit(policy.act)(state.obs, mask)    # deterministic (2,) action, ma
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Callable
 
@@ -51,6 +52,12 @@ class Policy:
 WHICH = ("last", "best")
 
 
+def run_env(config: config_lib.TrainConfig, run_track, track=None, **options):
+  """The env of a run (its training episode options, then `options`) on `track`, None = the run's."""
+  options = {**config_lib.env_options(config), **options}
+  return make_racer_env(run_track if track is None else track, config.sensors, **options)
+
+
 def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
   """Loads seed `seed` of `run_dir`, from its last checkpoint or its best evaluation.
 
@@ -86,14 +93,10 @@ def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
   def act(obs, mask) -> jax.Array:
     return agent.act(train_state, obs, mask)
 
-  def make_env(track_name=None, **options):
-    options = {**config_lib.env_options(config), **options}
-    return make_racer_env(track if track_name is None else track_name, config.sensors, **options)
-
   return Policy(
     sensors=config.sensors,
     act=act,
-    make_env=make_env,
+    make_env=functools.partial(run_env, config, track),
     config=config,
     train_state=train_state,
     seed=int(seed),

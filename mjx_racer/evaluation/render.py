@@ -25,6 +25,7 @@ from PIL import Image, ImageDraw
 from mjx_racer.evaluation.policy import Policy
 from mjx_racer.sim import spec
 from mjx_racer.sim.wrappers import SensorFailure
+from mjx_racer.training import config as config_lib
 
 CHASE_SIZE = (480, 360)  # width, height of the chase view (the full scene's framebuffer is 640x480)
 PANEL = 180  # side of the camera and lidar panels
@@ -106,7 +107,7 @@ def rollout_frames(
   extra = [s for s in working if s not in policy.sensors]
   if extra:
     raise ValueError(f"sensor {extra[0]!r} is not one of the policy's ({', '.join(policy.sensors)})")
-  env = policy.make_env(track, max_steps=steps, random_start=False, start_speed=0.0)
+  env = policy.make_env(track, **config_lib.eval_env_options(policy.config, max_steps=steps))
   failed = [s for s in policy.sensors if s not in working]
   wrapped = SensorFailure(env, "fixed", failed=failed)
   mask = np.array([s in working for s in policy.sensors])

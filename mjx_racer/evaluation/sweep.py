@@ -38,6 +38,7 @@ from mjx_racer.sim import wrappers
 from mjx_racer.evaluation import rollout as rollout_lib
 from mjx_racer.evaluation.policy import Policy
 from mjx_racer.sim.track import load_track
+from mjx_racer.training import config as config_lib
 from mjx_racer.types import PRNGKey
 
 FAILURE_MODES = ("none", "random", "all-subsets")
@@ -203,10 +204,16 @@ _COMPILED: dict = {}  # (track JSON, sensors, agent config, max_steps, start, sh
 _LOG: list = [print]  # where the compiled sweeps' progress goes (the latest evaluate call's log)
 
 
+def eval_env(policy: Policy, track, max_steps: int, start: str = "random"):
+  """The env a sweep drives `policy` in: its run's env on `track` (None = the run's), standing starts
+  at seeded random centerline points ('random') or the track's start ('fixed')."""
+  return policy.make_env(track, **config_lib.eval_env_options(policy.config, start == "random", max_steps))
+
+
 def _compiled_sweep(
   policy: Policy, track, max_steps: int, start: str, args, show_steps: bool, noisy: tuple, log: Callable
 ):
-  env = policy.make_env(track, max_steps=max_steps, random_start=start == "random", start_speed=0.0)
+  env = eval_env(policy, track, max_steps, start)
   shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(args))
   cache_key = (
     json.dumps(env.track.to_json(), sort_keys=True),

@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import math
+from typing import Optional
 
 from mjx_racer.learn import sensor_dropout
 from mjx_racer.sim import spec
@@ -268,9 +269,16 @@ def env_options(config: TrainConfig) -> dict:
   )
 
 
-def eval_env_options(config: TrainConfig, random_start: bool = False) -> dict:
-  """EnvConfig fields of the evaluation env: speed 0, fixed start at points[0] (or random_start)."""
-  return dict(max_steps=config.eval_max_steps, random_start=random_start, start_speed=0.0)
+def eval_env_options(config: TrainConfig, random_start: bool = False, max_steps: Optional[int] = None) -> dict:
+  """EnvConfig fields of an evaluation env: a standing start (speed 0, whatever start speeds the
+  training drew), at points[0] or, with random_start, at a seeded random centerline point;
+  max_steps defaults to the run's eval_max_steps. They override the training env's options."""
+  return dict(
+    max_steps=config.eval_max_steps if max_steps is None else max_steps,
+    random_start=random_start,
+    start_speed=0.0,
+    start_speed_max=0.0,
+  )
 
 
 def chunk_env_steps(config: TrainConfig) -> int:
