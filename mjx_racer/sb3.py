@@ -15,11 +15,14 @@ calls) seeds the next `reset()`: car i gets `s + i`, as with `mjx_racer.gym`. Ob
 "flat" layout by default (laser (76,), camera (64, 64, 12)): SB3's `check_env` accepts it without
 warnings and `MultiInputPolicy` reads the camera with its CNN. All cars share one brax env, so the
 per-car attribute calls (`get_attr`, `set_attr`, `env_method`) act on it as a whole.
+
+`evaluate_model(model, sensors)` drives a trained model from the held-out standing starts of
+`mjx-racer eval`, episode for episode, so that its laps compare with a run's.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 try:  # an optional extra: `import mjx_racer` never needs it
   from stable_baselines3.common.vec_env.base_vec_env import VecEnv
@@ -30,6 +33,7 @@ import numpy as np
 from brax.envs.base import Env
 
 from mjx_racer import gym as racer_gym
+from mjx_racer.evaluation import sweep
 from mjx_racer.sim.env import make_env as make_brax_env
 from mjx_racer.sim.spec import SENSORS
 
@@ -122,3 +126,54 @@ def make_vec_env(
   num_envs = racer_gym.check_num_envs(num_envs)
   layout = racer_gym.check_layout(layout)
   return RacerSB3VecEnv(make_brax_env(track, sensors, **env_options), num_envs, layout)
+
+
+def evaluate_model(
+  model,
+  sensors: Sequence[str],
+  tracks: Sequence[str] = ("training",),
+  *,
+  layout: str = "flat",
+  episodes: int = 8,
+  failures: str = "none",
+  key: int = 0,
+  max_steps: int = 2500,
+  env_options: Optional[Mapping] = None,
+  deterministic: bool = True,
+  log: Optional[Callable] = None,
+) -> dict:
+  """Drives an SB3 or sbx model (anything with SB3's `predict`) from `mjx-racer eval`'s starts.
+
+  Episode e of seed `key` starts standing at the same centerline point as episode e of
+  `mjx-racer eval RUN --seed KEY` (sweep.evaluate_host), and runs up to max_steps (cpu-default's
+  eval_max_steps: 2500) without exploration noise.
+
+  Args:
+    model: the trained model; it is given observations in `layout`, as in training.
+    sensors: the sensors it was trained on.
+    tracks: track names or paths.
+    layout: one of mjx_racer.gym.LAYOUTS, the one it was trained with.
+    episodes, failures, key, max_steps: as `mjx-racer eval` (failed sensors read zeros).
+    env_options: EnvConfig fields of its training env (physics and sensor settings).
+    deterministic: SB3's predict flag (the policy's mean action).
+    log: progress printer; None = stderr.
+  Returns:
+    sweep.evaluate's dict with one seed: result["tracks"][track]["0"][subset]["raw"]["laps"][0].
+  """
+  layout = racer_gym.check_layout(layout)
+
+  def predict(obs: Dict[str, np.ndarray]) -> np.ndarray:
+    return model.predict(racer_gym.layout_obs(obs, layout), deterministic=deterministic)[0]
+
+  extra = {} if log is None else dict(log=log)
+  return sweep.evaluate_host(
+    predict,
+    sensors,
+    tracks,
+    episodes,
+    failures=failures,
+    key=key,
+    max_steps=max_steps,
+    env_options=env_options,
+    **extra,
+  )

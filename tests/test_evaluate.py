@@ -15,7 +15,7 @@ from PIL import Image
 
 from conftest import train_run
 from mjx_racer import cli
-from mjx_racer.training import presets
+from mjx_racer.training import config as config_lib, presets
 from mjx_racer.evaluation import sweep as ev, render
 from mjx_racer.evaluation.policy import load_policy, run_env
 from mjx_racer.sim.track import load_track
@@ -139,6 +139,33 @@ def test_sweeps_start_standing_whatever_start_speeds_the_run_trained_with(polici
     speed = jax.vmap(env.reset)(keys).obs["physical"][:, 0]  # forward speed, m/s
     np.testing.assert_array_equal(speed, 0.0)
     assert env.config.max_steps == STEPS and env.config.random_start == (start == "random")
+
+
+def test_a_host_policy_drives_the_sweeps_episodes(policies, swept):
+  policy, full = policies[0], np.ones(2, bool)
+  act = jax.jit(jax.vmap(policy.act, in_axes=(0, None)))
+  batches = []
+
+  def predict(obs):  # a NumPy-in, NumPy-out policy, as SB3's predict is
+    batches.append({k: v.shape for k, v in obs.items()})
+    return np.asarray(act(obs, full))
+
+  options = config_lib.env_options(RUN)
+  host = ev.evaluate_host(
+    predict, ("laser", "physical"), [TRACK], 2, NOISE, "all-subsets", 0, STEPS, log=lambda m: None, env_options=options
+  )
+  assert host["sensors"] == SUBSETS[-1].split("+") and host["seeds"] == [0] and list(host["tracks"]) == ["tiny"]
+  assert len(batches) == STEPS and all(b == {"physical": (12, 10), "laser": (12, 4, 19)} for b in batches)
+  for label in ("0", "laser=0.5"):  # with every sensor the unmasked host policy is the run's seed 0
+    mine, theirs = (
+      host["tracks"]["tiny"][label]["physical+laser"]["raw"],
+      swept["tracks"]["tiny"][label]["physical+laser"]["raw"],
+    )
+    for k in ("laps", "progress", "off_track", "steps"):
+      np.testing.assert_allclose(mine[k][0], theirs[k][0], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(mine["score"][0], theirs["score"][0], rtol=1e-4)
+  with pytest.raises(ValueError, match="episodes"):
+    ev.evaluate_host(predict, ("physical",), [TRACK], episodes=0)
 
 
 def test_bad_input(policies, run_dir, tmp_path, capsys):

@@ -142,3 +142,32 @@ def test_sbx_sac_runs_on_the_flat_layout(vec):
   model = sbx.SAC("MultiInputPolicy", VecMonitor(vec), learning_starts=32, batch_size=32, buffer_size=1000, seed=0)
   model.learn(96)
   assert model.num_timesteps >= 96 and len(model.ep_info_buffer) > 0
+
+
+def test_evaluate_model_drives_mjx_racer_evals_starts(vec):
+  import jax
+
+  from mjx_racer.sim.env import make_env
+
+  model = SAC("MultiInputPolicy", VecMonitor(vec), learning_starts=32, batch_size=32, buffer_size=1000, seed=0)
+  model.learn(64)
+  steps, options = 12, dict(stall_steps=5)
+  result = sb3.evaluate_model(model, SENSORS, ["tiny"], episodes=3, max_steps=steps, env_options=options)
+  cell = result["tracks"]["tiny"]["0"]["physical+laser"]["raw"]
+  # episode e by hand: the brax env reset with the key `mjx-racer eval --seed 0` gives episode e
+  env = make_env("tiny", SENSORS, max_steps=steps, random_start=True, **options)
+  reset, step = jax.jit(env.reset), jax.jit(env.step)
+  key_episodes = jax.random.split(jax.random.PRNGKey(0))[0]
+  for e in range(3):
+    state = reset(jax.random.split(jax.random.fold_in(key_episodes, e), 3)[0])
+    for _ in range(steps):
+      obs = racer_gym.layout_obs({k: np.asarray(v)[None] for k, v in state.obs.items()}, "flat")
+      state = step(state, model.predict(obs, deterministic=True)[0][0])
+      if state.done:
+        break
+    assert cell["progress"][0][e] == pytest.approx(float(state.metrics["progress"]), abs=1e-3)
+    assert cell["off_track"][0][e] == float(state.metrics["off_track"])
+  assert (
+    sb3.evaluate_model(model, SENSORS, ["tiny"], episodes=3, max_steps=steps, env_options=options)["tracks"]
+    == result["tracks"]
+  )

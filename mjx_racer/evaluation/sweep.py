@@ -23,6 +23,7 @@ in Sensor Dropout at test time: its observation reads zeros
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -34,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_racer.learn import agents, sensor_dropout
-from mjx_racer.sim import wrappers
+from mjx_racer.sim import spec, wrappers
+from mjx_racer.sim.env import make_env as make_racer_env
 from mjx_racer.evaluation import rollout as rollout_lib
 from mjx_racer.evaluation.policy import Policy
 from mjx_racer.sim.track import load_track
@@ -241,6 +243,10 @@ def _check(policies: Sequence[Policy], tracks, episodes, failures, max_steps, st
     raise ValueError("no policy to evaluate")
   if any(p.sensors != policies[0].sensors or p.config != policies[0].config for p in policies):
     raise ValueError("the policies to evaluate together must be seeds of the same run")
+  _check_sweep(tracks, episodes, failures, max_steps, start)
+
+
+def _check_sweep(tracks, episodes, failures, max_steps, start) -> None:
   checks = [
     (isinstance(episodes, int) and episodes >= 1, f"episodes must be an int >= 1, got {episodes!r}"),
     (failures in FAILURE_MODES, f"failures must be one of {', '.join(FAILURE_MODES)}, got {failures!r}"),
@@ -293,61 +299,144 @@ def evaluate(
   policies = [policies] if isinstance(policies, Policy) else list(policies)
   max_steps = policies[0].config.eval_max_steps if max_steps is None and policies else max_steps
   tracks = list(tracks)
-  noise = [noise] if isinstance(noise, (int, float, str, Mapping)) else list(noise)
   _check(policies, tracks, episodes, failures, max_steps, start)
   sensors = policies[0].sensors
+  levels, labels = _noise_levels(noise, sensors)
+  key_episodes, masks = _episode_plan(key, failures, sensors, episodes)
+  _LOG[0] = log
+  train_states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[p.train_state for p in policies])
+  args = (train_states,) + _grid_args(masks, levels, sensors, key_episodes)
+  total = len(policies) * masks.shape[0] * len(levels) * episodes
+  steps_shown = total * max_steps >= LONG_SWEEP_STEPS if show_steps is None else bool(show_steps)
+  noisy = tuple(k for k in sensors if any(level[k] > 0 for level in levels))
+  compiled = lambda track: _compiled_sweep(policies[0], track, max_steps, start, args, steps_shown, noisy, log)
+  header = dict(sensors=list(sensors), seeds=[p.seed for p in policies], episodes=episodes, failures=failures)
+  header.update(max_steps=max_steps, start=start, noise=dict(zip(labels, levels)))
+  return _sweep_tracks(header, tracks, compiled, args, masks, labels, log)
+
+
+def _noise_levels(noise, sensors) -> tuple:
+  """([{sensor: sigma}] per level, [label] per level) of evaluate's `noise` argument."""
+  noise = [noise] if isinstance(noise, (int, float, str, Mapping)) else list(noise)
   levels = [parse_noise(n, sensors) for n in noise]
   labels = [noise_label(s) for s in levels]
   if not levels or len(set(labels)) != len(labels):
     raise ValueError(f"noise levels must be given and distinct, got {labels}")
+  return levels, labels
+
+
+def _episode_plan(key, failures: str, sensors, episodes: int) -> tuple:
+  """(key of the episodes (2,), masks (C, E, M)) from the sweep's key (a PRNG key, an int seed or None = 0)."""
   key = jax.random.PRNGKey(0 if key is None else key) if key is None or isinstance(key, int) else key
-  _LOG[0] = log
   key_episodes, key_failures = jax.random.split(key)
-  masks = failure_masks(failures, sensors, key_failures, episodes)  # (C, E, M)
-  args = _sweep_args(policies, masks, levels, key_episodes)
-  total = len(policies) * masks.shape[0] * len(levels) * episodes
-  steps_shown = total * max_steps >= LONG_SWEEP_STEPS if show_steps is None else bool(show_steps)
-  noisy = tuple(k for k in sensors if any(level[k] > 0 for level in levels))
-  result = dict(
-    sensors=list(sensors),
-    seeds=[p.seed for p in policies],
-    episodes=episodes,
-    failures=failures,
-    max_steps=max_steps,
-    start=start,
-    noise=dict(zip(labels, levels)),
-    tracks={},
-    timing={},
-  )
+  return key_episodes, failure_masks(failures, sensors, key_failures, episodes)
+
+
+def _sweep_tracks(result: dict, tracks, compiled: Callable, args: tuple, masks, labels, log: Callable) -> dict:
+  """Runs compiled(track) -> (env, sweep) on `args` for each track into result's tables and timings."""
+  result = dict(result, tracks={}, timing={})
+  seeds, levels, (c, episodes, _) = len(result["seeds"]), len(labels), masks.shape
+  total, max_steps = seeds * c * levels * episodes, result["max_steps"]
   for track in tracks:
     log(
-      f"eval {track or 'run track'}: {masks.shape[0]} configuration(s) x {len(levels)} noise level(s) x "
-      f"{episodes} episode(s) x {len(policies)} seed(s), <= {max_steps} steps each"
+      f"eval {track or 'run track'}: {c} configuration(s) x {levels} noise level(s) x "
+      f"{episodes} episode(s) x {seeds} seed(s), <= {max_steps} steps each"
     )
-    env, sweep = _compiled_sweep(policies[0], track, max_steps, start, args, steps_shown, noisy, log)
+    env, sweep = compiled(track)
     t0 = time.perf_counter()
     out = jax.device_get(sweep(*args))
     wall = time.perf_counter() - t0
     log(f"  {env.track.name}: {total} episodes in {wall:.1f} s ({total / wall:.1f} episodes/s)")
-    result["tracks"][env.track.name] = _table(out, masks, labels, sensors, failures)
+    result["tracks"][env.track.name] = _table(out, masks, labels, result["sensors"], result["failures"])
     result["timing"][env.track.name] = dict(
       episodes=total, wall_s=wall, episodes_per_s=total / wall, env_steps_per_s=total * max_steps / wall
     )
   return result
 
 
-def _sweep_args(policies, masks: np.ndarray, levels, key_episodes) -> tuple:
-  """(train_states (K, ...), keys (B, 2), masks (B, M), sigmas (B, M)) over B = C x L x E, E fastest."""
+@dataclasses.dataclass(frozen=True)
+class HostAgent:
+  """A sweep's agent whose actions come from a host function: a NumPy, PyTorch or other non-JAX
+  policy, called through jax.pure_callback once per control step with every episode's obs at once.
+  It is not given the mask: a host policy knows a failed sensor only by its zeros."""
+
+  predict: Callable  # obs dict of (N, ...) NumPy arrays -> (N, 2) actions
+
+  def act(self, train_state, obs: dict, mask: jax.Array) -> jax.Array:
+    del train_state, mask
+    ndims = {k: v.ndim for k, v in obs.items()}  # unbatched, as traced under the sweep's vmaps
+
+    def host(obs):
+      first = next(iter(obs))
+      lead = obs[first].shape[: obs[first].ndim - ndims[first]]
+      batch = {k: np.asarray(v).reshape((-1,) + v.shape[len(lead) :]) for k, v in obs.items()}
+      return np.asarray(self.predict(batch), np.float32).reshape(lead + (2,))
+
+    return jax.pure_callback(host, jax.ShapeDtypeStruct((2,), jnp.float32), obs, vmap_method="expand_dims")
+
+
+def evaluate_host(
+  predict: Callable,
+  sensors: Sequence[str],
+  tracks: Sequence[str] = ("training",),
+  episodes: int = 8,
+  noise: Sequence = (0.0,),
+  failures: str = "none",
+  key: Optional[PRNGKey] = None,
+  max_steps: int = 2500,
+  start: str = "random",
+  log: Callable = lambda msg: print(msg, file=sys.stderr, flush=True),
+  env_options: Optional[Mapping] = None,
+) -> dict:
+  """Evaluates a host policy (not JAX: SB3, PyTorch, NumPy) as `evaluate` does a trained run.
+
+  The episodes are evaluate's, key for key: with the same key, episodes, failures and tracks,
+  episode e starts standing at the same centerline point and gets the same noise as episode e
+  of `mjx-racer eval --seed KEY` for a run of the same env options. One compiled sweep per track
+  steps every episode at once; `predict` is called once per control step.
+
+  Args:
+    predict: obs dict of (N, ...) NumPy arrays in the env's layout (mjx_racer.gym's "stacked")
+      -> (N, 2) actions [steer, accel] in [-1, 1].
+    sensors: the sensors it reads, any order of ("physical", "laser", "camera").
+    tracks, episodes, noise, failures, key, max_steps, start, log: as `evaluate`; failed
+      sensors read zeros (the policy gets no mask).
+    env_options: EnvConfig fields of the env it was trained in (a run's: config.env_options);
+      max_steps and the start's fields are the evaluation's own (a standing start, random or fixed).
+  Returns:
+    evaluate's dict, with one seed (0).
+  """
+  sensors = spec.canonical_sensors(sensors)
+  tracks = list(tracks)
+  _check_sweep(tracks, episodes, failures, max_steps, start)
+  levels, labels = _noise_levels(noise, sensors)
+  key_episodes, masks = _episode_plan(key, failures, sensors, episodes)
+  args = (jnp.zeros((1,)),) + _grid_args(masks, levels, sensors, key_episodes)  # one "seed"
+  noisy = tuple(k for k in sensors if any(level[k] > 0 for level in levels))
+  options = dict(env_options or {}, max_steps=max_steps, random_start=start == "random", **config_lib.STANDING_START)
+
+  def compiled(track):
+    env = make_racer_env(track, sensors, **options)
+    t0 = time.perf_counter()
+    sweep = jax.jit(make_sweep(env, HostAgent(predict), sensors, max_steps, None, noisy)).lower(*args).compile()
+    log(f"  {env.track.name}: compiled in {time.perf_counter() - t0:.1f} s")
+    return env, sweep
+
+  header = dict(sensors=list(sensors), seeds=[0], episodes=episodes, failures=failures)
+  header.update(max_steps=max_steps, start=start, noise=dict(zip(labels, levels)))
+  return _sweep_tracks(header, tracks, compiled, args, masks, labels, log)
+
+
+def _grid_args(masks: np.ndarray, levels, sensors, key_episodes) -> tuple:
+  """(keys (B, 2), masks (B, M), sigmas (B, M)) over B = C x L x E, E fastest."""
   c, e, m = masks.shape
-  sensors = policies[0].sensors
   sigmas = np.array([[s[k] for k in sensors] for s in levels], np.float32)  # (L, M)
   grid = (c, len(levels), e, m)
   grid_masks = np.broadcast_to(masks[:, None], grid).reshape(-1, m)
   grid_sigmas = np.broadcast_to(sigmas[None, :, None], grid).reshape(-1, m)
   ep_keys = jax.vmap(lambda i: jax.random.fold_in(key_episodes, i))(jnp.arange(e))  # (E, 2): shared by all cells
   grid_keys = jnp.broadcast_to(ep_keys[None, None], (c, len(levels)) + ep_keys.shape).reshape(-1, ep_keys.shape[-1])
-  train_states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[p.train_state for p in policies])
-  return train_states, grid_keys, jnp.asarray(grid_masks), jnp.asarray(grid_sigmas)
+  return grid_keys, jnp.asarray(grid_masks), jnp.asarray(grid_sigmas)
 
 
 def _table(out: dict, masks: np.ndarray, labels, sensors, failures: str) -> dict:

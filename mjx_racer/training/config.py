@@ -269,6 +269,10 @@ def env_options(config: TrainConfig) -> dict:
   )
 
 
+STANDING_START = dict(start_speed=0.0, start_speed_max=0.0)
+"""EnvConfig fields of an evaluation episode's start: speed 0."""
+
+
 def eval_env_options(config: TrainConfig, random_start: bool = False, max_steps: Optional[int] = None) -> dict:
   """EnvConfig fields of an evaluation env: a standing start (speed 0, whatever start speeds the
   training drew), at points[0] or, with random_start, at a seeded random centerline point;
@@ -276,8 +280,7 @@ def eval_env_options(config: TrainConfig, random_start: bool = False, max_steps:
   return dict(
     max_steps=config.eval_max_steps if max_steps is None else max_steps,
     random_start=random_start,
-    start_speed=0.0,
-    start_speed_max=0.0,
+    **STANDING_START,
   )
 
 
