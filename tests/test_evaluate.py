@@ -136,9 +136,11 @@ def test_sweeps_start_standing_whatever_start_speeds_the_run_trained_with(polici
   keys = jax.random.split(jax.random.PRNGKey(0), 6)
   for start in ev.STARTS:
     env = ev.eval_env(policy, None, STEPS, start)
-    speed = jax.vmap(env.reset)(keys).obs["physical"][:, 0]  # forward speed, m/s
-    np.testing.assert_array_equal(speed, 0.0)
     assert env.config.max_steps == STEPS and env.config.random_start == (start == "random")
+    assert env.config.start_speed == env.config.start_speed_max == 0.0
+  env = ev.eval_env(policy, None, STEPS, "random")
+  speed = jax.vmap(env.reset)(keys).obs["physical"][:, 0]  # forward speed at 6 random starts, m/s
+  np.testing.assert_array_equal(speed, 0.0)
 
 
 def test_a_host_policy_drives_the_sweeps_episodes(policies, swept):
