@@ -140,7 +140,7 @@ def evaluate_model(
   max_steps: int = 2500,
   env_options: Optional[Mapping] = None,
   deterministic: bool = True,
-  log: Optional[Callable] = None,
+  log: Callable = sweep.print_stderr,
 ) -> dict:
   """Drives an SB3 or sbx model (anything with SB3's `predict`) from `mjx-racer eval`'s starts.
 
@@ -156,7 +156,7 @@ def evaluate_model(
     episodes, failures, key, max_steps: as `mjx-racer eval` (failed sensors read zeros).
     env_options: EnvConfig fields of its training env (physics and sensor settings).
     deterministic: SB3's predict flag (the policy's mean action).
-    log: progress printer; None = stderr.
+    log: progress printer.
   Returns:
     sweep.evaluate's dict with one seed: result["tracks"][track]["0"][subset]["raw"]["laps"][0].
   """
@@ -165,7 +165,6 @@ def evaluate_model(
   def predict(obs: Dict[str, np.ndarray]) -> np.ndarray:
     return model.predict(racer_gym.layout_obs(obs, layout), deterministic=deterministic)[0]
 
-  extra = {} if log is None else dict(log=log)
   return sweep.evaluate_host(
     predict,
     sensors,
@@ -174,6 +173,6 @@ def evaluate_model(
     failures=failures,
     key=key,
     max_steps=max_steps,
+    log=log,
     env_options=env_options,
-    **extra,
   )

@@ -49,6 +49,11 @@ _OUTCOMES = ("score", "laps", "progress", "off_track", "steps")
 LONG_SWEEP_STEPS = 200_000  # env steps from which a sweep reports its progress along the scan
 
 
+def print_stderr(msg: str) -> None:
+  """The sweeps' default progress printer."""
+  print(msg, file=sys.stderr, flush=True)
+
+
 def subset_name(mask: Sequence[bool], sensors: Sequence[str]) -> str:
   """'physical+laser+camera'-style name of the working sensors (canonical order)."""
   return "+".join(s for s, on in zip(sensors, mask) if on)
@@ -271,7 +276,7 @@ def evaluate(
   key: Optional[PRNGKey] = None,
   max_steps: Optional[int] = None,
   start: str = "random",
-  log: Callable = lambda msg: print(msg, file=sys.stderr, flush=True),
+  log: Callable = print_stderr,
   show_steps: Optional[bool] = None,
 ) -> dict:
   """Evaluates policies (seeds of one run) over sensor configurations, noise levels and episodes.
@@ -385,7 +390,7 @@ def evaluate_host(
   key: Optional[PRNGKey] = None,
   max_steps: int = 2500,
   start: str = "random",
-  log: Callable = lambda msg: print(msg, file=sys.stderr, flush=True),
+  log: Callable = print_stderr,
   env_options: Optional[Mapping] = None,
 ) -> dict:
   """Evaluates a host policy (not JAX: SB3, PyTorch, NumPy) as `evaluate` does a trained run.
