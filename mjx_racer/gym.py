@@ -21,7 +21,9 @@ Layouts (`layout=`): "stacked" (default) keeps the env's arrays, laser (4, 19) a
 image (H, W, 12), the 4 frames' RGB as 12 channels (frame-major, as the networks stack them);
 "flat-chw" the camera channels first, (12, H, W). The flat layouts are what Stable-Baselines3
 expects: its `check_env` then gives no warning, and its `MultiInputPolicy` reads the camera with a
-CNN and the rest with an MLP (`mjx_racer.sb3`).
+CNN and the rest with an MLP (`mjx_racer.sb3`). "vector" makes every entry one vector, the camera
+(H * W * 12,) in the "flat" image's order: for libraries whose Dict support concatenates the
+entries, such as sbx, whose `MultiInputPolicy` then reads the raw pixels with its MLP.
 
 Seeding: `reset(seed=s)` gives sub-environment i the JAX key `PRNGKey(s + i)`,
 like Gymnasium's SyncVectorEnv, so it matches `make_env(...).reset(seed=s + i)`.
@@ -53,7 +55,7 @@ from mjx_racer.sim.spec import ACTION_SIZE, SENSORS
 from mjx_racer.types import PRNGKey
 
 SEED_LIMIT = 2**32  # JAX's PRNGKey takes a uint32 seed here
-LAYOUTS = ("stacked", "flat", "flat-chw")
+LAYOUTS = ("stacked", "flat", "flat-chw", "vector")
 """Observation layouts of the adapters (module docstring)."""
 
 
@@ -152,14 +154,15 @@ def layout_space(space: spaces.Dict, layout: str) -> spaces.Dict:
     boxes["laser"] = spaces.Box(0.0, float(box.high.max()), (int(np.prod(box.shape)),), box.dtype)
   if "camera" in boxes:
     frames, h, w, rgb = boxes["camera"].shape
-    shape = (frames * rgb, h, w) if layout == "flat-chw" else (h, w, frames * rgb)
+    shape = {"flat-chw": (frames * rgb, h, w), "vector": (h * w * frames * rgb,)}.get(layout, (h, w, frames * rgb))
     boxes["camera"] = spaces.Box(0, 255, shape, np.uint8)
   return spaces.Dict(boxes)
 
 
 def layout_obs(obs: Dict[str, np.ndarray], layout: str) -> Dict[str, np.ndarray]:
-  """Batched observations (N, ...) in `layout`: the laser (N, 4 * 19), the camera (N, H, W, 4 * 3)
-  or (N, 4 * 3, H, W), channel f * 3 + c holding colour c of frame f; "stacked" leaves them."""
+  """Batched observations (N, ...) in `layout`: the laser (N, 4 * 19), the camera (N, H, W, 4 * 3),
+  (N, 4 * 3, H, W) or (N, H * W * 4 * 3), channel f * 3 + c holding colour c of frame f; "stacked"
+  leaves them."""
   if layout == "stacked":
     return obs
   out = dict(obs)
@@ -169,7 +172,8 @@ def layout_obs(obs: Dict[str, np.ndarray], layout: str) -> Dict[str, np.ndarray]
     n, frames, h, w, rgb = out["camera"].shape
     order = (0, 1, 4, 2, 3) if layout == "flat-chw" else (0, 2, 3, 1, 4)
     image = out["camera"].transpose(order)
-    out["camera"] = image.reshape((n, frames * rgb, h, w) if layout == "flat-chw" else (n, h, w, frames * rgb))
+    shape = {"flat-chw": (n, frames * rgb, h, w), "vector": (n, -1)}.get(layout, (n, h, w, frames * rgb))
+    out["camera"] = image.reshape(shape)
   return out
 
 

@@ -183,7 +183,8 @@ def test_camera_observations():
 
 def test_flat_layouts_are_the_networks_channel_stack():
   """layout_obs: the laser as one vector, the camera as one image whose channel f * 3 + c is colour c
-  of frame f, channels last ("flat", as networks.preprocess stacks them) or first ("flat-chw")."""
+  of frame f, channels last ("flat", as networks.preprocess stacks them) or first ("flat-chw"), or
+  that image as one vector ("vector")."""
   from mjx_racer.learn import networks
 
   rng = np.random.default_rng(0)
@@ -199,6 +200,9 @@ def test_flat_layouts_are_the_networks_channel_stack():
   assert flat["camera"].shape == (2, 16, 16, 12) and chw["camera"].shape == (2, 12, 16, 16)
   np.testing.assert_array_equal(flat["camera"][1, 3, 5, 2 * 3 + 1], obs["camera"][1, 2, 3, 5, 1])
   np.testing.assert_array_equal(chw["camera"], flat["camera"].transpose(0, 3, 1, 2))
+  vector = racer_gym.layout_obs(obs, "vector")
+  assert {k: v.ndim for k, v in vector.items()} == dict(physical=2, laser=2, camera=2)
+  np.testing.assert_array_equal(vector["camera"], flat["camera"].reshape(2, 16 * 16 * 12))
   scaled = np.asarray(networks.preprocess("camera", obs["camera"]))
   np.testing.assert_allclose(scaled * 255.0, flat["camera"].astype(np.float32), atol=1e-3)
   assert racer_gym.layout_obs(obs, "stacked") is obs
@@ -213,6 +217,10 @@ def test_flat_layout_env_passes_the_checker_and_matches_the_stacked_one(vector):
   stacked, _ = vector.reset(seed=2)
   assert flat in envs.observation_space
   assert_obs_equal(flat, racer_gym.layout_obs(stacked, "flat"))
+  as_vectors = racer_gym.RacerVectorEnv(vector.env, NUM_ENVS, layout="vector")
+  obs, _ = as_vectors.reset(seed=2)
+  assert obs in as_vectors.observation_space
+  assert_obs_equal(obs, racer_gym.layout_obs(stacked, "vector"))
   single = racer_gym.RacerGymEnv(vector.env, layout="flat")
   with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")

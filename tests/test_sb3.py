@@ -144,6 +144,19 @@ def test_sbx_sac_runs_on_the_flat_layout(vec):
   assert model.num_timesteps >= 96 and len(model.ep_info_buffer) > 0
 
 
+def test_sbx_sac_runs_with_the_camera_on_the_vector_layout():
+  """sbx's Dict support concatenates the entries, so every one must be a vector: its MLP then reads
+  the camera's raw pixels."""
+  sbx = pytest.importorskip("sbx")
+  env = VecMonitor(sb3.make_vec_env("tiny", ("physical", "laser", "camera"), 2, layout="vector", max_steps=20))
+  assert env.observation_space["camera"].shape == (64 * 64 * 12,)
+  model = sbx.SAC("MultiInputPolicy", env, learning_starts=16, batch_size=16, buffer_size=200, seed=0)
+  model.learn(48)
+  assert model.num_timesteps >= 48 and len(model.ep_info_buffer) > 0
+  obs = env.reset()
+  assert model.predict(obs, deterministic=True)[0].shape == (2, 2)
+
+
 def test_evaluate_model_drives_mjx_racer_evals_starts(vec):
   import jax
 
