@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
+.PHONY: setup train test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
 
 # uv installs the dependencies (the same versions pip resolves from pyproject.toml) in a quarter of
 # pip's time (22 s against 92 s for a fresh `make setup` on an idle 2-core machine); where uv cannot be
@@ -30,8 +30,16 @@ train: $(STAMP)
 # tests/conftest.py collects them (the slowest first) instead of xdist's most-tests-first, which
 # started the two slowest files last. TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= 2
+PYTEST = $(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder)
+
+# `make test` (CI) skips the tests marked slow: the end-to-end runs (the experiments pipeline, the
+# multi-device and multi-process runs, training to completion) and the others over about 20 s.
+# `make test-all` runs every test; run it before a release and after changing training or evaluation.
 test: $(STAMP) lint
-	$(BIN)/python -m pytest tests $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder)
+	$(PYTEST) -m "not slow"
+
+test-all: $(STAMP) lint
+	$(PYTEST)
 
 # Stable-Baselines3 and sbx for real (tests/test_sb3.py, skipped by `make test`): a venv of its own with
 # the sb3 extra, whose torch (the build PyPI serves, with CUDA) makes it about 6.4 GB; not run by CI

@@ -36,20 +36,26 @@ TINY_OPTIONS = dict(max_steps=500, stall_steps=20)  # not the defaults: the term
 
 
 # The slowest modules first, slowest to fastest (measured one file at a time), so that
-# pytest-xdist (`make test`: 2 workers, one file per worker at a time, files handed out in this
-# order by --no-loadscope-reorder) starts the two longest at once and the shorter ones fill in
-# around them; the modules not named here take a few seconds to about 25 s each.
+# pytest-xdist (2 workers, one file per worker at a time, files handed out in this order by
+# --no-loadscope-reorder) starts the longest at once and the shorter ones fill in around them.
+# The first two are the longest under `make test-all` and nearly all slow, so under `make test`
+# they take seconds; the rest are ordered by their time under `make test`. The modules not named
+# here take a few seconds to about 25 s each.
 SLOW_FIRST = (
   "test_experiments.py",
   "test_devices.py",
-  "test_train.py",
   "test_agents.py",
-  "test_reliability.py",
-  "test_evaluate.py",
+  "test_train.py",
   "test_env.py",
+  "test_gym.py",
   "test_camera_free.py",
-  "test_bench.py",
+  "test_replay.py",
+  "test_networks.py",
+  "test_evaluate.py",
+  "test_physics.py",
+  "test_reliability.py",
   "test_policy.py",
+  "test_bench.py",
 )
 
 

@@ -168,6 +168,7 @@ def test_ddpg_actor_loss_gradient_does_not_touch_critic():
   assert float(jnp.abs(grads["actor"]["fc0"]["w"]).max()) > 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("critic_dropout", [False, True])
 def test_all_configurations_objective_is_the_expectation_of_the_sampled_one(critic_dropout):
   """sd_objective='all' = sum_j p_j (the sampled loss with every sample on configuration c_j), and its

@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 from mjx_racer import make_env
 from mjx_racer.bench.suite import markdown_table
@@ -33,6 +34,7 @@ def test_bad_bench_options_fail_before_measuring(capsys):
     assert len(err) == 1 and err[0].startswith("mjx-racer: error:"), err
 
 
+@pytest.mark.slow
 def test_step_breakdown_times_env_and_update_alone():
   from mjx_racer.bench import throughput
   from mjx_racer.bench.learn import step_breakdown

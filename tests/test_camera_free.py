@@ -71,6 +71,7 @@ def test_restrict_probs_conditions_on_the_allowed_sensors():
     sensor_dropout.restrict_probs(np.eye(7)[6], [True, True, False])  # all mass on 'all three'
 
 
+@pytest.mark.slow
 def test_camera_free_critic_has_no_camera_and_its_update_leaves_the_camera_path_alone():
   agent = agents.make_agent(CONFIG, ALL)
   state = jax.jit(agent.init)(jax.random.PRNGKey(1))
@@ -88,6 +89,7 @@ def test_camera_free_critic_has_no_camera_and_its_update_leaves_the_camera_path_
   assert any(v for k, v in _changed(state.params["actor"], full.params["actor"]).items() if k.startswith("['camera']"))
 
 
+@pytest.mark.slow
 def test_free_critic_serves_the_camera_free_updates_and_the_full_critic_the_full_ones():
   config = dataclasses.replace(CONFIG, critic_sensors=None, free_critic=True)
   agent = agents.make_agent(config, ALL)
@@ -213,6 +215,7 @@ def test_a_split_network_runs_each_sample_through_its_group_trunk():
     networks.make_network(FREE, 2, split_on="camera")
 
 
+@pytest.mark.slow
 def test_split_trunk_keeps_the_camera_trunk_out_of_the_camera_free_updates():
   config = dataclasses.replace(CONFIG, critic_sensors=None, free_critic=True, split_trunk=True)
   agent = agents.make_agent(config, ALL)

@@ -43,6 +43,8 @@ import time
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # docs/commands.md: `make test-all`
+
 TWO_DEVICES = "--xla_force_host_platform_device_count=2"
 CHUNK = 800  # env steps per chunk of the smoke preset (100 steps x 8 envs); warm-up ends at 2000
 TIMING = ("wall_time_s", "steps_per_s")

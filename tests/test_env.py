@@ -376,6 +376,7 @@ def test_physical_sensor_matches_mujoco(tiny, tiny_reset_state):
   assert np.abs(np.asarray(state.obs["physical"])[:4, 0]).min() > 3.0  # moving: the check is not vacuous
 
 
+@pytest.mark.slow
 def test_moving_reset_stacks_show_the_car_moving():
   # At a moving start the stacks hold the frames of the last control steps along the start
   # velocity: their frame-to-frame change matches what the car sees once it has really driven.

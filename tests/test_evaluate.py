@@ -64,6 +64,7 @@ def swept(policies):
   return _sweep(policies)
 
 
+@pytest.mark.slow
 def test_result_structure_and_subset_names(swept):
   assert swept["sensors"] == ["physical", "laser"] and swept["seeds"] == [0, 1]
   assert list(swept["noise"]) == ["0", "laser=0.5"]
@@ -87,6 +88,7 @@ def test_result_structure_and_subset_names(swept):
   assert "physical+laser" in ev.format_table(swept)
 
 
+@pytest.mark.slow
 def test_same_key_same_numbers_other_key_differs(policies, swept):
   assert _sweep(policies)["tracks"] == swept["tracks"]
   assert _sweep(policies, key=1)["tracks"] != swept["tracks"]
@@ -94,6 +96,7 @@ def test_same_key_same_numbers_other_key_differs(policies, swept):
   assert not np.allclose(scores[0], scores[1])  # the two seeds are different policies (or starts)
 
 
+@pytest.mark.slow
 def test_failed_sensor_reads_zeros_and_changes_the_episode(swept):
   obs = {"physical": np.arange(1.0, 11.0, dtype=np.float32), "laser": np.full((4, 19), 7.0, np.float32)}
   sensors, key, quiet = ("physical", "laser"), jax.random.PRNGKey(3), np.zeros(2, np.float32)
@@ -114,6 +117,7 @@ def test_failed_sensor_reads_zeros_and_changes_the_episode(swept):
   assert cells["laser=0.5"]["laser"]["raw"]["score"] != cells["0"]["laser"]["raw"]["score"]
 
 
+@pytest.mark.slow
 def test_random_failures_match_the_fixed_subset_episodes(policies, swept):
   # 6 episodes x 1 configuration: the same batch shape as the all-subsets sweep (one compile)
   rand = _sweep(policies, failures="random", episodes=6)
@@ -129,6 +133,7 @@ def test_random_failures_match_the_fixed_subset_episodes(policies, swept):
       assert cells["random"]["raw"]["score"][seed][e] == pytest.approx(fixed[name]["raw"]["score"][seed][e], rel=1e-5)
 
 
+@pytest.mark.slow
 def test_sweeps_start_standing_whatever_start_speeds_the_run_trained_with(policies):
   trained = dataclasses.replace(policies[0].config, start_speed_max=20.0)  # training drew 0-20 m/s
   policy = dataclasses.replace(policies[0], config=trained, make_env=functools.partial(run_env, trained, TRACK))
@@ -143,6 +148,7 @@ def test_sweeps_start_standing_whatever_start_speeds_the_run_trained_with(polici
   np.testing.assert_array_equal(speed, 0.0)
 
 
+@pytest.mark.slow
 def test_a_host_policy_drives_the_sweeps_episodes(policies, swept):
   policy, full = policies[0], np.ones(2, bool)
   act = jax.jit(jax.vmap(policy.act, in_axes=(0, None)))
@@ -170,6 +176,7 @@ def test_a_host_policy_drives_the_sweeps_episodes(policies, swept):
     ev.evaluate_host(predict, ("physical",), [TRACK], episodes=0)
 
 
+@pytest.mark.slow
 def test_bad_input(policies, run_dir, tmp_path, capsys):
   cases = [
     (dict(episodes=0), "episodes"),
@@ -192,6 +199,7 @@ def test_bad_input(policies, run_dir, tmp_path, capsys):
   assert "config.json" in err[0] and "seed" in err[1] and ".gif" in err[2] and "camera" in err[3]
 
 
+@pytest.mark.slow
 def test_cli_eval_writes_the_same_json(run_dir, swept, tmp_path, capsys):
   out = tmp_path / "eval.json"
   args = [
@@ -225,6 +233,7 @@ def test_lidar_panel_draws_beams_only_for_a_working_laser():
   assert render.camera_panel({}, False).size == (render.PANEL, render.PANEL)
 
 
+@pytest.mark.slow
 def test_render_writes_a_gif_of_the_short_episode(run_dir, tmp_path):
   out = tmp_path / "rollout.gif"
   assert cli.main(["render", run_dir, "--steps", "5", "--sensors", "physical", "--out", str(out)]) == 0
@@ -239,6 +248,7 @@ def test_render_writes_a_gif_of_the_short_episode(run_dir, tmp_path):
   assert np.all(np.abs(lidar.astype(int) - render.BEAM).sum(-1) > 30)  # the failed laser draws no beams
 
 
+@pytest.mark.slow
 def test_drive_trace_summarises_one_deterministic_episode(run_dir, capsys):
   import os
   import sys
@@ -256,6 +266,7 @@ def test_drive_trace_summarises_one_deterministic_episode(run_dir, capsys):
   assert len(out.strip().splitlines()) == 2 + 1 + min(5, len(t["done"]))
 
 
+@pytest.mark.slow
 def test_discounted_returns_mask_the_episode_end_and_print_a_row_per_checkpoint(run_dir, capsys):
   import os
   import sys

@@ -68,6 +68,7 @@ def _json(results, stem):
     return json.load(f)
 
 
+@pytest.mark.slow
 def test_every_experiment_writes_json_markdown_and_figures(results):
   for number, stem, figures in run_all.EXPERIMENTS:
     data = _json(results, stem)
@@ -86,6 +87,7 @@ def test_every_experiment_writes_json_markdown_and_figures(results):
         assert high - low > 50, f"{png} is blank"
 
 
+@pytest.mark.slow
 def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
   with open(os.path.join(results, "REPORT.md")) as f:
     report = f.read()
@@ -106,6 +108,7 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
     assert paper_number in report
 
 
+@pytest.mark.slow
 def test_numbers_are_sane(results):
   curves = _json(results, "01_training_curves")["curves"]
   assert set(curves) == set(common.run_specs(PROFILE)) == set(common.run_specs(common.QUICK))
@@ -135,6 +138,7 @@ def test_numbers_are_sane(results):
         assert 0 <= s["side_share"]["mean"] <= 1 and 0 <= s["edge_overlap"]["mean"] <= 1
 
 
+@pytest.mark.slow
 def test_cached_runs_are_reused_not_retrained(results, capsys):
   """A second pass (in this process: experiment 1 compiles nothing) finds every run trained."""
   ckpt = os.path.join(common.run_dir(results, "ddpg-multi-sd"), "checkpoint.npz")
@@ -147,6 +151,7 @@ def test_cached_runs_are_reused_not_retrained(results, capsys):
   assert "run(s):" not in output and "training ddpg" not in output and os.path.getmtime(ckpt) == before
 
 
+@pytest.mark.slow
 def test_pooling_needs_one_architecture(results):
   runs = {n: common.load_run(results, n) for n in ("ddpg-physical", "ddpg-multi-sd")}
   with pytest.raises(ValueError, match="architecture"):

@@ -12,6 +12,8 @@ from mjx_racer.training import presets
 from mjx_racer.evaluation.policy import load_policy
 from mjx_racer.sim.track import load_track
 
+pytestmark = pytest.mark.slow  # docs/commands.md: `make test-all`
+
 TRACK = load_track("tiny").to_json()
 # All three sensors (the one camera run of the suite), Sensor Dropout, a few tiny chunks.
 CAMERA = dataclasses.replace(

@@ -377,6 +377,7 @@ sys.exit(cli.main(sys.argv[2:]))
 through writing its second checkpoint (the test SIGKILLs it there)."""
 
 
+@pytest.mark.slow
 def test_sigkill_mid_checkpoint_loses_only_the_chunk_and_resume_is_exact(reference, tmp_path, capsys):
   run_dir, marker = tmp_path / "run", tmp_path / "writing"
   with open(tmp_path / "stderr.txt", "w") as err:

@@ -8,6 +8,8 @@ import pytest
 from mjx_racer.evaluation import rollout
 from mjx_racer.sim.env import make_env
 
+pytestmark = pytest.mark.slow  # docs/commands.md: `make test-all`
+
 STEPS = 60
 
 

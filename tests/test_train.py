@@ -64,6 +64,7 @@ evaluations beat random by 100 (seed 3 the latest, from 8k). One episode swings 
 evaluations (seed 1: 1291 at 8k, 29 at 9.6k), so the check takes the best, the one best.npz keeps."""
 
 
+@pytest.mark.slow
 def test_smoke_preset_learns_better_than_random(tmp_path):
   run_dir, status = _train(tmp_path, "smoke", LEARN)
   assert status == 0
@@ -79,6 +80,7 @@ def test_smoke_preset_learns_better_than_random(tmp_path):
   assert evals[0] < random + 100.0 < max(evals), (evals, random)  # the untrained policy does not drive
 
 
+@pytest.mark.slow
 def test_same_seed_same_metrics_other_seed_differs(tmp_path):
   a, _ = _train(tmp_path, "a")
   b, _ = _train(tmp_path, "b")
@@ -127,6 +129,7 @@ def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, caps
   assert run_folder.read_run(str(tmp_path / "never"))[:2] == (never, TRACK)
 
 
+@pytest.mark.slow
 def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episode_lapped(
   tmp_path, monkeypatch, capsys
 ):
@@ -264,6 +267,7 @@ def test_loop_fields_are_recorded_in_agent_where_earlier_runs_hold_them():
   assert config_lib.config_hash(config, TRACK) != config_lib.config_hash(presets.SMOKE, TRACK)
 
 
+@pytest.mark.slow
 def test_eval_episodes_start_fixed_then_random_and_their_means_are_the_metrics():
   from mjx_racer.sim.env import make_env
 
