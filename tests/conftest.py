@@ -35,7 +35,7 @@ OVAL_EPISODE = 3
 TINY_OPTIONS = dict(max_steps=500, stall_steps=20)  # not the defaults: the termination tests see them
 
 
-# The slowest modules first, slowest to fastest (measured one file at a time), so that
+# The slowest modules first, slowest to fastest (their summed test times in a suite run), so that
 # pytest-xdist (2 workers, one file per worker at a time, files handed out in this order by
 # --no-loadscope-reorder) starts the longest at once and the shorter ones fill in around them.
 # The first two are the longest under `make test-all` and nearly all slow, so under `make test`
