@@ -144,6 +144,11 @@ def check_layout(layout) -> str:
   return layout
 
 
+def _camera_shape(layout: str, frames: int, h: int, w: int, rgb: int) -> tuple:
+  """One camera observation's shape in a layout other than "stacked" (module docstring)."""
+  return {"flat-chw": (frames * rgb, h, w), "vector": (h * w * frames * rgb,)}.get(layout, (h, w, frames * rgb))
+
+
 def layout_space(space: spaces.Dict, layout: str) -> spaces.Dict:
   """The Dict space of one observation in `layout` (see layout_obs)."""
   if layout == "stacked":
@@ -153,9 +158,7 @@ def layout_space(space: spaces.Dict, layout: str) -> spaces.Dict:
     box = boxes["laser"]
     boxes["laser"] = spaces.Box(0.0, float(box.high.max()), (int(np.prod(box.shape)),), box.dtype)
   if "camera" in boxes:
-    frames, h, w, rgb = boxes["camera"].shape
-    shape = {"flat-chw": (frames * rgb, h, w), "vector": (h * w * frames * rgb,)}.get(layout, (h, w, frames * rgb))
-    boxes["camera"] = spaces.Box(0, 255, shape, np.uint8)
+    boxes["camera"] = spaces.Box(0, 255, _camera_shape(layout, *boxes["camera"].shape), np.uint8)
   return spaces.Dict(boxes)
 
 
@@ -169,11 +172,9 @@ def layout_obs(obs: Dict[str, np.ndarray], layout: str) -> Dict[str, np.ndarray]
   if "laser" in out:
     out["laser"] = out["laser"].reshape(len(out["laser"]), -1)
   if "camera" in out:
-    n, frames, h, w, rgb = out["camera"].shape
+    n, *frame_shape = out["camera"].shape
     order = (0, 1, 4, 2, 3) if layout == "flat-chw" else (0, 2, 3, 1, 4)
-    image = out["camera"].transpose(order)
-    shape = {"flat-chw": (n, frames * rgb, h, w), "vector": (n, -1)}.get(layout, (n, h, w, frames * rgb))
-    out["camera"] = image.reshape(shape)
+    out["camera"] = out["camera"].transpose(order).reshape((n, *_camera_shape(layout, *frame_shape)))
   return out
 
 
