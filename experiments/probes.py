@@ -147,7 +147,7 @@ def _sub_policy_fn(agent, agent_config, sensors):
 
 def _block_grad_fn(agent, agent_config, sensors):
   net = agent_common.make_policy_net(agent_config, sensors)
-  splits = np.cumsum(net.feature_widths)[:-1]
+  splits = np.cumsum(net.feature_widths)  # the last piece: the mask, with mask_input
 
   def block_gradient_norms(ts, obs):
     b = jax.tree_util.tree_leaves(obs)[0].shape[0]
@@ -158,7 +158,7 @@ def _block_grad_fn(agent, agent_config, sensors):
       return jnp.tanh(net.trunk(params, f[None], mask=sensor_dropout.all_on(1, len(sensors)))[0][0])
 
     jac = jax.vmap(jax.jacrev(mu))(fused)  # (B, 2, sum K)
-    blocks = jnp.split(jac, splits, axis=-1)
+    blocks = jnp.split(jac, splits, axis=-1)[: len(splits)]
     norms = jnp.stack([jnp.sqrt(jnp.sum(jnp.square(x), axis=(1, 2))) for x in blocks], -1)  # (B, M)
     check = jnp.max(jnp.abs(jax.vmap(mu)(fused) - agent.act_batch(ts, obs, sensor_dropout.all_on(b, len(sensors)))))
     return norms, check

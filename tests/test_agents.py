@@ -290,6 +290,8 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(algo="naf", dropout="sensor", sd_objective="all"), "algo='ddpg'"),
     (dict(algo="naf", twin_critic=True), "DDPG options"),
     (dict(algo="naf", target_noise=0.2), "DDPG options"),
+    (dict(mask_input=1, dropout="sensor"), "mask_input"),
+    (dict(mask_input=True), "dropout='sensor'"),
   ],
 )
 def test_config_validation(kwargs, match):

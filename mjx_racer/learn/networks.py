@@ -60,7 +60,8 @@ class Network:
       -> (out (B, head_size), new_bn_state).
     extract: (params, bn_state, obs, train) -> (features dict of (B, K_i), new_bn_state); a
       sensor missing from obs gets zero features (what dropping it gives) and keeps its statistics.
-    fuse: (features, mask, dropout_key=None) -> fused state (B, sum K_i).
+    fuse: (features, mask, dropout_key=None) -> fused state (B, sum K_i), (B, sum K_i + M) with
+      the mask appended (make_network's mask_input).
     trunk: (params, fused, extra=None, mask=None) -> (out (B, head_size), last hidden (B, hidden));
       a network split on a sensor needs the mask (B, M).
     sensors: the sensor names, canonical order.
@@ -263,6 +264,7 @@ def make_network(
   stack: int = spec.STACK,
   fusion: str = "paper",
   split_on: str | None = None,
+  mask_input: bool = False,
 ) -> Network:
   """Builds a multimodal network.
 
@@ -282,6 +284,9 @@ def make_network(
       samples whose mask has that sensor on, one (params["off"]) for those without it; `trunk`
       then needs the mask. The configurations with and without it then share only the feature
       extractors.
+    mask_input: append the mask (M values, 1 = on) to the fused state, so that the trunk knows
+      which sensors are off. Without it a dropped block, zeros, is also what a zero-mean block
+      (batch-normalised laser or camera features) reads at its average.
 
   Returns:
     Network.
@@ -297,11 +302,10 @@ def make_network(
     raise ValueError(f"split_on must be one of the sensors {sensors} or None, got {split_on!r}")
   normalise_physical = fusion == "balanced"
   widths = tuple(feature_width(s) for s in sensors)
+  n_fused = sum(widths) + (len(sensors) if mask_input else 0)
   convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
 
-  specs = _param_specs(
-    sensors, convs, sum(widths), extra_size, hidden, head_size, head_init_scale, split_on is not None
-  )
+  specs = _param_specs(sensors, convs, n_fused, extra_size, hidden, head_size, head_init_scale, split_on is not None)
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
     params, bn_state = _bn_init(sensors, convs, normalise_physical)
@@ -335,6 +339,8 @@ def make_network(
     if dropout_key is not None and dropout_rate > 0:
       keep = jax.random.bernoulli(dropout_key, 1.0 - dropout_rate, fused.shape)
       fused = jnp.where(keep, fused / (1.0 - dropout_rate), 0.0)
+    if mask_input:
+      fused = jnp.concatenate([fused, mask.astype(jnp.float32)], axis=-1)  # (B, sum K_i + M)
     return fused
 
   def dense(params: Params, fused: jax.Array, extra: jax.Array | None):

@@ -337,6 +337,7 @@ _OMITTED_AT_DEFAULT = (
   "agent.critic_sensors",
   "agent.free_critic",
   "agent.split_trunk",
+  "agent.mask_input",
   "camera_free_updates",
   "camera_free_batch_size",
 )

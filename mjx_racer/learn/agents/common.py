@@ -81,6 +81,11 @@ class AgentConfig:
   configurations with the camera and one for those without, so that the updates of one group
   (above all the camera-free updates' many samples) do not move the other's fully connected
   layers. False = one trunk, as in the paper."""
+  mask_input: bool = False
+  """Beyond the paper, with dropout='sensor': the policy network reads the dropping mask (one
+  value per sensor, 1 = on) beside the fused state, so that its trunk can tell a sensor that is
+  off from one whose zero-mean features read their average, both zeros in the fused state.
+  False = the paper's fused state alone."""
   aux_weight: float = 0.0
   """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
   bn_momentum: float = 0.99
@@ -171,6 +176,12 @@ class AgentConfig:
       raise ValueError(
         f"split_trunk splits a DDPG actor by the camera's mask; it needs algo='ddpg' and dropout='sensor', "
         f"got algo={self.algo!r}, dropout={self.dropout!r}"
+      )
+    if not isinstance(self.mask_input, bool):
+      raise ValueError(f"mask_input must be True or False, got {self.mask_input!r}")
+    if self.mask_input and self.dropout != "sensor":
+      raise ValueError(
+        f"mask_input feeds the Sensor Dropout mask to the policy; it needs dropout='sensor', got {self.dropout!r}"
       )
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
@@ -275,12 +286,15 @@ class NetInit:
 
 
 def make_policy_net(config: AgentConfig, sensors):
-  """The policy's network mu(s) (DDPG's actor, NAF's mu): split on the camera with split_trunk."""
-  return make_net(config, sensors, spec.ACTION_SIZE, split_on="camera" if config.split_trunk else None)
+  """The policy's network mu(s) (DDPG's actor, NAF's mu): split on the camera with split_trunk, the
+  mask beside the fused state with mask_input."""
+  split_on = "camera" if config.split_trunk else None
+  return make_net(config, sensors, spec.ACTION_SIZE, split_on=split_on, mask_input=config.mask_input)
 
 
-def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, split_on=None):
-  """A networks.Network with the config's sizes, BN momentum and dropout rate (split_on: networks.make_network's)."""
+def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, split_on=None, mask_input=False):
+  """A networks.Network with the config's sizes, BN momentum and dropout rate (split_on, mask_input:
+  networks.make_network's)."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
   return networks.make_network(
     sensors,
@@ -292,6 +306,7 @@ def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, 
     config.head_init_scale,
     fusion=config.fusion,
     split_on=split_on,
+    mask_input=mask_input,
   )
 
 
