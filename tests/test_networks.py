@@ -255,12 +255,12 @@ def test_balanced_fusion_has_a_physical_batch_norm_and_rejects_unknown_fusions()
 
 
 def test_mask_input_tells_a_dropped_block_from_one_that_reads_zeros():
-  """Without mask_input a block that is off and one whose features are zeros fuse alike; with it the
-  trunk reads the mask beside them, and a dropped sensor still does not affect the output."""
+  """Without mask_input a sensor that is off and blocks that read their average (zeros) give the
+  same output; with it the trunk reads the mask beside them, and a dropped sensor still does not
+  affect the output."""
   features = {"physical": jnp.ones((2, 10)), "laser": jnp.zeros((2, 52))}
   off, on = jnp.array([[True, False]] * 2), jnp.ones((2, 2), bool)
   plain = networks.make_network(("physical", "laser"), head_size=2, hidden=4)
-  np.testing.assert_allclose(plain.fuse(features, off) * 10 / 62, plain.fuse(features, on), rtol=1e-6)
   net = networks.make_network(("physical", "laser"), head_size=2, hidden=4, mask_input=True)
   fused = net.fuse(features, off)
   assert fused.shape == (2, 62 + 2)
@@ -270,7 +270,9 @@ def test_mask_input_tells_a_dropped_block_from_one_that_reads_zeros():
   obs, other = _obs(1, 2, ("physical", "laser")), _obs(2, 2, ("physical", "laser"))
   other = dict(other, physical=obs["physical"])
   np.testing.assert_allclose(net.apply(params, bn, obs, off, False)[0], net.apply(params, bn, other, off, False)[0])
-  w = params["fc0"]["w"]
-  (out_off, _), (out_zero, _) = (net.trunk(params, net.fuse(features, m)) for m in (off, on))
-  hidden_gap = jnp.abs(net.fuse(features, off) @ w - net.fuse(features, on) @ w)
-  assert float(jnp.max(hidden_gap)) > 0 and not np.allclose(out_off, out_zero)
+  zeros = {"physical": jnp.zeros((2, 10)), "laser": jnp.zeros((2, 52))}  # every block at its average
+  plain_params, _ = plain.init(jax.random.key(3))
+  plain_out = [plain.trunk(plain_params, plain.fuse(zeros, m))[0] for m in (off, on)]
+  np.testing.assert_array_equal(plain_out[0], plain_out[1])  # without the mask: the same sub-policy
+  out_off, out_on = (net.trunk(params, net.fuse(zeros, m))[0] for m in (off, on))
+  assert not np.allclose(out_off, out_on)
