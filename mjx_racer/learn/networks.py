@@ -20,6 +20,7 @@ these blocks as they are; fusion="balanced" also batch-normalises the physical b
 (so every block is unit-variance features), weights each block so that all add the
 same squared norm, and keeps the fused norm the same in every configuration. The
 "standard dropout" baseline applies inverted Dropout to the fused state instead.
+With mask_input the mask itself (M values, 1 = on) is appended to the fused state.
 Then fused -> fc 200 relu -> [., extra] -> fc 200 relu -> linear head, where extra
 is the action of a critic: it joins at the second layer, as in DDPG (Lillicrap et
 al. 2016), so that 512 camera features do not drown its two inputs. Convolutions have no bias (batch norm's shift replaces it).
