@@ -157,7 +157,7 @@ def _block_grad_fn(agent, agent_config, sensors):
     def mu(f):  # (sum K,) -> (2,)
       return jnp.tanh(net.trunk(params, f[None], mask=sensor_dropout.all_on(1, len(sensors)))[0][0])
 
-    jac = jax.vmap(jax.jacrev(mu))(fused)  # (B, 2, sum K)
+    jac = jax.vmap(jax.jacrev(mu))(fused)  # (B, 2, fused width: sum K, + M with mask_input)
     blocks = jnp.split(jac, splits, axis=-1)[: len(splits)]
     norms = jnp.stack([jnp.sqrt(jnp.sum(jnp.square(x), axis=(1, 2))) for x in blocks], -1)  # (B, M)
     check = jnp.max(jnp.abs(jax.vmap(mu)(fused) - agent.act_batch(ts, obs, sensor_dropout.all_on(b, len(sensors)))))
