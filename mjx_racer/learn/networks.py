@@ -103,11 +103,12 @@ def _param_specs(
 
   Convolutions use He-uniform bounds sqrt(6 / fan_in); dense layers the DDPG
   U(-1/sqrt(fan_in), 1/sqrt(fan_in)); the head U(-head_init_scale, head_init_scale).
-  With `split`, a second trunk follows under "off".
+  With `split`, a second trunk follows under "off". `convs` holds the sensors that have
+  convolutions (none for a network without extractors).
   """
   specs = []
   for s in sensors:
-    if s == "physical":
+    if s not in convs:
       continue
     layers, in_channels, ndim = convs[s]
     for i, (kernel, _, filters) in enumerate(layers):
@@ -146,7 +147,7 @@ def _bn_channels(sensor: str, convs, normalise_physical: bool) -> tuple:
 
 
 def _bn_init(sensors, convs, normalise_physical: bool) -> tuple[Params, Params]:
-  """Batch-norm affine parameters (scale 1, shift 0) and running stats (0, 1)."""
+  """Batch-norm affine parameters (scale 1, shift 0) and running stats (0, 1); none for `sensors` ()."""
   params, state = {}, {}
   for s in sensors:
     params[s], state[s] = {}, {}
@@ -266,6 +267,7 @@ def make_network(
   fusion: str = "paper",
   split_on: str | None = None,
   mask_input: bool = False,
+  extractors: bool = True,
 ) -> Network:
   """Builds a multimodal network.
 
@@ -288,6 +290,9 @@ def make_network(
     mask_input: append the mask (M values, 1 = on) to the fused state, so that the trunk knows
       which sensors are off. Without it a dropped block, zeros, is also what a zero-mean block
       (batch-normalised laser or camera features) reads at its average.
+    extractors: False builds the fusion and the trunk only, for a network that reads the
+      features another network extracts (the DDPG actor of AgentConfig.shared_encoder); its
+      params then hold no convolution or batch norm, and `extract` and `apply` raise.
 
   Returns:
     Network.
@@ -306,16 +311,22 @@ def make_network(
   n_fused = sum(widths) + (len(sensors) if mask_input else 0)
   convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
 
-  specs = _param_specs(sensors, convs, n_fused, extra_size, hidden, head_size, head_init_scale, split_on is not None)
+  own = sensors if extractors else ()  # the sensors whose extractors this network holds
+  own_convs = {s: c for s, c in convs.items() if s in own}
+  specs = _param_specs(
+    sensors, own_convs, n_fused, extra_size, hidden, head_size, head_init_scale, split_on is not None
+  )
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
-    params, bn_state = _bn_init(sensors, convs, normalise_physical)
+    params, bn_state = _bn_init(own, convs, normalise_physical)
     drawn = draw_params(key, specs)
-    for s in sensors:
+    for s in own:
       params[s].update(drawn.pop(s, {}))
     return {**params, **drawn}, bn_state
 
   def extract(params: Params, bn_state: Params, obs: Obs, train: bool):
+    if not extractors:
+      raise ValueError("this network has no feature extractors (extractors=False): fuse another network's features")
     features, new_state = {}, {}
     batch = next(iter(obs.values())).shape[0]
     for s, width in zip(sensors, widths):

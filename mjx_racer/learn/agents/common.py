@@ -86,6 +86,13 @@ class AgentConfig:
   value per sensor, 1 = on) beside the fused state, so that its trunk can tell a sensor that is
   off from one whose zero-mean features read their average, both zeros in the fused state.
   False = the paper's fused state alone."""
+  shared_encoder: bool = False
+  """DDPG only, beyond the paper: the actor has no feature extractors of its own; it reads the
+  critic's, behind stop_gradient, so that only the critic's loss trains them (as in SAC-AE and
+  DrQ, Yarats et al. 2021), and the target actor reads the target critic's. One update then runs
+  each sample's camera through 2 forward passes and 1 backward pass instead of 5 and 2: the
+  online critic's features on s serve the critic's and the actor's losses, the target critic's
+  on s' serve the target action and its value. False = separate extractors (the paper's)."""
   aux_weight: float = 0.0
   """lambda of the auxiliary loss (section 4); 0 disables it. Needs dropout='sensor'."""
   bn_momentum: float = 0.99
@@ -182,6 +189,16 @@ class AgentConfig:
     if self.mask_input and self.dropout != "sensor":
       raise ValueError(
         f"mask_input feeds the Sensor Dropout mask to the policy; it needs dropout='sensor', got {self.dropout!r}"
+      )
+    if not isinstance(self.shared_encoder, bool):
+      raise ValueError(f"shared_encoder must be True or False, got {self.shared_encoder!r}")
+    if self.shared_encoder and (
+      self.algo != "ddpg" or self.twin_critic or self.free_critic or self.critic_sensors is not None
+    ):
+      raise ValueError(
+        "shared_encoder gives the DDPG actor the extractors of its one critic, which must see every sensor; it "
+        f"needs algo='ddpg', no twin_critic, free_critic or critic_sensors, got algo={self.algo!r}, "
+        f"twin_critic={self.twin_critic!r}, free_critic={self.free_critic!r}, critic_sensors={self.critic_sensors!r}"
       )
     if self.aux_weight < 0:
       raise ValueError(f"aux_weight must be >= 0, got {self.aux_weight}")
@@ -289,12 +306,21 @@ def make_policy_net(config: AgentConfig, sensors):
   """The policy's network mu(s) (DDPG's actor, NAF's mu): split on the camera with split_trunk, the
   mask beside the fused state with mask_input."""
   split_on = "camera" if config.split_trunk else None
-  return make_net(config, sensors, spec.ACTION_SIZE, split_on=split_on, mask_input=config.mask_input)
+  return make_net(
+    config,
+    sensors,
+    spec.ACTION_SIZE,
+    split_on=split_on,
+    mask_input=config.mask_input,
+    extractors=not config.shared_encoder,
+  )
 
 
-def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, split_on=None, mask_input=False):
-  """A networks.Network with the config's sizes, BN momentum and dropout rate (split_on, mask_input:
-  networks.make_network's)."""
+def make_net(
+  config: AgentConfig, sensors, head_size: int, extra_size: int = 0, split_on=None, mask_input=False, extractors=True
+):
+  """A networks.Network with the config's sizes, BN momentum and dropout rate (split_on, mask_input,
+  extractors: networks.make_network's)."""
   rate = config.standard_dropout_rate if config.dropout == "standard" else 0.0
   return networks.make_network(
     sensors,
@@ -307,6 +333,7 @@ def make_net(config: AgentConfig, sensors, head_size: int, extra_size: int = 0, 
     fusion=config.fusion,
     split_on=split_on,
     mask_input=mask_input,
+    extractors=extractors,
   )
 
 

@@ -19,6 +19,12 @@ learns two critics on the same target y_i = ... + discount_i min_k Q~_k(s'_i, a'
 and the auxiliary loss use the first; the twins' parameters are stacked on a leading axis of 2),
 and `target_noise` smooths the target action a'_i = clip(mu~(s'_i) + clip(eps, -c, c), -1, 1),
 eps ~ N(0, target_noise^2).
+
+With `shared_encoder` (beyond the paper, as in SAC-AE and DrQ) the actor is a trunk without
+extractors: mu reads the critic's features behind stop_gradient, so only step 1 trains them, and
+mu~ reads the target critic's. One extraction of s by the online critic then serves steps 1 and 2
+(step 2 reads the features the critic had before its step, as DrQ does), and one of s' by the
+target critic serves mu~(s') and Q~(s', .).
 """
 
 import dataclasses
@@ -46,6 +52,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   critics = {name: common.make_net(config, s, 1, extra_size=spec.ACTION_SIZE) for name, s in critic_sets.items()}
   critic = critics["critic"]
   twin = config.twin_critic
+  shared = config.shared_encoder
 
   def critic_init(net):
     """init(key) of one critic, or of its two twins stacked on a leading axis."""
@@ -71,6 +78,20 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     out, new_bn = actor.apply(params, bn, obs, mask, train, dropout_key=key)
     return jnp.tanh(out), new_bn
 
+  def sub_policy(actor_params, feats, mask, key=None):
+    """(tanh mu_c(s), pre-tanh output) of the actor's trunk on features extracted elsewhere."""
+    pre = actor.trunk(actor_params, actor.fuse(feats, mask, key), mask=mask)[0]
+    return jnp.tanh(pre), pre
+
+  def critic_trunk(critic_params, feats, action, mask, key=None):
+    """(B,) Q(s, a) of the critic's trunk on its extracted features."""
+    return critic.trunk(critic_params, critic.fuse(feats, mask, key), action)[0][:, 0]
+
+  def shared_features(state, obs, target: bool):
+    """The features the actor reads with shared_encoder: the (target) critic's in eval mode."""
+    p, b = (state.target_params, state.target_bn_state) if target else (state.params, state.bn_state)
+    return critic.extract(first(p["critic"]), first(b["critic"]), obs, False)[0]
+
   def q_fn(params, bn, obs, action, mask, train, key=None, name="critic"):
     out, new_bn = critics[name].apply(params, bn, obs, mask, train, extra=action, dropout_key=key)
     return out[:, 0], new_bn
@@ -86,27 +107,43 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       return q[None], new_bn
     return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key, name))(params, bn)
 
-  def target_action(tp, tb, obs, mask, smooth_key):
-    """mu~(s'), plus TD3's clipped Gaussian noise when target_noise > 0."""
-    action, _ = policy(tp["actor"], tb["actor"], obs, mask, config.target_batch_stats)
+  def target_action(tp, tb, obs, mask, smooth_key, feats=None):
+    """mu~(s') (from the target critic's features `feats` with shared_encoder), plus TD3's clipped
+    Gaussian noise when target_noise > 0."""
+    if shared:
+      action = sub_policy(tp["actor"], feats, mask)[0]
+    else:
+      action, _ = policy(tp["actor"], tb["actor"], obs, mask, config.target_batch_stats)
     if config.target_noise <= 0:
       return action
     eps = config.target_noise * jax.random.normal(smooth_key, action.shape, action.dtype)
     return jnp.clip(action + jnp.clip(eps, -config.target_noise_clip, config.target_noise_clip), -1.0, 1.0)
 
   def critic_loss(critic_params, state, batch: Transition, mask, key, smooth_key=None, name="critic"):
+    """TD loss of critic `name`; aux (new BN state, metrics, the critic's features of s behind
+    stop_gradient with shared_encoder, else None)."""
     tp, tb = state.target_params, state.target_bn_state
-    next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
     c_mask, key = critic_mask(mask, key, name)
-    next_q = jnp.min(
-      q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, config.target_batch_stats, name=name)[0], axis=0
-    )
+    if shared:  # one extraction of s' serves the target action and its value
+      next_feats, _ = critic.extract(tp[name], tb[name], batch.next_obs, config.target_batch_stats)
+      next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key, next_feats)
+      next_q = critic_trunk(tp[name], next_feats, next_a, c_mask)
+      feats, new_bn = critic.extract(critic_params, state.bn_state[name], batch.obs, True)
+      q = critic_trunk(critic_params, feats, batch.action, c_mask, key)[None]
+      feats = jax.lax.stop_gradient(feats)
+    else:
+      next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
+      next_q = jnp.min(
+        q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, config.target_batch_stats, name=name)[0], axis=0
+      )
+      q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, True, key, name)
+      feats = None
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
-    q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, True, key, name)
     loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)
     return loss, (
       new_bn,
       dict(q_mean=common.weighted_mean(q[0], batch.weight), target_q_mean=common.weighted_mean(y, batch.weight)),
+      feats,
     )
 
   def aux_term(actions, state, batch: Transition):
@@ -117,27 +154,40 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     """(mu~_{c*}(s) (B, A), c*): the target sub-policy that the target critic scores best."""
     tp, tb = state.target_params, state.target_bn_state
     b = batch.reward.shape[0]
-    feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
-    sub = jax.vmap(lambda m: jnp.tanh(actor.trunk(tp["actor"], actor.fuse(feats, m), mask=m)[0]))(
-      common.all_config_masks(num_sensors, b)
-    )  # (N, B, A)
+    cfeats = shared_features(state, batch.obs, target=True) if shared else None
+    feats = cfeats if shared else actor.extract(tp["actor"], tb["actor"], batch.obs, False)[0]
+    sub = jax.vmap(lambda m: sub_policy(tp["actor"], feats, m)[0])(common.all_config_masks(num_sensors, b))  # (N, B, A)
     q_params = first(tp["critic"])
-    cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
+    if not shared:
+      cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
     fused = critic.fuse(cfeats, sensor_dropout.all_on(b, len(critic_sensors)))
     q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
     return common.best_config_targets(sub, q, batch.weight, probs)
 
-  def actor_loss(params, state, batch: Transition, mask, key, aux_on: bool = True, name="critic"):
+  def online_features(params, state, batch: Transition, feats):
+    """With shared_encoder, the critic's features of s (train mode, behind stop_gradient): `feats`
+    as critic_loss returned them, or extracted here when the caller has none."""
+    if feats is None:
+      feats = critic.extract(first(params["critic"]), first(state.bn_state["critic"]), batch.obs, True)[0]
+    return jax.lax.stop_gradient(feats)
+
+  def actor_loss(params, state, batch: Transition, mask, key, aux_on: bool = True, name="critic", feats=None):
     """Loss of the actor against critic `name`, whose parameters are behind stop_gradient. aux_on=False
-    leaves the auxiliary loss out (a camera-free minibatch cannot score the camera's sub-policies)."""
+    leaves the auxiliary loss out (a camera-free minibatch cannot score the camera's sub-policies).
+    feats: with shared_encoder, the critic's features of s (critic_loss's), else None."""
     if config.sd_objective == "all":
-      return actor_loss_all(params, state, batch)
-    pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
-    actions = jnp.tanh(pre)
+      return actor_loss_all(params, state, batch, feats)
     critic_params = jax.lax.stop_gradient(first(params[name]))
-    q, _ = q_fn(
-      critic_params, first(state.bn_state[name]), batch.obs, actions, critic_mask(mask, None, name)[0], True, name=name
-    )
+    c_mask = critic_mask(mask, None, name)[0]
+    if shared:
+      feats = online_features(params, state, batch, feats)
+      actions, pre = sub_policy(params["actor"], feats, mask, key)
+      new_bn = state.bn_state["actor"]
+      q = critic_trunk(critic_params, feats, actions, c_mask)
+    else:
+      pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
+      actions = jnp.tanh(pre)
+      q, _ = q_fn(critic_params, first(state.bn_state[name]), batch.obs, actions, c_mask, True, name=name)
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (
       aux_term(actions, state, batch)
@@ -147,16 +197,21 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     penalty = common.preact_penalty(pre, batch.weight, config.preact_reg)
     return pg_loss + aux + penalty, (new_bn, dict(actor_loss=pg_loss, aux_loss=aux, best_config=best))
 
-  def actor_loss_all(params, state, batch: Transition):
+  def actor_loss_all(params, state, batch: Transition, feats=None):
     """The actor's loss as the expectation over every configuration c_j with its p_j: one
-    feature extraction of actor and critic, N fused trunks (sd_objective='all')."""
+    feature extraction of actor and critic (one in all with shared_encoder), N fused trunks
+    (sd_objective='all')."""
     b = batch.reward.shape[0]
-    feats, new_bn = actor.extract(params["actor"], state.bn_state["actor"], batch.obs, True)
-    masks = common.all_config_masks(num_sensors, b)  # (N, B, M)
-    pre = jax.vmap(lambda m: actor.trunk(params["actor"], actor.fuse(feats, m), mask=m)[0])(masks)  # (N, B, A)
-    actions = jnp.tanh(pre)
     critic_params = jax.lax.stop_gradient(first(params["critic"]))
-    cfeats, _ = critic.extract(critic_params, first(state.bn_state["critic"]), batch.obs, True)
+    if shared:
+      feats = cfeats = online_features(params, state, batch, feats)
+      new_bn = state.bn_state["actor"]
+    else:
+      feats, new_bn = actor.extract(params["actor"], state.bn_state["actor"], batch.obs, True)
+      cfeats, _ = critic.extract(critic_params, first(state.bn_state["critic"]), batch.obs, True)
+    masks = common.all_config_masks(num_sensors, b)  # (N, B, M)
+    pre = jax.vmap(lambda m: sub_policy(params["actor"], feats, m)[1])(masks)  # (N, B, A)
+    actions = jnp.tanh(pre)
     q_of = lambda f, a: critic.trunk(critic_params, f, a)[0][:, 0]
     if config.critic_dropout:  # the critic's fused state per configuration
       q = jax.vmap(q_of)(jax.vmap(lambda m: critic.fuse(cfeats, m))(masks), actions)  # (N, B)
@@ -189,7 +244,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       mask = common.training_masks(key_mask, config, num_sensors, batch.reward.shape[0])
     else:
       mask = sensor_dropout.sample_masks(key_mask, config_probs, batch.reward.shape[0])
-    (c_loss, (c_bn, c_metrics)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+    (c_loss, (c_bn, c_metrics, feats)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
       state.params[name], state, batch, mask, key_critic, key_smooth, name
     )
     c_params, c_opt, c_norm = common.adam_step(
@@ -209,7 +264,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     )
     seen = before if config.simultaneous_updates else state  # the critic the actor's gradient uses
     (_, (a_bn, a_metrics)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-      seen.params, seen, batch, mask, key_actor, config_probs is None, name
+      seen.params, seen, batch, mask, key_actor, config_probs is None, name, feats
     )
     a_params, a_opt, a_norm = common.adam_step(
       state.params["actor"],
@@ -230,6 +285,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return common.update_targets(state, config.tau), metrics
 
   def act_batch(state: common.TrainState, obs, mask):
+    if shared:
+      return sub_policy(state.params["actor"], shared_features(state, obs, target=False), mask)[0]
     return policy(state.params["actor"], state.bn_state["actor"], obs, mask, False)[0]
 
   def q_value(state: common.TrainState, obs, action, mask):
@@ -237,7 +294,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, c_mask, False)[0]
 
   def policy_features(state: common.TrainState, obs, mask):
-    feats, _ = actor.extract(state.params["actor"], state.bn_state["actor"], obs, False)
+    if shared:
+      feats = shared_features(state, obs, target=False)
+    else:
+      feats, _ = actor.extract(state.params["actor"], state.bn_state["actor"], obs, False)
     fused = actor.fuse(feats, mask)
     return fused, actor.trunk(state.params["actor"], fused, mask=mask)[1]
 
