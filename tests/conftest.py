@@ -49,6 +49,7 @@ SLOW_FIRST = (
   "test_env.py",
   "test_gym.py",
   "test_camera_free.py",
+  "test_shared_encoder.py",
   "test_replay.py",
   "test_networks.py",
   "test_evaluate.py",

@@ -292,6 +292,10 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(algo="naf", target_noise=0.2), "DDPG options"),
     (dict(mask_input=1, dropout="sensor"), "mask_input"),
     (dict(mask_input=True), "dropout='sensor'"),
+    (dict(shared_encoder=1), "shared_encoder"),
+    (dict(algo="naf", shared_encoder=True), "shared_encoder"),
+    (dict(shared_encoder=True, twin_critic=True), "shared_encoder"),
+    (dict(shared_encoder=True, critic_sensors=("physical",)), "shared_encoder"),
   ],
 )
 def test_config_validation(kwargs, match):
