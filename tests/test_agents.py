@@ -478,7 +478,7 @@ def test_twin_critic_target_is_the_smaller_target_q():
     next_a = single.act_batch(sk, batch.next_obs, mask)
     next_q.append(np.asarray(single.q_value(sk, batch.next_obs, next_a, mask)))
   assert np.abs(next_q[0] - next_q[1]).max() > 1e-2  # the twins are different networks
-  loss, (_, metrics) = jax.jit(twin.loss_fns["critic"])(state.params["critic"], state, batch, mask, None)
+  loss, (_, metrics, _) = jax.jit(twin.loss_fns["critic"])(state.params["critic"], state, batch, mask, None)
   expected = 0.5 * batch.reward + batch.discount * np.minimum(next_q[0], next_q[1])
   np.testing.assert_allclose(metrics["target_q_mean"], expected.mean(), rtol=1e-5)
   q = [np.asarray(single.q_value(_slice_critic(state, k), batch.obs, batch.action, mask)) for k in range(2)]

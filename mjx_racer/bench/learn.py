@@ -10,7 +10,8 @@ learn on the other; with and without simultaneous actor and critic updates, whic
 brax SAC makes) and brax SAC split over both. The goal row compares the fastest of each.
 Our one-device training step is then split: the env step and the update, each
 timed alone. The multimodal rows do the same for the all-sensor learner at
-cpu-default's settings (envs, minibatch, updates per step, networks, fusion).
+cpu-default's settings (envs, minibatch, updates per step, networks, fusion), with the actor's own
+extractors and with the critic's (--shared-encoder), the ratios side by side.
 """
 
 from __future__ import annotations
@@ -171,6 +172,43 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
     ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
     ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
+  ]
+  shared_rate = throughput.throughput(
+    args.track,
+    base.sensors,
+    num_envs=n,
+    batch_size=batch,
+    updates_per_step=u,
+    steps=n * 200,
+    **options,
+    shared_encoder=True,
+  )
+  shared_parts = step_breakdown(
+    throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options, shared_encoder=True),
+    repeats=args.repeats,
+  )
+  rows += [
+    (
+      "multimodal_update_ms_shared_encoder",
+      shared_parts["update"],
+      None,
+      "{:.2f}",
+      "the same update with --shared-encoder (the actor reads the critic's extractors)",
+    ),
+    (
+      "multimodal_update_speedup_shared_encoder",
+      parts["update"] / shared_parts["update"],
+      None,
+      "{:.2f}x",
+      "one update, separate extractors / --shared-encoder",
+    ),
+    (
+      "multimodal_train_speedup_shared_encoder",
+      shared_rate / rate,
+      None,
+      "{:.2f}x",
+      "the training loop's env steps/s, --shared-encoder / separate extractors",
+    ),
   ]
   free_config = throughput.throughput_config(
     args.track, base.sensors, n, batch, u, n * 200, **options, **camera_free_options(base)
