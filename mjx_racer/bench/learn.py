@@ -160,12 +160,16 @@ def multimodal_rows(args, preset: str = "cpu-default"):
   base = presets.PRESETS[preset]
   n, batch, u = base.num_envs, base.batch_size, base.updates_per_step
   options = dict(hidden=base.agent.hidden, preset=preset)
-  rate = throughput.throughput(
-    args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u, steps=n * 200, **options
-  )
-  parts = step_breakdown(
-    throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options), repeats=args.repeats
-  )
+
+  def measure(**extra):
+    """(the training loop's env steps/s, step_breakdown) at the preset's settings plus `extra`."""
+    rate = throughput.throughput(
+      args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u, steps=n * 200, **options, **extra
+    )
+    config = throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options, **extra)
+    return rate, step_breakdown(config, repeats=args.repeats)
+
+  rate, parts = measure()
   what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
   rows = [
     ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
@@ -173,20 +177,7 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
     ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
   ]
-  shared_rate = throughput.throughput(
-    args.track,
-    base.sensors,
-    num_envs=n,
-    batch_size=batch,
-    updates_per_step=u,
-    steps=n * 200,
-    **options,
-    shared_encoder=True,
-  )
-  shared_parts = step_breakdown(
-    throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options, shared_encoder=True),
-    repeats=args.repeats,
-  )
+  shared_rate, shared_parts = measure(shared_encoder=True)
   rows += [
     (
       "multimodal_update_ms_shared_encoder",

@@ -103,12 +103,11 @@ def _param_specs(
 
   Convolutions use He-uniform bounds sqrt(6 / fan_in); dense layers the DDPG
   U(-1/sqrt(fan_in), 1/sqrt(fan_in)); the head U(-head_init_scale, head_init_scale).
-  With `split`, a second trunk follows under "off". `convs` holds the sensors that have
-  convolutions (none for a network without extractors).
+  With `split`, a second trunk follows under "off".
   """
   specs = []
   for s in sensors:
-    if s not in convs:
+    if s == "physical":
       continue
     layers, in_channels, ndim = convs[s]
     for i, (kernel, _, filters) in enumerate(layers):
@@ -312,10 +311,7 @@ def make_network(
   convs = {"laser": (LASER_CONVS, stack, 1), "camera": (CAMERA_CONVS, 3 * stack, 2)}
 
   own = sensors if extractors else ()  # the sensors whose extractors this network holds
-  own_convs = {s: c for s, c in convs.items() if s in own}
-  specs = _param_specs(
-    sensors, own_convs, n_fused, extra_size, hidden, head_size, head_init_scale, split_on is not None
-  )
+  specs = _param_specs(own, convs, n_fused, extra_size, hidden, head_size, head_init_scale, split_on is not None)
 
   def init(key: PRNGKey) -> tuple[Params, Params]:
     params, bn_state = _bn_init(own, convs, normalise_physical)

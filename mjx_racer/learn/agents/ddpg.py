@@ -154,12 +154,13 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     """(mu~_{c*}(s) (B, A), c*): the target sub-policy that the target critic scores best."""
     tp, tb = state.target_params, state.target_bn_state
     b = batch.reward.shape[0]
-    cfeats = shared_features(state, batch.obs, target=True) if shared else None
-    feats = cfeats if shared else actor.extract(tp["actor"], tb["actor"], batch.obs, False)[0]
-    sub = jax.vmap(lambda m: sub_policy(tp["actor"], feats, m)[0])(common.all_config_masks(num_sensors, b))  # (N, B, A)
     q_params = first(tp["critic"])
-    if not shared:
+    if shared:  # one extraction of s by the target critic serves both
+      feats = cfeats = shared_features(state, batch.obs, target=True)
+    else:
+      feats, _ = actor.extract(tp["actor"], tb["actor"], batch.obs, False)
       cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
+    sub = jax.vmap(lambda m: sub_policy(tp["actor"], feats, m)[0])(common.all_config_masks(num_sensors, b))  # (N, B, A)
     fused = critic.fuse(cfeats, sensor_dropout.all_on(b, len(critic_sensors)))
     q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
     return common.best_config_targets(sub, q, batch.weight, probs)
