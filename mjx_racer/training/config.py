@@ -78,6 +78,11 @@ class TrainConfig:
   a camera-free agent.critic_sensors or agent.free_critic; 0 = off."""
   camera_free_batch_size: int = 128
   """Minibatch size of each camera-free update."""
+  camera_shift: int = 0
+  """Beyond the paper: each update moves every camera stack of its minibatch (s and s'
+  independently) by a random integer shift of up to this many pixels, its border repeated (DrQ's
+  augmentation, `mjx_racer.learn.augment`), so that many updates per transition do not overfit
+  the camera encoder; the camera-free updates have no frames to shift. 0 = off."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -214,6 +219,18 @@ class TrainConfig:
         self.camera_free_batch_size,
       )
     _check(
+      _is_int(self.camera_shift) and 0 <= self.camera_shift <= 16,
+      "camera_shift",
+      "an int in [0, 16]",
+      self.camera_shift,
+    )
+    _check(
+      not self.camera_shift or "camera" in sensors,
+      "camera_shift",
+      "0 without the camera sensor",
+      self.camera_shift,
+    )
+    _check(
       self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned", self.warmup_steps
     )
     for name in ("noise_start", "noise_end", "ou_sigma"):
@@ -341,6 +358,7 @@ _OMITTED_AT_DEFAULT = (
   "agent.shared_encoder",
   "camera_free_updates",
   "camera_free_batch_size",
+  "camera_shift",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from mjx_racer.learn import exploration, replay
+from mjx_racer.learn import augment, exploration, replay
 from mjx_racer.learn.agents import TrainState
 from mjx_racer.training.acting import StepDraws, exploration_action, make_draws
 from mjx_racer.training.carry import Carry
@@ -145,10 +145,14 @@ def make_env_step(config, agent, env, num_shards: int) -> Callable:
 
 
 def make_update_step(config, agent, camera_free: bool = False) -> Callable:
-  """The gradient-update scan body: (TrainState, (minibatch (B, ...), key)) -> (TrainState, metrics)."""
+  """The gradient-update scan body: (TrainState, (minibatch (B, ...), key)) -> (TrainState, metrics);
+  with config.camera_shift, the full updates' camera stacks are shifted first (augment.shift_cameras)."""
 
   def update_step(train_state, batch_key):
     batch, key = batch_key
+    if config.camera_shift and not camera_free:
+      key, shift_key = jax.random.split(key)
+      batch = augment.shift_cameras(shift_key, batch, config.camera_shift)
     train_state, metrics = (agent.update_camera_free if camera_free else agent.update)(train_state, batch, key)
     metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items() if k != "best_config"}
     return train_state, metrics
