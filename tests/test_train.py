@@ -393,6 +393,9 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   assert config_lib.from_dict(config_lib.to_dict(config)) == config
   for name in ("mask_input", "shared_encoder"):  # older config.json files stay valid
     assert name not in config_lib.to_dict(presets.SMOKE)["agent"]
+  argv = ["train", "--config", "smoke", "--sensors", "physical,laser,camera", "--camera-shift", "3"]
+  config = train_cli.resolve_args(cli.build_parser().parse_args(argv + ["--out", str(tmp_path / "r")]))[0]
+  assert config.camera_shift == 3 and "camera_shift" not in config_lib.to_dict(presets.SMOKE)
 
 
 @pytest.mark.parametrize(
@@ -402,6 +405,7 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
     (["--config", "smoke", "--sensors", "physical,sonar"], "sonar"),
     (["--config", "smoke", "--n-step", "0"], "n_step"),
     (["--config", "smoke", "--brake-prob", "1.5"], "brake_prob"),
+    (["--config", "smoke", "--camera-shift", "2"], "camera_shift"),  # smoke has no camera
     (["--config", "smoke", "--algo", "naf", "--twin-critic"], "DDPG options"),
     (["--resume", "/nonexistent/run"], "config.json"),
   ],
