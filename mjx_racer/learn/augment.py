@@ -36,8 +36,8 @@ def random_shift(key: PRNGKey, frames: jax.Array, pad: int) -> jax.Array:
 
 def shift_cameras(key: PRNGKey, batch: Transition, pad: int) -> Transition:
   """The batch with the camera stacks of s and s' shifted independently (random_shift); a batch
-  without the camera, or pad 0, comes back unchanged."""
-  if pad == 0 or "camera" not in batch.obs:
+  without the camera comes back unchanged."""
+  if "camera" not in batch.obs:
     return batch
   k_obs, k_next = jax.random.split(key)
   obs = dict(batch.obs, camera=random_shift(k_obs, batch.obs["camera"], pad))
