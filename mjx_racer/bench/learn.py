@@ -225,6 +225,50 @@ def multimodal_rows(args, preset: str = "cpu-default"):
   return rows
 
 
+def camera_shift_rows(args, preset: str = "cpu-default", pad: int = 4, repeats: int = 2):
+  """Rows for what `--camera-shift` costs where it is meant to be used: the preset's all-sensor
+  learner with --shared-encoder and 4 updates of 128 per env step, the training loop's env steps/s
+  without and with the shifts, measured in turn `repeats` times (best of each kept)."""
+  from mjx_racer.bench import throughput
+  from mjx_racer.training import presets
+
+  base = presets.PRESETS[preset]
+  n, batch, u = base.num_envs, 128, 4
+  options = dict(hidden=base.agent.hidden, preset=preset, shared_encoder=True)
+  best = {0: 0.0, pad: 0.0}
+  for _ in range(repeats):
+    for shift in best:
+      rate = throughput.throughput(
+        args.track,
+        base.sensors,
+        num_envs=n,
+        batch_size=batch,
+        updates_per_step=u,
+        steps=n * 100,
+        camera_shift=shift,
+        **options,
+      )
+      best[shift] = max(best[shift], rate)
+  what = f"{preset}'s learner, all sensors, --shared-encoder, {n} envs, batch {batch}, U={u}"
+  return [
+    ("multimodal_train_env_steps_per_s_b128u4", best[0], None, "{:,.1f}", what),
+    (
+      "multimodal_train_env_steps_per_s_camera_shift",
+      best[pad],
+      None,
+      "{:,.1f}",
+      f"the same with --camera-shift {pad}",
+    ),
+    (
+      "multimodal_train_slowdown_camera_shift",
+      best[0] / best[pad],
+      None,
+      "{:.2f}x",
+      f"env steps/s without / with --camera-shift {pad}",
+    ),
+  ]
+
+
 def camera_free_options(base) -> dict:
   """The camera-free critic and updates for the bench: the preset's own, else 4 of 128 samples."""
   if base.camera_free_updates:
@@ -350,4 +394,4 @@ def learn_rows(args):
       f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x",
     )
   )
-  return rows + multimodal_rows(args)
+  return rows + multimodal_rows(args) + camera_shift_rows(args)

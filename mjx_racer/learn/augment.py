@@ -24,14 +24,12 @@ def random_shift(key: PRNGKey, frames: jax.Array, pad: int) -> jax.Array:
   """
   if pad == 0:
     return frames
-  b, t, h, w, c = frames.shape
-  padded = jnp.pad(frames, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
-  corners = jax.random.randint(key, (b, 2), 0, 2 * pad + 1)
-
-  def crop(stack, corner):
-    return jax.lax.dynamic_slice(stack, (0, corner[0], corner[1], 0), (t, h, w, c))
-
-  return jax.vmap(crop)(padded, corners)
+  b, _, h, w, _ = frames.shape
+  offsets = jax.random.randint(key, (b, 2), 0, 2 * pad + 1) - pad
+  rows = jnp.clip(jnp.arange(h)[None, :] + offsets[:, :1], 0, h - 1)  # (B, H)
+  cols = jnp.clip(jnp.arange(w)[None, :] + offsets[:, 1:], 0, w - 1)  # (B, W)
+  moved = jnp.take_along_axis(frames, rows[:, None, :, None, None], axis=2)
+  return jnp.take_along_axis(moved, cols[:, None, None, :, None], axis=3)
 
 
 def shift_cameras(key: PRNGKey, batch: Transition, pad: int) -> Transition:
