@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu track-previews clean
+.PHONY: setup train test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu clean
 
 # uv installs the dependencies (the same versions pip resolves from pyproject.toml) in a quarter of
 # pip's time (22 s against 92 s for a fresh `make setup` on an idle 2-core machine); where uv cannot be
@@ -87,7 +87,7 @@ bench-gpu:
 
 # The paper's 8 experiments and results/REPORT.md: hours on the CPU (full profile) or minutes (quick).
 experiments: $(STAMP)
-	$(BIN)/pip install --quiet -e ".[dev,plots]"
+	$(BIN)/pip install --quiet -e ".[dev,experiments]"
 	$(BIN)/python -m experiments.run_all --profile full
 
 experiments-quick: $(STAMP)
