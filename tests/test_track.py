@@ -115,8 +115,16 @@ def test_shipped_tracks_load_by_name_and_path(name, tmp_path):
   assert load_track(track) is track
 
 
-def test_shipped_names_include_the_four_tracks():
-  assert {"tiny", "oval", "training", "testing"} <= set(shipped_tracks())
+def test_shipped_names_include_the_five_tracks():
+  assert {"tiny", "oval", "training", "testing", "transfer"} <= set(shipped_tracks())
+
+
+def test_transfer_track_matches_docs():
+  """The held-out circuit as docs/tracks.md lists it: 12 m wide, 2182 m long, corners no tighter than 18.6 m."""
+  track = load_track("transfer")
+  assert track.name == "transfer" and track.width == 12.0
+  assert track.length == pytest.approx(2182.0, abs=1.0)
+  assert track.min_radius == pytest.approx(18.6, abs=0.05)
 
 
 def test_shipped_tracks_are_package_data():
