@@ -22,7 +22,7 @@ import numpy as np
 
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from experiments import common, plots, probes  # noqa: E402
+from experiments import common, plots, probes, stats  # noqa: E402
 
 STEM = "02_noise_robustness"
 TITLE = "Experiment 2 (Table 1): noise robustness, uni-modal + meta-controller vs multimodal with SD"
@@ -33,13 +33,15 @@ PAPER = {
 
 
 def train_meta(profile: common.Profile, uni_seeds: list, obs: dict) -> tuple:
-  """(meta, params stacked over seeds, losses (K, updates), choice fractions (K, 3))."""
-  inputs = [probes.meta_inputs([seeds[k] for seeds in uni_seeds], obs) for k in range(profile.seeds)]
+  """(meta, params stacked over seeds, losses (K, updates), choice fractions (K, 3)); one
+  meta-controller per seed of the uni-modal runs (K of them)."""
+  k_seeds = min(len(seeds) for seeds in uni_seeds)
+  inputs = [probes.meta_inputs([seeds[k] for seeds in uni_seeds], obs) for k in range(k_seeds)]
   states = jnp.asarray(np.stack([h for h, _, _ in inputs]))  # (K, N, 3H)
   q = jnp.asarray(np.stack([q for _, q, _ in inputs]))  # (K, N, 3)
   widths = [uni_seeds[i][0].config.agent.hidden for i in range(len(uni_seeds))]
   meta, fit = probes.make_meta_training(widths, max(widths), profile.meta_updates, profile.meta_batch)
-  keys = jax.random.split(jax.random.PRNGKey(profile.eval_seed + 1), profile.seeds)
+  keys = jax.random.split(jax.random.PRNGKey(profile.eval_seed + 1), k_seeds)
   params, losses = jax.jit(jax.vmap(fit))(keys, states, q)
   splits = np.cumsum(widths)[:-1]
   choice = jax.vmap(lambda p, s: jnp.argmax(meta.apply(p, jnp.split(s, splits, -1)), -1))(params, states)
@@ -48,9 +50,10 @@ def train_meta(profile: common.Profile, uni_seeds: list, obs: dict) -> tuple:
   return meta, params, np.asarray(losses), fractions, best
 
 
-def drop_percent(clean: float, noisy: float) -> float:
-  """100 (clean - noisy) / clean; NaN unless the clean score is positive."""
-  return 100.0 * (clean - noisy) / clean if np.isfinite(clean) and clean > 0 else float("nan")
+def drop_percent(clean, noisy) -> float:
+  """100 (IQM(clean) - IQM(noisy)) / IQM(clean) of two score matrices; NaN unless IQM(clean) > 0."""
+  c = stats.iqm(clean)
+  return 100.0 * (c - stats.iqm(noisy)) / c if c > 0 else float("nan")
 
 
 def compare(profile: common.Profile, results: str, algo: str) -> dict:
@@ -76,7 +79,7 @@ def compare(profile: common.Profile, results: str, algo: str) -> dict:
     "sd": {lv: cells[lv][common.FULL_SUBSET] for lv in levels},
   }
   for r in rows.values():
-    r["drop"] = drop_percent(r["clean"]["score"]["mean"], r["noisy"]["score"]["mean"])
+    r["drop"] = drop_percent(r["clean"]["scores"], r["noisy"]["scores"])
   return dict(
     rows=rows,
     meta_loss_first=losses[:, :10].mean(),
@@ -92,25 +95,37 @@ def common_noise(profile: common.Profile, level) -> dict:
   return {s: float(level.get(s, 0.0)) if isinstance(level, dict) else float(level) for s in common.SENSORS}
 
 
-def claims_for(algo: str, rows: dict) -> list:
+def claims_for(profile: common.Profile, algo: str, rows: dict) -> list:
+  """The SD policy against uni-modal + meta-controller: IQM score differences, clean and noisy, and
+  the difference of their drops under noise, each with its 95% interval."""
   meta, sd = rows["meta"], rows["sd"]
-  score = lambda r, lv: r[lv]["score"]["mean"]
-  higher = score(sd, "clean") > score(meta, "clean") and score(sd, "noisy") > score(meta, "noisy")
+  runs = [f"{algo}-{s}" for s in common.SENSORS] + [common.multi_name(algo, "sd")]
+  m = lambda r, lv: np.asarray(r[lv]["scores"], np.float64)
+  higher = {lv: common.difference(profile, m(sd, lv), m(meta, lv)) for lv in ("clean", "noisy")}
+  iqm = lambda r, lv: common.iqm_text(profile, m(r, lv))
+  drop_gap, drop_word = common.judge(
+    profile,
+    lambda mc, mn, sc, sn: drop_percent(mc, mn) - drop_percent(sc, sn),
+    *(m(r, lv) for r in (meta, sd) for lv in ("clean", "noisy")),
+  )
   return [
     common.claim(
       f"{algo.upper()}: the multimodal SD policy scores higher than uni-modal + meta-controller, "
       "without and with noise",
       "2.54 vs 1.51 (clean), 2.29 vs 0.73 (noisy), x1e4",
-      f"{common.fmt(score(sd, 'clean'))} vs {common.fmt(score(meta, 'clean'))} (clean), "
-      f"{common.fmt(score(sd, 'noisy'))} vs {common.fmt(score(meta, 'noisy'))} (noisy)",
-      higher,
+      "; ".join(
+        f"{lv}: IQM {iqm(sd, lv)} vs {iqm(meta, lv)}, difference {higher[lv][0].text(1)}" for lv in ("clean", "noisy")
+      ),
+      stats.all_of(w for _, w in higher.values()),
+      runs,
     ),
     common.claim(
       f"{algo.upper()}: noise costs the SD policy a much smaller share of its score",
       "drop 9.8% (SD) vs 51.7% (meta)",
       f"drop {common.fmt(sd['drop'], digits=1, unit='%')} (SD) vs "
-      f"{common.fmt(meta['drop'], digits=1, unit='%')} (meta)",
-      sd["drop"] < meta["drop"] if np.isfinite(sd["drop"]) and np.isfinite(meta["drop"]) else None,
+      f"{common.fmt(meta['drop'], digits=1, unit='%')} (meta); meta minus SD {drop_gap.text(1)} points",
+      drop_word,
+      runs,
     ),
   ]
 
@@ -123,15 +138,15 @@ def main(profile: common.Profile, results: str) -> dict:
   for algo in algos:
     per_algo[algo] = compare(profile, results, algo)
     rows = per_algo[algo]["rows"]
-    claims += claims_for(algo, rows)
+    claims += claims_for(profile, algo, rows)
     for key, name in (("meta", "uni-modal + meta-controller"), ("sd", "multimodal w/ SD")):
       r = rows[key]
       table.append(
         [
           algo.upper(),
           name,
-          common.fmt(r["clean"]["score"]["mean"], r["clean"]["score"]["std"]),
-          common.fmt(r["noisy"]["score"]["mean"], r["noisy"]["score"]["std"]),
+          common.iqm_text(profile, r["clean"]["scores"]),
+          common.iqm_text(profile, r["noisy"]["scores"]),
           common.fmt(r["drop"], digits=1, unit="%"),
           f"{PAPER[key]['clean']} / {PAPER[key]['noisy']} / {PAPER[key]['drop']}%",
         ]
@@ -143,18 +158,19 @@ def main(profile: common.Profile, results: str) -> dict:
         "series": [
           {
             "label": lbl,
-            "values": [rows[k][lv]["score"]["mean"] for lv in ("clean", "noisy")],
-            "errs": [rows[k][lv]["score"]["std"] for lv in ("clean", "noisy")],
+            **common.bars(profile, [rows[k][lv]["scores"] for lv in ("clean", "noisy")]),
           }
           for k, lbl in (("meta", "uni + meta"), ("sd", "multi w/ SD"))
         ],
       }
     )
-  png = plots.bar_panels(os.path.join(results, f"{STEM}.png"), panels, "episode score", TITLE)
+  png = plots.bar_panels(os.path.join(results, f"{STEM}.png"), panels, "IQM episode score", TITLE)
   noise = ", ".join(f"{s} sigma {v:g}" for s, v in profile.noise)
   body = (
-    f"Noise: {noise} (physical in its raw units, laser in m, camera in 0-255 steps). Scores are episode "
-    f"returns over {profile.eval_episodes} episodes x {profile.seeds} seeds of at most "
+    f"Noise: {noise} (physical in its raw units, laser in m, camera in 0-255 steps). Scores are the IQM "
+    "[95% stratified bootstrap interval] of the episode "
+    f"returns over {profile.eval_episodes} episodes x the runs' seeds (the meta-controller: one per seed of "
+    f"the uni-modal runs) of at most "
     f"{profile.eval_max_steps} steps on the training circuit; the paper's are x1e4 over TORCS laps.\n\n"
   )
   body += common.md_table(["algo", "policy", "w/o noise", "w/ noise", "drop", "paper (w/o / w/ / drop)"], table)

@@ -24,7 +24,7 @@ import numpy as np
 
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from experiments import common, plots, probes  # noqa: E402
+from experiments import common, plots, stats, probes  # noqa: E402
 
 STEM = "04_sensitivity"
 TITLE = "Experiment 4 (Table 2): sensitivity metric, (physical, laser) vs camera"
@@ -62,10 +62,11 @@ def measure(profile: common.Profile, results: str, name: str) -> dict:
   return out
 
 
-def closer_to_one(sd: float, none: float):
-  if not (np.isfinite(sd) and np.isfinite(none) and sd > 0 and none > 0):
-    return None
-  return abs(np.log(sd)) < abs(np.log(none))
+def closer_to_one(sd, none) -> float:
+  """|log IQM(none)| - |log IQM(sd)| of two per-seed metric matrices: positive when SD's metric is
+  nearer 1.0; NaN unless both IQMs are positive."""
+  a, b = stats.iqm(sd), stats.iqm(none)
+  return float(abs(np.log(b)) - abs(np.log(a))) if a > 0 and b > 0 else float("nan")
 
 
 def main(profile: common.Profile, results: str) -> dict:
@@ -84,15 +85,18 @@ def main(profile: common.Profile, results: str) -> dict:
         + [" / ".join(f"{x:.3f}" for x in PAPER[algo][v])]
       )
     for i, role in enumerate(common.ROLES):
-      sd, none = (table[algo][v][role]["metric"]["mean"] for v in ("sd", "none"))
-      claims.append(
-        common.claim(
-          f"{algo.upper()}, {role} circuit: with SD the metric moves toward 1.0",
-          f"{PAPER[algo]['none'][i]:.3f} -> {PAPER[algo]['sd'][i]:.3f}",
-          f"{common.fmt(none, digits=3)} -> {common.fmt(sd, digits=3)}",
-          closer_to_one(sd, none),
-        )
+      sd, none = (common.finite_per_seed(table[algo][v][role]["metric"]["values"]) for v in ("sd", "none"))
+      text = f"{algo.upper()}, {role} circuit: with SD the metric moves toward 1.0"
+      paper = f"{PAPER[algo]['none'][i]:.3f} -> {PAPER[algo]['sd'][i]:.3f}"
+      if sd is None or none is None:
+        claims.append(common.claim(text, paper, "no finite metric", None, list(runs.values())))
+        continue
+      est, word = common.judge(profile, closer_to_one, sd, none)
+      ours = (
+        f"IQM over seeds {common.iqm_text(profile, none, 3)} -> {common.iqm_text(profile, sd, 3)}; "
+        f"|log| nearer 1 by {est.text(3)}"
       )
+      claims.append(common.claim(text, paper, ours, word, list(runs.values())))
     panels.append(
       {
         "title": algo.upper(),
@@ -100,8 +104,9 @@ def main(profile: common.Profile, results: str) -> dict:
         "series": [
           {
             "label": common.LABELS[v],
-            "values": [table[algo][v][r]["metric"]["mean"] for r in common.ROLES],
-            "errs": [table[algo][v][r]["metric"]["std"] for r in common.ROLES],
+            **common.bars(
+              profile, [common.finite_per_seed(table[algo][v][r]["metric"]["values"]) for r in common.ROLES]
+            ),
           }
           for v in ("none", "sd")
         ],

@@ -71,16 +71,18 @@ def main(profile: common.Profile, results: str) -> dict:
         + [common.fmt(table[algo][v][f"pc{i + 1}"]["mean"], table[algo][v][f"pc{i + 1}"]["std"], 1) for i in range(3)]
         + [" / ".join(f"{x:.1f}" for x in PAPER[algo][v])]
       )
-    pc1 = {v: table[algo][v]["pc1"]["mean"] for v in table[algo]}
+    pc1 = {v: table[algo][v]["pc1"]["values"] for v in table[algo]}
     for a, b in (("none", "sd"), ("sd", "sd-aux")):
       if a in pc1 and b in pc1:
-        holds = None if not (np.isfinite(pc1[a]) and np.isfinite(pc1[b])) else pc1[b] < pc1[a]
         claims.append(
-          common.claim(
+          common.per_seed_claim(
+            profile,
             f"{algo.upper()}: the first PC holds less of the variance {common.LABELS[b]} than {common.LABELS[a]}",
             f"{PAPER[algo][a][0]:.1f}% -> {PAPER[algo][b][0]:.1f}%",
-            f"{common.fmt(pc1[a], digits=1)}% -> {common.fmt(pc1[b], digits=1)}%",
-            holds,
+            pc1[a],
+            pc1[b],
+            [common.multi_name(algo, v) for v in (a, b)],
+            digits=1,
           )
         )
   png = plots.scatter_panels(os.path.join(results, f"{STEM}.png"), panels, "PC 1", "PC 2", TITLE)

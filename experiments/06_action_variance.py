@@ -62,15 +62,18 @@ def main(profile: common.Profile, results: str) -> dict:
         }
       )
     for a_i, action in enumerate(ACTIONS):
-      var = {v: table[algo][v][action]["mean"] for v in table[algo]}
+      var = {v: table[algo][v][action]["values"] for v in table[algo]}
       for a, b in (("none", "sd"), ("sd", "sd-aux")):
         if a in var and b in var:
           claims.append(
-            common.claim(
+            common.per_seed_claim(
+              profile,
               f"{algo.upper()}: {action} varies less across sub-policies {common.LABELS[b]} than {common.LABELS[a]}",
               f"{PAPER[algo][a][a_i]:.4f} -> {PAPER[algo][b][a_i]:.4f}",
-              f"{common.fmt(var[a], digits=4)} -> {common.fmt(var[b], digits=4)}",
-              var[b] < var[a],
+              var[a],
+              var[b],
+              [common.multi_name(algo, v) for v in (a, b)],
+              digits=4,
             )
           )
   png = plots.line_panels(

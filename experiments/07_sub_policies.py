@@ -2,8 +2,8 @@
 sensor configurations relative to the SD policy with all sensors, on both circuits.
 
 From the same all-subsets sweeps as experiment 3: for each multimodal policy (naive,
-standard Dropout, SD, SD+aux) and each working subset, mean score / mean full-sensor
-score of the SD policy on the same circuit (the paper's x-axis).
+standard Dropout, SD, SD+aux) and each working subset, IQM score / IQM full-sensor score of
+the SD policy on the same circuit (the paper's x-axis), with 95% stratified bootstrap intervals.
 """
 
 from __future__ import annotations
@@ -15,75 +15,84 @@ import numpy as np
 
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from experiments import common, plots  # noqa: E402
+from experiments import common, plots, stats  # noqa: E402
 
 STEM = "07_sub_policies"
 TITLE = "Experiment 7 (Fig. 7): remaining performance of each sub-policy"
 NO_CAMERA = ("physical", "laser", "physical+laser")
 
 
-def remaining(cells: dict, ref: float) -> dict:
-  """{subset: mean score / ref} (NaN unless ref > 0)."""
-  return {subset: common.ratio(c["score"]["mean"], ref) for subset, c in cells["clean"].items()}
+def remaining(profile: common.Profile, cells: dict, ref: list) -> dict:
+  """{subset: stats.Estimate of IQM(score) / IQM(ref)}: ref the SD policy's full-sensor score
+  matrix on the same circuit (NaN unless its IQM is positive); one bootstrap for every subset."""
+  subsets = list(cells["clean"])
+  stack = np.stack([np.asarray(cells["clean"][s]["scores"], np.float64) for s in subsets], axis=-1)
+  ests = stats.ratios_to(stack, ref, reps=profile.bootstrap_reps, seed=profile.eval_seed)
+  return dict(zip(subsets, ests))
 
 
-def claims_for(algo: str, role: str, cells: dict, ref: float) -> list:
-  """Claims on the raw scores (dividing by a positive reference keeps every order)."""
-  score = {common.variant_of(n): {s: c["score"]["mean"] for s, c in by["clean"].items()} for n, by in cells.items()}
-  no_camera = {v: float(np.mean([r[s] for s in NO_CAMERA])) for v, r in score.items()}
-  show = lambda x: f"{common.fmt(x, digits=1)} ({common.fmt(common.ratio(x, ref))})"
+def claims_for(profile: common.Profile, algo: str, role: str, cells: dict) -> list:
+  """Claims on the score matrices of the same seeded episodes (dividing by a positive reference
+  keeps every order, so they need none)."""
+  by = {common.variant_of(n): c["clean"] for n, c in cells.items()}
+  scores = lambda v, subset: np.asarray(by[v][subset]["scores"], np.float64)
+  iqm = lambda m: common.iqm_text(profile, m)
   out = []
-  others = [v for v in ("none", "dropout") if v in score]
-  if "sd" in score and others:
+  others = [v for v in ("none", "dropout") if v in by]
+  if "sd" in by and others:
+    no_camera = {v: common.cell_scores([by[v][s] for s in NO_CAMERA]) for v in by}
+    judged = {v: common.difference(profile, no_camera["sd"], no_camera[v]) for v in others}
     out.append(
       common.claim(
         f"{algo.upper()}, {role}: without the camera, SD sub-policies keep more of the performance than "
         f"{' and '.join(common.LABELS[v] for v in others)}",
         "Fig. 7 (qualitative)",
-        "mean score over physical, laser, physical+laser (remaining): "
-        + ", ".join(f"{common.LABELS[v]} {show(x)}" for v, x in no_camera.items()),
-        all(no_camera["sd"] > no_camera[v] for v in others),
+        "IQM of the score averaged over physical, laser, physical+laser: "
+        + ", ".join(f"{common.LABELS[v]} {iqm(m)}" for v, m in no_camera.items())
+        + "; SD minus "
+        + ", ".join(f"{common.LABELS[v]} {e.text(1)}" for v, (e, _) in judged.items()),
+        stats.all_of(w for _, w in judged.values()),
+        [common.multi_name(algo, v) for v in ["sd"] + others],
       )
     )
-  if "sd" in score and "none" in score:
-    a, b = score["sd"]["physical"], score["none"]["physical"]
+  if "sd" in by and "none" in by:
+    a, b = scores("sd", "physical"), scores("none", "physical")
+    est, word = common.difference(profile, a, b)
     out.append(
       common.claim(
         f"{algo.upper()}, {role}: the SD policy still drives with the physical sensor only "
         "(better than the naive policy)",
         "Fig. 7 (qualitative)",
-        f"score, physical only: SD {show(a)}, naive {show(b)}",
-        a > b,
+        f"IQM score, physical only: SD {iqm(a)}, naive {iqm(b)}; difference {est.text(1)}",
+        word,
+        [common.multi_name(algo, v) for v in ("sd", "none")],
       )
     )
-  full = {v: r[common.FULL_SUBSET] for v, r in score.items()}
-  if "none" in full:
-    # A naive policy that hardly drives (under 1% of the best full-sensor score) is no baseline:
-    # every ratio over it is huge and says only that it failed.
-    text = (
-      f"{algo.upper()}, {role}: the regularization does not degrade the full-sensor policy "
-      "(>= 90% of the naive one's score)"
-    )
-    if full["none"] <= 0.01 * max(full.values()):
-      out.append(
-        common.claim(
-          text,
-          "Fig. 7 (qualitative)",
-          f"naive full-sensor score {show(full['none'])}, under 1% of the best: no baseline",
-          None,
-        )
-      )
-    else:
-      rel = {v: full[v] / full["none"] for v in ("dropout", "sd") if v in full}
-      out.append(
-        common.claim(
-          text,
-          "Fig. 7 (qualitative)",
-          ", ".join(f"{common.LABELS[v]} {common.fmt(r)}" for v, r in rel.items()),
-          all(r >= 0.9 for r in rel.values()),
-        )
-      )
+  if "none" in by:
+    out.append(_no_degradation(profile, algo, role, {v: scores(v, common.FULL_SUBSET) for v in by}))
   return out
+
+
+def _no_degradation(profile: common.Profile, algo: str, role: str, full: dict) -> dict:
+  """The regularized policies keep at least 90% of the naive one's full-sensor IQM (the interval
+  of the ratio above 0.9). A naive policy that hardly drives (under 1% of the best IQM) is no
+  baseline: every ratio over it is huge and says only that it failed."""
+  text = (
+    f"{algo.upper()}, {role}: the regularization does not degrade the full-sensor policy "
+    "(>= 90% of the naive one's score)"
+  )
+  runs = [common.multi_name(algo, v) for v in full]
+  naive = stats.iqm(full["none"])
+  if naive <= 0.01 * max(stats.iqm(m) for m in full.values()):
+    note = f"naive full-sensor IQM {naive:.1f}, under 1% of the best: no baseline"
+    return common.claim(text, "Fig. 7 (qualitative)", note, None, runs)
+  judged = {
+    v: common.judge(profile, stats.ratio_of_iqms, full[v], full["none"], no_effect=0.9)
+    for v in ("dropout", "sd")
+    if v in full
+  }
+  ours = "IQM ratio to the naive policy: " + ", ".join(f"{common.LABELS[v]} {e.text()}" for v, (e, _) in judged.items())
+  return common.claim(text, "Fig. 7 (qualitative)", ours, stats.all_of(w for _, w in judged.values()), runs)
 
 
 def main(profile: common.Profile, results: str) -> dict:
@@ -93,35 +102,45 @@ def main(profile: common.Profile, results: str) -> dict:
   for algo in common.algos(profile):
     names = common.group_runs(profile, algo)
     table[algo] = {}
-    for role in common.ROLES:
+    for role in profile.circuits():
       cells = common.sweep(profile, results, names, role)
-      ref = cells[common.multi_name(algo, "sd")]["clean"][common.FULL_SUBSET]["score"]["mean"]
-      table[algo][role] = {n: remaining(cells[n], ref) for n in names}
-      claims += claims_for(algo, role, {n: cells[n] for n in names}, ref)
+      ref = cells[common.multi_name(algo, "sd")]["clean"][common.FULL_SUBSET]["scores"]
+      table[algo][role] = {n: remaining(profile, cells[n], ref) for n in names}
+      claims += claims_for(profile, algo, role, {n: cells[n] for n in names})
       panels.append(
         {
           "title": f"{algo.upper()} {role} ({profile.track(role)})",
           "groups": common.CONFIGS,
           "series": [
-            {"label": common.LABELS[common.variant_of(n)], "values": [table[algo][role][n][s] for s in common.CONFIGS]}
+            {
+              "label": common.LABELS[common.variant_of(n)],
+              **{
+                key: [getattr(table[algo][role][n][s], attr) for s in common.CONFIGS]
+                for key, attr in (("values", "point"), ("low", "low"), ("high", "high"))
+              },
+            }
             for n in names
           ],
         }
       )
       rows = [
-        [common.LABELS[common.variant_of(n)]] + [common.fmt(table[algo][role][n][s]) for s in common.CONFIGS]
-        for n in names
+        [common.LABELS[common.variant_of(n)]] + [table[algo][role][n][s].text() for s in common.CONFIGS] for n in names
       ]
       body_parts.append(
-        f"**{algo.upper()}, {role} circuit** (reference: SD full-sensor score "
-        f"{common.fmt(ref, digits=1)})\n\n" + common.md_table(["policy"] + common.CONFIGS, rows)
+        f"**{algo.upper()}, {role} circuit** (reference: SD full-sensor IQM score "
+        f"{common.iqm_text(profile, ref)})\n\n" + common.md_table(["policy"] + common.CONFIGS, rows)
       )
   png = plots.bar_panels(os.path.join(results, f"{STEM}.png"), panels, "score / SD full-sensor score", TITLE)
   body = (
-    "Remaining performance = mean score with only the listed sensors working / SD policy's full-sensor "
-    "score on the same circuit.\n\n" + "\n\n".join(body_parts)
+    "Remaining performance = IQM score (over seeds and episodes) with only the listed sensors working / the "
+    "SD policy's full-sensor IQM score on the same circuit, with its 95% stratified bootstrap interval.\n\n"
+    + "\n\n".join(body_parts)
   )
-  return common.finish(results, STEM, 7, TITLE, profile, body, claims, [png], remaining=table)
+  remaining_json = {
+    a: {r: {n: {s: vars(e) for s, e in by.items()} for n, by in t.items()} for r, t in x.items()}
+    for a, x in table.items()
+  }
+  return common.finish(results, STEM, 7, TITLE, profile, body, claims, [png], remaining=remaining_json)
 
 
 if __name__ == "__main__":

@@ -152,7 +152,7 @@ def main(profile: common.Profile, results: str) -> dict:
           [algo.upper(), common.LABELS[v], s]
           + [common.fmt(table[algo][v][s][m]["mean"], table[algo][v][s][m]["std"]) for m in METRICS]
         )
-    claims += claims_for(algo, table[algo])
+    claims += claims_for(profile, algo, table[algo])
   laser_rows.sort(key=lambda r: r[0])
   laser_png = laser_image(laser_rows, os.path.join(results, f"{STEM}_laser.png"))
   camera_png = camera_image(tiles, os.path.join(results, f"{STEM}_camera.png"))
@@ -180,25 +180,36 @@ def main(profile: common.Profile, results: str) -> dict:
   )
 
 
-def claims_for(algo: str, table: dict) -> list:
+def claims_for(profile: common.Profile, algo: str, table: dict) -> list:
   if "none" not in table or "sd" not in table:
     return []
-  mean = lambda v, m: float(np.mean([table[v][s][m]["mean"] for s in SCENARIOS]))
   out = []
   for metric, text in (
     ("side_share", "more of the laser gradient on the side beams (perpendicular to the car)"),
     ("edge_overlap", "image saliency more on the road boundary (image edges)"),
   ):
-    sd, none = mean("sd", metric), mean("none", metric)
+    none, sd = (_seed_means(table[v], metric) for v in ("none", "sd"))
     out.append(
-      common.claim(
+      common.per_seed_claim(
+        profile,
         f"{algo.upper()}: with SD, {text}",
         "Fig. 8 (qualitative)",
-        f"{common.fmt(sd)} (SD) vs {common.fmt(none)} (w/o SD), mean of both scenarios",
-        None if not (np.isfinite(sd) and np.isfinite(none)) else sd > none,
+        none,
+        sd,
+        [common.multi_name(algo, v) for v in ("none", "sd")],
+        direction=+1,
+        unit=" (per seed: the mean of both scenarios)",
       )
     )
   return out
+
+
+def _seed_means(cells: dict, metric: str) -> list:
+  """Per seed, the metric's mean over the scenarios ([] unless every scenario has it for every seed)."""
+  values = [cells[s][metric]["values"] for s in SCENARIOS]
+  if len({len(v) for v in values}) != 1:
+    return []
+  return [float(x) for x in np.mean(values, axis=0)]
 
 
 if __name__ == "__main__":

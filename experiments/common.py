@@ -29,6 +29,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from experiments import stats as intervals
 from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder
 from mjx_racer.evaluation import sweep as ev
 from mjx_racer.learn import sensor_dropout
@@ -40,6 +41,8 @@ FULL_SUBSET = "+".join(SENSORS)
 """Name of the full-sensor configuration."""
 ROLES = ("training", "testing")
 """The two circuits of the paper, by role."""
+TRANSFER = "transfer"
+"""Beyond the paper: the role of a circuit that no run trains on (experiments 3 and 7)."""
 CONFIGS = [ev.subset_name(m, SENSORS) for m in sensor_dropout.dropping_configs(len(SENSORS))]
 """Names of the 7 sensor configurations (sub-policies) in sensor_dropout's table order."""
 RESULTS_ENV = "MJX_RACER_RESULTS"
@@ -63,7 +66,7 @@ class Profile:
   name: str
   """'quick' or 'full'."""
   tracks: tuple
-  """(("training", track), ("testing", track)): the circuits by role."""
+  """(("training", track), ("testing", track), optionally (TRANSFER, track)): the circuits by role."""
   preset: str
   """config preset the training runs start from."""
   train: tuple
@@ -98,14 +101,31 @@ class Profile:
   """config preset of the NAF runs (None: `preset`)."""
   narrowed: str = ""
   """What `narrow` changed ('' for the profile as shipped), shown beside the profile's name."""
+  bootstrap_reps: int = intervals.REPS
+  """Bootstrap replications of every interval of the claims (experiments/stats.py)."""
+  uni_seeds: Optional[int] = None
+  """K seeds of each uni-modal run (None: `seeds`): the baselines, which no claim compares with
+  one another, may have fewer seeds than the multimodal runs."""
+
+  def __post_init__(self):
+    if self.seeds < 1 or (self.uni_seeds is not None and self.uni_seeds < 1):
+      raise ValueError(f"seeds and uni_seeds must be >= 1, got {self.seeds} and {self.uni_seeds}")
+
+  def seeds_of(self, spec: "RunSpec") -> int:
+    """The seeds of one run: `uni_seeds` for a uni-modal run, `seeds` for the others."""
+    return self.uni_seeds if spec.variant == "uni" and self.uni_seeds is not None else self.seeds
 
   def track(self, role: str) -> str:
     return dict(self.tracks)[role]
 
+  def circuits(self) -> tuple:
+    """The roles of the profile's circuits: ROLES, then TRANSFER when it has that circuit."""
+    return tuple(role for role in ROLES + (TRANSFER,) if role in dict(self.tracks))
+
 
 QUICK = Profile(
   name="quick",
-  tracks=(("training", "tiny"), ("testing", "tiny")),
+  tracks=(("training", "tiny"), ("testing", "tiny"), (TRANSFER, "tiny")),
   preset="smoke",
   train=(
     ("track", "tiny"),
@@ -125,6 +145,7 @@ QUICK = Profile(
     ("updates_per_step", 1),
   ),
   seeds=2,
+  uni_seeds=1,
   uni_algos=("ddpg",),
   multi_variants=(("ddpg", ("none", "dropout", "sd", "sd-aux")), ("naf", ("none", "sd"))),
   aux_weight=0.1,
@@ -136,30 +157,32 @@ QUICK = Profile(
   meta_updates=100,
   meta_batch=32,
   jobs=2,
+  bootstrap_reps=500,
 )
 """Tiny budgets: one tiny track for both roles, a few hundred env steps. Its numbers mean nothing."""
 
 FULL = Profile(
   name="full",
-  tracks=(("training", "training"), ("testing", "testing")),
+  tracks=(("training", "training"), ("testing", "testing"), (TRANSFER, "transfer")),
   preset="cpu-default",
   naf_preset="cpu-naf",
   train=(("track", "training"),),
-  seeds=3,
+  seeds=5,
   uni_algos=("ddpg", "naf"),
   multi_variants=tuple((algo, ("none", "dropout", "sd", "sd-aux", "sd2")) for algo in ("ddpg", "naf")),
   aux_weight=0.1,
-  eval_episodes=5,
+  eval_episodes=8,
   eval_max_steps=1500,
   noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
   reference_episodes=6,
   reference_steps=400,
   meta_updates=3000,
   meta_batch=64,
-  jobs=2,
+  jobs=1,
 )
-"""The training / testing circuits, 3 seeds, cpu-default budgets (hours on a 2-core CPU). Two runs train
-side by side, as in every full pass measured (2 cores, 23 GB of memory)."""
+"""The training / testing / transfer circuits, cpu-default budgets, 5 seeds per run (hours on a 2-core
+CPU: docs/experiments.md). One run trains at a time: a 5-seed camera run holds about 10 GB and keeps
+both cores busy."""
 
 TEST = dataclasses.replace(
   QUICK,
@@ -180,19 +203,27 @@ TINY_PROFILES = ("quick", "test")
 """Profiles whose numbers mean nothing (their pages and REPORT.md say so)."""
 
 
-def narrow(profile: Profile, seeds: Optional[int] = None, algos: Optional[Sequence[str]] = None) -> Profile:
-  """The profile with fewer seeds per run and / or only some algorithms' runs (for a first look
-  at the full budgets in less time; the experiments measure what the remaining runs allow).
+def narrow(
+  profile: Profile,
+  seeds: Optional[int] = None,
+  algos: Optional[Sequence[str]] = None,
+  uni_seeds: Optional[int] = None,
+) -> Profile:
+  """The profile with other seeds per run (`seeds` for every run, `uni_seeds` for the uni-modal
+  ones, applied after `seeds`) and / or only some algorithms' runs (for a first look at the full
+  budgets in less time, or a pass that fits a slower machine; the experiments measure what the
+  remaining runs allow).
 
   Raises:
-    ValueError: seeds < 1, or an algorithm the profile does not train.
+    ValueError: seeds or uni_seeds < 1, or an algorithm the profile does not train.
   """
   changes, notes = {}, []
   if seeds is not None:
-    if seeds < 1:
-      raise ValueError(f"seeds must be >= 1, got {seeds}")
-    changes["seeds"] = seeds
+    changes.update(seeds=seeds, uni_seeds=None)
     notes.append(f"{seeds} seed(s)")
+  if uni_seeds is not None:
+    changes["uni_seeds"] = uni_seeds
+    notes.append(f"{uni_seeds} seed(s) per uni-modal run")
   if algos is not None:
     known = set(profile.uni_algos) | {a for a, _ in profile.multi_variants}
     unknown = [a for a in algos if a not in known]
@@ -273,7 +304,7 @@ def variant_of(name: str) -> str:
 def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
   """The validated TrainConfig of a run."""
   overrides = dict(
-    profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds, stop_when_lapped=False
+    profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds_of(spec), stop_when_lapped=False
   )  # the training curves cover the whole budget
   overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
   if spec.variant == "sd-aux":
@@ -427,9 +458,10 @@ def pool_policies(runs: Dict[str, List[Policy]]) -> tuple:
   return pooled, owners
 
 
-def noise_levels(profile: Profile) -> dict:
-  """{'clean': 0, 'noisy': {sensor: sigma}} as evaluate() takes them."""
-  return {"clean": 0.0, "noisy": dict(profile.noise)}
+def noise_levels(profile: Profile, sensors: Sequence[str] = SENSORS) -> dict:
+  """{'clean': 0, 'noisy': {sensor: sigma}} as evaluate() takes them, for the sensors a policy
+  observes (a uni-modal run's noisy level perturbs its one sensor)."""
+  return {"clean": 0.0, "noisy": {s: sigma for s, sigma in profile.noise if s in sensors}}
 
 
 def _sweep_key(profile: Profile, results: str, names: Sequence[str], role: str) -> str:
@@ -439,6 +471,7 @@ def _sweep_key(profile: Profile, results: str, names: Sequence[str], role: str) 
     mtime = os.path.getmtime(os.path.join(run_dir(results, name), checkpoint.FILENAME))
     hashes.append([name, config_lib.config_hash(config, track_json), config.steps, mtime])
   settings = [
+    SWEEP_FORMAT,
     profile.track(role),
     profile.eval_episodes,
     profile.eval_max_steps,
@@ -449,6 +482,11 @@ def _sweep_key(profile: Profile, results: str, names: Sequence[str], role: str) 
   return hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:16]
 
 
+SWEEP_FORMAT = 2
+"""Version of the cached sweeps' cells (2: with the per-episode score matrices); part of the
+cache key, so that an older cache is evaluated again rather than read."""
+
+
 def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> dict:
   """All sensor subsets x {clean, noisy} of several runs of one architecture on a circuit.
 
@@ -457,8 +495,9 @@ def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> di
 
   Returns:
     {run name: {'clean'|'noisy': {subset name: cell}}}; a cell holds score / laps /
-    progress {'mean', 'std'} over seeds x episodes, 'off_track' (fraction), and
-    'seed_means' (mean score per seed).
+    progress {'mean', 'std'} over seeds x episodes, 'off_track' (fraction), 'scores' (the
+    (seeds, episodes) score matrix) and 'lapped' (per seed, the episodes that drove at least one
+    lap).
   """
   names = list(names)
   key = _sweep_key(profile, results, names, role)
@@ -467,7 +506,7 @@ def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> di
     with open(path) as f:
       return json.load(f)
   pooled, owners = pool_policies({name: load_run(results, name) for name in names})
-  levels = noise_levels(profile)
+  levels = noise_levels(profile, pooled[0].sensors)
   log(f"sweep {', '.join(names)} on {profile.track(role)} ({role})")
   result = ev.evaluate(
     pooled,
@@ -504,7 +543,8 @@ def summarize(part: Dict[str, np.ndarray]) -> dict:
   """Cell statistics from per-seed x per-episode outcome arrays (K, E)."""
   cell = {k: {"mean": float(np.mean(part[k])), "std": float(np.std(part[k]))} for k in ("score", "laps", "progress")}
   cell["off_track"] = float(np.mean(part["off_track"]))
-  cell["seed_means"] = [float(x) for x in np.mean(part["score"], axis=1)]
+  cell["scores"] = np.asarray(part["score"], np.float64).tolist()
+  cell["lapped"] = [int(x) for x in np.sum(np.asarray(part["laps"]) >= 1, axis=1)]
   return cell
 
 
@@ -524,13 +564,84 @@ def md_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
   return "\n".join(lines)
 
 
-def claim(text: str, paper: str, ours: str, holds: Optional[bool]) -> dict:
-  """One claim of the paper next to our measurement; holds None = could not be measured."""
-  return dict(claim=text, paper=paper, ours=ours, holds=None if holds is None else bool(holds))
+def claim(text: str, paper: str, ours: str, verdict: Optional[str], runs: Sequence[str] = ()) -> dict:
+  """One claim of the paper next to our measurement (with its intervals); verdict one of
+  experiments.stats.VERDICTS, or None when it could not be measured; runs: the runs it compares (the report
+  does not count a claim whose runs do not drive)."""
+  if verdict is not None and verdict not in intervals.VERDICTS:
+    raise ValueError(f"verdict: one of {intervals.VERDICTS} or None, got {verdict!r}")
+  return dict(claim=text, paper=paper, ours=ours, verdict=verdict, runs=list(runs))
 
 
-def verdict(holds: Optional[bool]) -> str:
-  return {True: "holds", False: "does NOT hold", None: "not measured"}[holds]
+def verdict_text(verdict: Optional[str]) -> str:
+  return "not measured" if verdict is None else verdict
+
+
+def judge(profile: Profile, func: Callable, *matrices, direction: int = 1, no_effect: float = 0.0) -> tuple:
+  """(experiments.stats.Estimate of func(*matrices), its verdict for a claimed `direction` from `no_effect`),
+  with the profile's bootstrap replications and evaluation seed."""
+  est = intervals.effect(func, *matrices, reps=profile.bootstrap_reps, seed=profile.eval_seed)
+  return est, intervals.verdict(est, direction=direction, no_effect=no_effect)
+
+
+def difference(profile: Profile, x, y, direction: int = 1) -> tuple:
+  """(experiments.stats.compare of IQM(x) - IQM(y), its verdict): direction +1 claims x above y."""
+  est = intervals.compare(x, y, reps=profile.bootstrap_reps, seed=profile.eval_seed)
+  return est, intervals.verdict(est, direction=direction)
+
+
+def iqm_text(profile: Profile, scores, digits: int = 1) -> str:
+  """'IQM [low, high]' of a score matrix."""
+  return intervals.iqm_interval(scores, reps=profile.bootstrap_reps, seed=profile.eval_seed).text(digits)
+
+
+def finite_per_seed(values: Sequence) -> Optional[np.ndarray]:
+  """The finite ones of per-seed values (None and NaN left out) as a (seeds, 1) matrix, or None
+  when there is none."""
+  v = [x for x in values if x is not None and np.isfinite(x)]
+  return intervals.per_seed(v) if v else None
+
+
+def per_seed_claim(
+  profile: Profile,
+  text: str,
+  paper: str,
+  before: list,
+  after: list,
+  runs: Sequence[str],
+  direction: int = -1,
+  digits: int = 2,
+  unit: str = "",
+) -> dict:
+  """A claim that a per-seed metric moves from `before` (the baseline policy's seeds) to `after`
+  in `direction` (-1: lower), judged by the interval of IQM(after) - IQM(before); not measured
+  without finite values on both sides."""
+  ma, mb = finite_per_seed(after), finite_per_seed(before)
+  if ma is None or mb is None:
+    return claim(text, paper, "no finite value", None, runs)
+  est, word = difference(profile, ma, mb, direction=direction)
+  ours = (
+    f"IQM over seeds {iqm_text(profile, mb, digits)} -> {iqm_text(profile, ma, digits)}{unit}; "
+    f"difference {est.text(digits)}"
+  )
+  return claim(text, paper, ours, word, runs)
+
+
+def bars(profile: Profile, matrices: Sequence) -> dict:
+  """A bar series' values and 95% intervals: the IQM of each score matrix (NaN for None)."""
+  ests = [
+    intervals.Estimate(math.nan, math.nan, math.nan)
+    if m is None
+    else intervals.iqm_interval(m, reps=profile.bootstrap_reps, seed=profile.eval_seed)
+    for m in matrices
+  ]
+  return {"values": [e.point for e in ests], "low": [e.low for e in ests], "high": [e.high for e in ests]}
+
+
+def cell_scores(cells: Sequence[dict]) -> np.ndarray:
+  """The (seeds, episodes) matrix of the mean score over several sweep cells (sensor subsets on
+  the same seeded episodes), for instance the expected score under a random working subset."""
+  return np.mean([np.asarray(c["scores"], np.float64) for c in cells], axis=0)
 
 
 def stats(values: Sequence[float]) -> dict:
@@ -539,11 +650,6 @@ def stats(values: Sequence[float]) -> dict:
   mean = float(v.mean()) if v.size else math.nan
   std = float(v.std()) if v.size else math.nan
   return {"mean": mean, "std": std, "values": [float(x) for x in v]}
-
-
-def ratio(a: float, b: float) -> float:
-  """a / b, NaN unless b > 0 (a normalised score needs a positive reference)."""
-  return float(a / b) if b is not None and np.isfinite(b) and b > 0 and np.isfinite(a) else math.nan
 
 
 def write_outputs(results: str, stem: str, data: dict, markdown: str) -> list:
@@ -598,7 +704,8 @@ def experiment_markdown(title: str, profile: Profile, body: str, claims: Sequenc
   lines = [f"# {title}", "", profile_note(profile), "", body.rstrip(), "", "## Claims", ""]
   lines.append(
     md_table(
-      ["claim", "paper", "ours", "verdict"], [[c["claim"], c["paper"], c["ours"], verdict(c["holds"])] for c in claims]
+      ["claim", "paper", "ours", "verdict"],
+      [[c["claim"], c["paper"], c["ours"], verdict_text(c["verdict"])] for c in claims],
     )
   )
   return "\n".join(lines)
@@ -613,7 +720,10 @@ def profile_note(profile: Profile, warn: bool = True) -> str:
   """One line on the profile's budgets (with the quick profile's warning when `warn`)."""
   steps = dict(profile.train).get("steps", presets.PRESETS[profile.preset].steps)
   tracks = ", ".join(f"{role} circuit `{track}`" for role, track in profile.tracks)
-  text = f"Profile {profile_label(profile)}: {profile.seeds} seed(s) per run, {steps} env steps per seed, {tracks}."
+  seeds = f"{profile.seeds} seed(s) per run"
+  if profile.uni_seeds is not None and profile.uni_seeds != profile.seeds:
+    seeds = f"{profile.seeds} seed(s) per multimodal run and {profile.uni_seeds} per uni-modal one"
+  text = f"Profile {profile_label(profile)}: {seeds}, {steps} env steps per seed, {tracks}."
   if warn and profile.name in TINY_PROFILES:
     text += " **Tiny budgets: these numbers only show that the pipeline runs; they mean nothing.**"
   return text

@@ -70,7 +70,8 @@ def _save(plt, fig, path: str) -> str:
 
 
 def line_panels(path: str, panels: Sequence[dict], xlabel: str, ylabel: str, title: str = "") -> str:
-  """Line plots; a series is {'label', 'x', 'y', optional 'err'} (shaded +- err)."""
+  """Line plots; a series is {'label', 'x', 'y', optional 'low' and 'high'} (the band between them
+  shaded, an interval around y)."""
   if backend() == "pillow":
     return _pillow(path, panels, title, _draw_lines, xlabel, ylabel)
   from matplotlib import ticker
@@ -79,10 +80,9 @@ def line_panels(path: str, panels: Sequence[dict], xlabel: str, ylabel: str, tit
   for ax, panel in zip(axes, panels):
     for s in panel["series"]:
       x, y = np.asarray(s["x"], float), np.asarray(s["y"], float)
-      ax.plot(x, y, label=s["label"])
-      if s.get("err") is not None:
-        err = np.asarray(s["err"], float)
-        ax.fill_between(x, y - err, y + err, alpha=0.2)
+      ax.plot(x, y, label=s["label"], marker="o", markersize=3)  # points, as the Pillow charts: a lone one shows
+      if s.get("low") is not None:
+        ax.fill_between(x, np.asarray(s["low"], float), np.asarray(s["high"], float), alpha=0.2)
     ax.set(title=panel["title"], xlabel=xlabel, ylabel=ylabel)
     ax.xaxis.set_major_formatter(ticker.EngFormatter(sep=""))  # 100k, not 100000 running into its neighbours
     ax.legend(fontsize=7)
@@ -90,7 +90,8 @@ def line_panels(path: str, panels: Sequence[dict], xlabel: str, ylabel: str, tit
 
 
 def bar_panels(path: str, panels: Sequence[dict], ylabel: str, title: str = "") -> str:
-  """Grouped bars; a panel is {'title', 'groups': [name], 'series': [{'label', 'values', 'errs'}]}."""
+  """Grouped bars; a panel is {'title', 'groups': [name], 'series': [{'label', 'values', optional 'low'
+  and 'high'}]}, low and high an interval around each value, drawn as an error bar."""
   if backend() == "pillow":
     return _pillow(path, panels, title, _draw_bars, "", ylabel)
   plt, fig, axes = _figure(len(panels), title)
@@ -100,13 +101,21 @@ def bar_panels(path: str, panels: Sequence[dict], ylabel: str, title: str = "") 
     for i, s in enumerate(series):
       x = np.arange(len(groups)) + (i - (len(series) - 1) / 2) * width
       values = np.nan_to_num(np.asarray(s["values"], float))
-      errs = None if s.get("errs") is None else np.nan_to_num(np.asarray(s["errs"], float))
-      ax.bar(x, values, width, yerr=errs, label=s["label"])
+      ax.bar(x, values, width, yerr=_yerr(s, values), label=s["label"])
     ax.set_xticks(np.arange(len(groups)), groups, rotation=30, ha="right", fontsize=7)
     ax.set(title=panel["title"], ylabel=ylabel)
     ax.axhline(0.0, color="black", linewidth=0.5)
     ax.legend(fontsize=7)
   return _save(plt, fig, path)
+
+
+def _yerr(series: dict, values: np.ndarray):
+  """matplotlib's asymmetric yerr (2, N) from a series' interval; None without one (or where
+  undefined: zero length)."""
+  if series.get("low") is None:
+    return None
+  low, high = (np.asarray(series[k], float) for k in ("low", "high"))
+  return np.nan_to_num(np.stack([values - low, high - values]).clip(min=0.0))
 
 
 def scatter_panels(path: str, panels: Sequence[dict], xlabel: str, ylabel: str, title: str = "") -> str:
@@ -191,13 +200,17 @@ def _legend(draw, box, labels: Sequence[str], colors: Optional[Sequence] = None)
 def _draw_lines(draw, box, panel) -> None:
   series = panel["series"]
   xs = [x for s in series for x in np.asarray(s["x"], float)]
-  ys = [y for s in series for y in np.asarray(s["y"], float)]
+  ys = [y for s in series for k in ("y", "low", "high") if s.get(k) is not None for y in np.asarray(s[k], float)]
   xr, yr = _range(xs), _range(ys)
   to_px = _mapper(box, xr, yr)
   for i, s in enumerate(series):
     pts = [to_px(x, y) for x, y in zip(np.asarray(s["x"], float), np.asarray(s["y"], float)) if np.isfinite(y)]
     if len(pts) > 1:
       draw.line(pts, fill=PALETTE[i % len(PALETTE)], width=2)
+    for k in ("low", "high"):  # the band's edges, thin
+      edge = [to_px(x, y) for x, y in zip(np.asarray(s["x"], float), np.asarray(s.get(k, []), float)) if np.isfinite(y)]
+      if len(edge) > 1:
+        draw.line(edge, fill=PALETTE[i % len(PALETTE)], width=1)
     for p in pts:
       draw.ellipse((p[0] - 2, p[1] - 2, p[0] + 2, p[1] + 2), fill=PALETTE[i % len(PALETTE)])
   _ticks(draw, box, xr, yr)
@@ -206,7 +219,9 @@ def _draw_lines(draw, box, panel) -> None:
 
 def _draw_bars(draw, box, panel) -> None:
   groups, series = panel["groups"], panel["series"]
-  values = [v for s in series for v in np.asarray(s["values"], float)]
+  values = [
+    v for s in series for k in ("values", "low", "high") if s.get(k) is not None for v in np.asarray(s[k], float)
+  ]
   yr = _range(values, include_zero=True)
   to_px = _mapper(box, (0.0, float(len(groups))), yr)
   width = 0.8 / max(len(series), 1)
@@ -217,6 +232,9 @@ def _draw_bars(draw, box, panel) -> None:
       x0 = g + 0.1 + i * width
       (px0, py0), (px1, py1) = to_px(x0, 0.0), to_px(x0 + width, v)
       draw.rectangle((px0, min(py0, py1), px1, max(py0, py1)), fill=PALETTE[i % len(PALETTE)])
+      if s.get("low") is not None and np.isfinite(s["low"][g]) and np.isfinite(s["high"][g]):
+        (cx, lo), (_, hi) = to_px(x0 + width / 2, s["low"][g]), to_px(x0 + width / 2, s["high"][g])
+        draw.line((cx, lo, cx, hi), fill="black", width=1)
   slot = (box[2] - box[0]) / max(len(groups), 1)
   rows = max(1, min(3, int(max([draw.textlength(str(n)) for n in groups], default=0) // slot) + 1))
   for g, name in enumerate(groups):

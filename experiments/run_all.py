@@ -24,7 +24,7 @@ import traceback
 
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from experiments import common, plots  # noqa: E402
+from experiments import common, competence, plots, previous, stats  # noqa: E402
 
 EXPERIMENTS = (
   (1, "01_training_curves", ("01_training_curves.png",)),
@@ -105,6 +105,25 @@ def training_seconds(profile: common.Profile, results: str) -> tuple:
   return total, runs
 
 
+def _experiments_time(status: dict) -> str:
+  """' The N experiments run in this pass took M min.' (empty when none ran: --report-only)."""
+  ran = [st["wall_s"] for number, st in status.items() if number != 0]
+  return f" The {len(ran)} experiment(s) run in this pass took {sum(ran) / 60:.1f} min." if ran else ""
+
+
+NOT_COUNTED = "not counted"
+"""How the claims table marks a claim that compares a run that does not drive."""
+
+
+def _verdict_cell(claim: dict, comp: dict) -> str:
+  """The claim's verdict, or 'not counted (verdict): RUNS do not drive'."""
+  text = common.verdict_text(claim["verdict"])
+  failing = competence.failing_runs(claim, comp)
+  if not failing:
+    return text
+  return f"{NOT_COUNTED} ({text}): {', '.join(failing)} {'does' if len(failing) == 1 else 'do'} not drive"
+
+
 def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
   """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
   trained_s, runs = training_seconds(profile, results)
@@ -117,14 +136,25 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "reuses cached sweeps); "
     f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
     "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
-    "side with `--jobs` overlap in time).",
+    "side with `--jobs` overlap in time)." + _experiments_time(status),
     "",
   ]
   if profile.name in common.TINY_PROFILES:
     lines += [
-      f"> **{profile.name.capitalize()} profile: tiny budgets (a few hundred env steps per run, the `tiny` track for both "
-      "circuits). These numbers only show that the pipeline works end to end; they mean nothing "
+      f"> **{profile.name.capitalize()} profile: tiny budgets (a few hundred env steps per run, the `tiny` track for every "
+      "circuit). These numbers only show that the pipeline works end to end; they mean nothing "
       "about the paper's claims. Run `make experiments` for the full profile.**",
+      "",
+    ]
+  first = _load(results, EXPERIMENTS[0][1]) or {}
+  comp = first.get("competence", {})
+  if comp:
+    lines += [
+      "## Competence check: do the last checkpoints drive?",
+      "",
+      competence.caption(profile, comp),
+      "",
+      competence.table(comp),
       "",
     ]
   lines += [
@@ -138,22 +168,24 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "",
   ]
   rows, sections = [], []
+  earlier = previous.load()
+  before = (lambda c: earlier["verdicts"].get(c["claim"], "new claim")) if earlier else (lambda c: "")
   if status.get(0):
-    rows.append(["-", "training", "", "", "FAILED: " + status[0]["error"]])
+    rows.append(["-", "training", "", "", "FAILED: " + status[0]["error"], ""])
   for number, stem, figures in EXPERIMENTS:
     data, st = _load(results, stem), status.get(number)
     if st is not None and not st["ok"]:
-      rows.append([f"{number}", "experiment failed", "", "", "see below"])
+      rows.append([f"{number}", "experiment failed", "", "", "see below", ""])
       sections.append(f"## Experiment {number}: FAILED\n\n```\n{st['error']}\n```")
       continue
     if data is None:
-      rows.append([f"{number}", "not run", "", "", ""])
+      rows.append([f"{number}", "not run", "", "", "", ""])
       sections.append(f"## Experiment {number}: not run")
       continue
     for c in data["claims"]:
-      rows.append([f"{number}", c["claim"], c["paper"], c["ours"], common.verdict(c["holds"])])
+      rows.append([f"{number}", c["claim"], c["paper"], c["ours"], _verdict_cell(c, comp), before(c)])
     if not data["claims"]:
-      rows.append([f"{number}", "no claim measurable with this profile's runs", "", "", "not measured"])
+      rows.append([f"{number}", "no claim measurable with this profile's runs", "", "", "not measured", ""])
     with open(os.path.join(results, f"{stem}.md")) as f:
       page = _demote(f.read())
     took = f" ({st['wall_s']:.0f} s)" if st else ""
@@ -161,12 +193,24 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
       f"## {data['title']}{took}\n\nFiles: `{stem}.json`, `{stem}.md`, "
       f"{', '.join(f'`{x}`' for x in figures)}.\n\n{page}"
     )
-  lines.append(common.md_table(["exp", "claim", "paper", "ours", "verdict"], rows))
-  held = sum(r[4] == "holds" for r in rows)
-  failed = sum(r[4] == "does NOT hold" for r in rows)
+  headers = ["exp", "claim", "paper", "ours", "verdict"] + ([previous.label(earlier)] if earlier else [])
+  lines.append(common.md_table(headers, [r if earlier else r[:5] for r in rows]))
+  count = {v: sum(r[4] == v for r in rows) for v in stats.VERDICTS}
+  uncounted = sum(r[4].startswith(NOT_COUNTED) for r in rows)
   lines += [
     "",
-    f"{held} claim(s) hold, {failed} do not, {len(rows) - held - failed} not measured in this pass.",
+    f"{count['holds']} claim(s) hold, {count['contradicted']} are contradicted, {count['inconclusive']} are "
+    f"inconclusive, {uncounted} are not counted (a run they compare does not drive), "
+    f"{len(rows) - sum(count.values()) - uncounted} not measured in this pass. A claim holds when the 95% "
+    "interval of its effect (IQM over seeds and episodes, stratified bootstrap) excludes no effect in the "
+    "paper's direction, is contradicted when it excludes it in the other direction, and is inconclusive "
+    "otherwise."
+    + (
+      f" The last column is the verdict of the same claim in the {previous.label(earlier)}, judged by the "
+      "difference of means alone (experiments/previous_pass.json)."
+      if earlier
+      else ""
+    ),
     "",
   ] + sections
   path = os.path.join(results, "REPORT.md")
@@ -183,13 +227,15 @@ def main(argv=None) -> int:
   parser.add_argument("--only", type=int, nargs="+", help="experiment numbers to run (default: all)")
   parser.add_argument("--jobs", type=int, help="training processes side by side (default: the profile's)")
   parser.add_argument("--seeds", type=int, help="seeds per run (default: the profile's)")
+  parser.add_argument("--uni-seeds", type=int, help="seeds per uni-modal run (default: --seeds or the profile's)")
   parser.add_argument("--algos", help="comma list: train and analyse only these algorithms' runs (ddpg,naf)")
   parser.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the JSON files")
   args = parser.parse_args(argv)
   if args.jobs is not None and args.jobs < 1:
     raise SystemExit("--jobs must be >= 1")
   try:
-    profile = common.narrow(common.PROFILES[args.profile], args.seeds, args.algos.split(",") if args.algos else None)
+    algos = args.algos.split(",") if args.algos else None
+    profile = common.narrow(common.PROFILES[args.profile], args.seeds, algos, args.uni_seeds)
   except ValueError as e:
     raise SystemExit(f"run_all: {e}")
   results = common.results_dir(args.results)

@@ -6,6 +6,7 @@ folder; every test then checks what it wrote. Small pure helpers are tested dire
 """
 
 import csv
+import dataclasses
 import importlib
 import json
 import os
@@ -21,7 +22,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
   sys.path.insert(0, ROOT)
 
-from experiments import common, plots, run_all  # noqa: E402
+from experiments import common, competence, plots, previous, run_all, stats  # noqa: E402
 
 PROFILE = common.TEST
 
@@ -75,7 +76,10 @@ def test_every_experiment_writes_json_markdown_and_figures(results):
     assert data["experiment"] == number and data["profile"] == PROFILE.name
     assert data["claims"], f"experiment {number} states no claim"
     for c in data["claims"]:
-      assert set(c) == {"claim", "paper", "ours", "holds"} and c["holds"] in (True, False, None)
+      assert set(c) == {"claim", "paper", "ours", "verdict", "runs"}
+      assert c["verdict"] in stats.VERDICTS + (None,) and c["runs"]
+      assert set(c["runs"]) <= set(common.run_specs(PROFILE)), c["runs"]
+      assert c["verdict"] is None or "[" in c["ours"], f"no interval in {c['ours']!r}"
     assert data["figures"] == list(figures)
     with open(os.path.join(results, f"{stem}.md")) as f:
       page = f.read()
@@ -99,13 +103,33 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
       last_rows.append(list(csv.DictReader(f))[-1])
   assert runs == len(last_rows) == 9 and seconds == pytest.approx(sum(float(r["wall_time_s"]) for r in last_rows))
   assert f"The 9 run(s) trained for {seconds / 60:.1f} min in all" in report
+  assert "The 8 experiment(s) run in this pass took" in report
   assert "FAILED" not in report and "not run" not in report
+  assert report.index("## Competence check") < report.index("## Claims")
+  comp = _json(results, "01_training_curves")["competence"]
+  assert set(comp) == set(common.run_specs(PROFILE))
+  for name, run in comp.items():
+    assert set(run["lapped"]) == set(common.ROLES)
+    subsets = run["lapped"]["training"]
+    assert len(subsets) == (1 if "-multi-" not in name else len(common.CONFIGS))
+    k = PROFILE.seeds_of(common.run_specs(PROFILE)[name])
+    assert all(len(v) == k and 0 <= min(v) <= max(v) <= PROFILE.eval_episodes for v in subsets.values())
+  hold_line = next(line for line in report.splitlines() if "claim(s) hold" in line)
+  assert "contradicted" in hold_line and "inconclusive" in hold_line and "not counted" in hold_line
   for number, stem, _ in run_all.EXPERIMENTS:
     assert f"Experiment {number} (" in report
     for c in _json(results, stem)["claims"]:
       assert c["claim"] in report
   for paper_number in ("51.7", "9.8", "1.651", "94.9", "0.1177"):
     assert paper_number in report
+  earlier = previous.load()
+  header = next(line for line in report.splitlines() if line.startswith("| exp | claim |"))
+  assert header.endswith(f"| {previous.label(earlier)} |")
+  rows = {line.split(" | ")[1]: line for line in report.splitlines() if line.startswith("| ") and " | " in line}
+  for text, word in earlier["verdicts"].items():
+    if text in rows:
+      assert rows[text].endswith(f"| {word} |"), rows[text]
+  assert any(row.endswith("| new claim |") for row in rows.values())  # the transfer circuit's claims
 
 
 @pytest.mark.slow
@@ -115,9 +139,15 @@ def test_numbers_are_sane(results):
   assert _json(results, "01_training_curves")["evaluations"] == {name: {} for name in curves}  # eval_every=0
   for c in curves.values():
     assert len(c["steps"]) == 4 and c["steps"] == sorted(c["steps"])
+  for c in curves.values():
+    finite = [(i, lo, hi) for i, lo, hi in zip(c["iqm"], c["low"], c["high"]) if i is not None]  # JSON null: NaN
+    assert finite and all(lo <= i <= hi for i, lo, hi in finite)
   t1 = _json(results, "02_noise_robustness")["results"]["ddpg"]["rows"]
-  for row in t1.values():
+  for policy, row in t1.items():
     assert np.isfinite(row["clean"]["score"]["mean"]) and np.isfinite(row["noisy"]["score"]["mean"])
+    k = PROFILE.uni_seeds if policy == "meta" else PROFILE.seeds  # a meta-controller per uni-modal seed
+    assert np.shape(row["clean"]["scores"]) == (k, PROFILE.eval_episodes)
+  assert PROFILE.uni_seeds < PROFILE.seeds  # the profile covers baselines with fewer seeds
   t2 = _json(results, "04_sensitivity")["results"]
   for algo in ("ddpg", "naf"):
     for v in ("none", "sd"):
@@ -131,6 +161,7 @@ def test_numbers_are_sane(results):
   assert all(v[a]["mean"] >= 0 for by in variance.values() for v in by.values() for a in ("steering", "acceleration"))
   remaining = _json(results, "07_sub_policies")["remaining"]["ddpg"]["training"]
   assert all(list(r) == common.CONFIGS for r in remaining.values())
+  assert remaining["ddpg-multi-sd"]["physical+laser+camera"]["point"] == pytest.approx(1.0)
   saliency = _json(results, "08_saliency")["results"]
   for by in saliency.values():
     for v in by.values():
@@ -212,7 +243,17 @@ def test_narrow_keeps_only_the_asked_runs_and_seeds():
   )
   assert "narrowed: 1 seed(s); only ddpg" in common.profile_note(small)
   assert common.narrow(common.FULL) is common.FULL
-  for bad in (dict(seeds=0), dict(algos=["sac"]), dict(algos=[])):
+  assert {common.train_config(common.FULL, spec).seeds for spec in common.run_specs(common.FULL).values()} == {5}
+  mixed = common.narrow(common.FULL, uni_seeds=3)
+  seeds = {name: common.train_config(mixed, spec).seeds for name, spec in common.run_specs(mixed).items()}
+  assert {n for n, k in seeds.items() if k == 3} == {f"{a}-{s}" for a in mixed.uni_algos for s in common.SENSORS}
+  assert {k for n, k in seeds.items() if "-multi-" in n} == {5}
+  assert "5 seed(s) per multimodal run and 3 per uni-modal one" in common.profile_note(mixed)
+  assert "narrowed: 3 seed(s) per uni-modal run" in common.profile_note(mixed)
+  assert common.narrow(mixed, seeds=2).uni_seeds is None  # --seeds alone: every run
+  with pytest.raises(ValueError, match="uni_seeds"):
+    dataclasses.replace(common.FULL, uni_seeds=0)
+  for bad in (dict(seeds=0), dict(uni_seeds=0), dict(algos=["sac"]), dict(algos=[])):
     with pytest.raises(ValueError, match="seeds|algos"):
       common.narrow(common.FULL, **bad)
   with pytest.raises(SystemExit, match="algos"):
@@ -274,11 +315,39 @@ def test_metric_helpers():
   line = np.outer(np.arange(20.0), np.ones(4))
   assert pca(line)[0][0] == pytest.approx(100.0)
   drop = importlib.import_module("experiments.02_noise_robustness").drop_percent
-  assert drop(2.0, 1.0) == 50.0 and np.isnan(drop(-1.0, 0.5))
+  assert drop([[2.0]], [[1.0]]) == 50.0 and np.isnan(drop([[-1.0]], [[0.5]]))
   failure = importlib.import_module("experiments.03_sensor_failure").random_failure
-  cells = {"clean": {s: {"seed_means": [i, 2 * i]} for i, s in enumerate(common.CONFIGS)}}
-  assert failure(cells)["seed_values"] == pytest.approx([3.0, 6.0])
-  assert common.ratio(1.0, 0.0) != common.ratio(1.0, 0.0)  # NaN: no positive reference
+  cells = {"clean": {s: {"scores": [[i, 0.0], [2 * i, 1.0]]} for i, s in enumerate(common.CONFIGS)}}
+  assert failure(cells) == pytest.approx(np.array([[3.0, 0.0], [6.0, 1.0]]))  # per episode, over the 7 subsets
+  closer = importlib.import_module("experiments.04_sensitivity").closer_to_one
+  assert closer([[1.1]], [[2.0]]) > 0 > closer([[3.0]], [[0.9]]) and np.isnan(closer([[0.0]], [[1.0]]))
+  assert np.isnan(stats.ratio_of_iqms(np.ones((2, 2)), np.zeros((2, 2))))  # NaN: no positive reference
+
+
+def test_competence_marks_the_claims_of_runs_that_do_not_drive(monkeypatch):
+  """A run drives when at least half of its full-sensor training-circuit episodes lap; the report
+  does not count a claim that compares one that does not."""
+  lapped = {
+    "ddpg-multi-sd": {"physical+laser+camera": [4, 2], "physical": [0, 0]},  # 6 of 8: drives
+    "ddpg-multi-none": {"physical+laser+camera": [3, 0], "physical": [0, 0]},  # 3 of 8: does not
+  }
+
+  def fake_sweep(profile, results, names, role):
+    return {n: {"clean": {s: {"lapped": v} for s, v in lapped[n].items()}} for n in names}
+
+  small = common.dataclasses.replace(
+    common.QUICK, eval_episodes=4, uni_algos=(), multi_variants=(("ddpg", ("none", "sd")),)
+  )
+  monkeypatch.setattr(common, "sweep", fake_sweep)
+  comp = competence.measure(small, "unused")
+  assert comp["ddpg-multi-sd"]["drives"] and not comp["ddpg-multi-none"]["drives"]
+  assert competence.failing_runs({"runs": ["ddpg-multi-sd", "ddpg-multi-none"]}, comp) == ["ddpg-multi-none"]
+  assert competence.failing_runs({"runs": ["ddpg-multi-sd"]}, comp) == []
+  table = competence.table(comp)
+  assert "| ddpg-multi-none | training | **no** | 3, 0 of 4 | 0, 0 of 4 |" in table
+  cell = run_all._verdict_cell({"verdict": "holds", "runs": ["ddpg-multi-none", "ddpg-multi-sd"]}, comp)
+  assert cell == "not counted (holds): ddpg-multi-none does not drive"
+  assert run_all._verdict_cell({"verdict": "inconclusive", "runs": ["ddpg-multi-sd"]}, comp) == "inconclusive"
 
 
 def test_a_failed_training_run_does_not_stop_the_others(tmp_path, monkeypatch):
@@ -318,3 +387,33 @@ def test_compile_times_reads_jax_compile_logs_and_names_the_runs(capsys):
   with pytest.raises(SystemExit) as stop:
     compile_times.main(["ddpg-multi-warp"])
   assert stop.value.code == 2 and "ddpg-multi-sd" in capsys.readouterr().err
+
+
+def test_previous_verdicts_keep_each_claims_earlier_word(tmp_path):
+  old, new = tmp_path / "old", tmp_path / "new"
+  old.mkdir(), new.mkdir()
+  claims = [{"claim": "a", "holds": True}, {"claim": "b", "holds": False}, {"claim": "c", "holds": None}]
+  (old / "01_x.json").write_text(json.dumps({"claims": claims}))
+  (new / "03_y.json").write_text(json.dumps({"claims": [{"claim": "d", "verdict": "contradicted"}]}))
+  (new / "notes.json").write_text(json.dumps({"claims": [{"claim": "ignored", "holds": True}]}))
+  kept = previous.extract({str(old): "abc1234", str(new): "def5678"})
+  assert kept["verdicts"] == {"a": "held", "b": "did not hold", "c": "not measured", "d": "contradicted"}
+  assert previous.label(kept) == "earlier pass (old at abc1234, new at def5678)"
+  (new / "04_z.json").write_text(json.dumps({"claims": [{"claim": "a", "holds": True}]}))
+  with pytest.raises(ValueError, match="twice"):
+    previous.extract({str(old): "abc1234", str(new): "def5678"})
+  with pytest.raises(ValueError, match="no experiment JSON"):
+    previous.extract({str(tmp_path / "missing"): "abc1234"})
+  (old / "01_x.json").write_text(json.dumps({"claims": [{"claim": "a", "holds": "yes"}]}))
+  with pytest.raises(ValueError, match="'holds' must be"):
+    previous.extract({str(old): "abc1234"})
+
+
+def test_kept_previous_verdicts_are_the_committed_passes():
+  """experiments/previous_pass.json holds one word per claim of each committed pass it names."""
+  kept = previous.load()
+  assert kept is not None and kept["passes"]
+  folders = [os.path.join(ROOT, p["folder"]) for p in kept["passes"]]
+  if all(os.path.isdir(f) for f in folders):
+    assert previous.extract({f: p["commit"] for f, p in zip(folders, kept["passes"])})["verdicts"] == kept["verdicts"]
+  assert set(kept["verdicts"].values()) <= set(previous.WORDS.values()) | set(stats.VERDICTS)
