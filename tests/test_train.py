@@ -238,32 +238,6 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
   assert abs(np.asarray(acting.make_draws(constant, zeros, 100, jax.random.PRNGKey(1)).brake).mean() - 0.4) < 0.02
 
 
-def test_termination_penalty_lowers_the_stored_reward_of_early_endings_only():
-  """With termination_penalty P, a transition that ends its episode early is stored with the env's
-  reward less P, a truncation with the env's reward; the logged reward stays the env's."""
-  from mjx_racer.learn import agents
-  from mjx_racer.sim.env import make_env
-  from mjx_racer.training import step as step_lib
-  from mjx_racer.training.carry import make_init
-
-  config = presets.resolve("smoke", num_envs=4)
-  agent = agents.make_agent(config.agent, config.sensors)
-  # every first step ends: backwards (cos(heading error) < 1.5 always) or truncated (max_steps 1)
-  for ending, expect_penalty in ((dict(backward_cos=1.5), True), (dict(max_steps=1), False)):
-    env = make_env(load_track("tiny"), config.sensors, **dict(config_lib.env_options(config), **ending))
-    carry = make_init(config, agent, env)(jax.random.PRNGKey(0))
-    draws = acting.make_draws(config, carry.ou, 0, jax.random.PRNGKey(1))
-    stored, logged = {}, {}
-    for penalty in (0.0, 50.0):
-      transition = step_lib.make_transition(dataclasses.replace(config, termination_penalty=penalty), agent, env)
-      _, data, (reward, done, _) = transition(carry, draws, 0)
-      assert np.all(np.asarray(done)) and np.all(np.asarray(data.done) == expect_penalty)
-      stored[penalty], logged[penalty] = np.asarray(data.reward), np.asarray(reward)
-    np.testing.assert_allclose(stored[50.0], stored[0.0] - (50.0 if expect_penalty else 0.0), atol=1e-4)
-    np.testing.assert_array_equal(logged[50.0], logged[0.0])
-    np.testing.assert_array_equal(logged[0.0], stored[0.0])
-
-
 @pytest.mark.parametrize(
   "field, value",
   [
@@ -272,7 +246,6 @@ def test_termination_penalty_lowers_the_stored_reward_of_early_endings_only():
     ("lr_decay_updates", 500),
     ("simultaneous_updates", True),
     ("stop_when_lapped", True),
-    ("termination_penalty", 100.0),
   ],
 )
 def test_later_fields_are_recorded_only_when_set(field, value):
@@ -359,8 +332,6 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
     (dict(stop_when_lapped=1), "stop_when_lapped"),
     (dict(stop_when_lapped=True, eval_every=0), "stop_when_lapped"),
     (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates"),
-    (dict(termination_penalty=-1.0), "termination_penalty"),
-    (dict(termination_penalty=float("inf")), "termination_penalty"),
   ],
 )
 def test_config_validation_names_the_field(overrides, field):

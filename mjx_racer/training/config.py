@@ -83,13 +83,6 @@ class TrainConfig:
   independently) by a random integer shift of up to this many pixels, its border repeated (DrQ's
   augmentation, `mjx_racer.learn.augment`), so that many updates per transition do not overfit
   the camera encoder; the camera-free updates have no frames to shift. 0 = off."""
-  termination_penalty: float = 0.0
-  """Beyond the paper: subtracted from the stored reward of every transition that ends its episode
-  early (off the track, backwards or stalled; not a truncation at max_steps), in the env's reward
-  units, before reward_scale and the n-step sums. At a short discount, driving fast until the car
-  leaves the track scores more than driving on slowly (docs/sensor-dropout.md, "The discount and
-  the late collapse"); the penalty makes an ending cost what the driving after it would have
-  earned. The env's reward, the logged returns and the evaluations are unchanged. 0 = off."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -238,12 +231,6 @@ class TrainConfig:
       self.camera_shift,
     )
     _check(
-      math.isfinite(self.termination_penalty) and self.termination_penalty >= 0,
-      "termination_penalty",
-      "a finite number >= 0",
-      self.termination_penalty,
-    )
-    _check(
       self.warmup_steps < self.steps, "warmup_steps", f"< steps ({self.steps}) or nothing is learned", self.warmup_steps
     )
     for name in ("noise_start", "noise_end", "ou_sigma"):
@@ -372,7 +359,6 @@ _OMITTED_AT_DEFAULT = (
   "camera_free_updates",
   "camera_free_batch_size",
   "camera_shift",
-  "termination_penalty",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

@@ -68,12 +68,11 @@ def make_transition(config, agent, env) -> Callable:
     bad = _nonfinite_step(state)
     done = (state.done > 0) | bad
     reward = jnp.where(bad, 0.0, state.reward)
-    terminated = state.info["termination"] > 0
     data = replay.StepData(
       obs=carry.env_state.obs,
       action=action,
-      reward=reward - config.termination_penalty * terminated,
-      done=terminated,
+      reward=reward,
+      done=state.info["termination"] > 0,
       truncation=state.info["truncation"] > 0,
       is_first=carry.is_first,
       discard=bad,
