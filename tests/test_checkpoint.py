@@ -128,3 +128,23 @@ def test_successful_save_removes_temp_files_of_a_killed_save(tmp_path):
   (tmp_path / ".config-other.tmp").write_bytes(b"not ours")
   checkpoint.save(path, _tree(), {})
   assert sorted(os.listdir(tmp_path)) == [".config-other.tmp", "checkpoint.npz"]
+
+
+def test_saving_a_large_leaf_does_not_copy_it(tmp_path):
+  """The replay ring is most of a checkpoint: saving it must not hold a second copy (hashing or writing)."""
+  import hashlib
+  import tracemalloc
+
+  frames = np.random.default_rng(0).integers(0, 255, (128, 1024, 1024), dtype=np.uint8)  # 128 MiB
+  path = str(tmp_path / "c.npz")
+  tracemalloc.start()
+  try:
+    checkpoint.save(path, {"frames": frames}, {})
+    _, peak = tracemalloc.get_traced_memory()
+  finally:
+    tracemalloc.stop()
+  assert peak < frames.nbytes / 4, f"saving allocated {peak / 2**20:.0f} MiB for a {frames.nbytes / 2**20:.0f} MiB leaf"
+  manifest = checkpoint.read_manifest(path)
+  assert manifest["sha256"] == [hashlib.sha256(frames.tobytes()).hexdigest()]  # the same digest as before
+  loaded, _ = checkpoint.load(path, {"frames": jax.ShapeDtypeStruct(frames.shape, frames.dtype)})
+  np.testing.assert_array_equal(loaded["frames"], frames)

@@ -50,7 +50,8 @@ def _paths(tree) -> list:
 
 
 def _digest(x: np.ndarray) -> str:
-  return hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
+  """sha256 of the array's C-order bytes, read in place (no copy of a large replay leaf)."""
+  return hashlib.sha256(np.ascontiguousarray(x).reshape(-1).view(np.uint8)).hexdigest()
 
 
 def write_atomic(path: str, write: Callable) -> None:
