@@ -273,3 +273,29 @@ def test_camera_free_config_round_trips_through_config_json():
   config = presets.resolve("cpu-default", split_trunk=True)
   assert config_lib.from_dict(config_lib.to_dict(config)) == config
   assert "split_trunk" not in config_lib.to_dict(presets.resolve("cpu-default"))["agent"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra", [dict(), dict(critic_sensors=None, free_critic=True, split_trunk=True)])
+def test_after_a_full_update_a_camera_free_update_still_leaves_the_camera_path_alone(extra):
+  """Once a full update has given the camera path Adam moments, a camera-free update (zero gradient
+  there) must not step it on its momentum, nor move its target networks toward it."""
+  agent = agents.make_agent(dataclasses.replace(CONFIG, **extra), ALL)
+  state = jax.jit(agent.init)(jax.random.PRNGKey(1))
+  full, _ = jax.jit(agent.update)(state, _batch(2, batch=16), jax.random.PRNGKey(4))
+  free, _ = jax.jit(agent.update_camera_free)(full, _batch(5, sensors=FREE), jax.random.PRNGKey(6))
+  camera = ("['camera']",) + (("['fc0']", "['fc1']", "['head']") if extra else ())
+  for tree in ("params", "target_params"):
+    changed = _changed(getattr(full, tree)["actor"], getattr(free, tree)["actor"])
+    assert not any(v for k, v in changed.items() if k.startswith(camera)), tree
+    assert any(v for k, v in changed.items() if k.startswith("['laser']")), tree
+  changed = _changed(full.opt_state["actor"], free.opt_state["actor"])
+  assert not any(v for k, v in changed.items() if "['camera']" in k)  # its Adam moments kept as well
+  # the fc0 weights that read the camera features get no gradient from a camera-free minibatch
+  rows = slice(sum(agent.feature_widths[:2]), None)
+  fc0 = "off" if extra else None
+  w_full = (full.params["actor"][fc0] if fc0 else full.params["actor"])["fc0"]["w"][rows]
+  w_free = (free.params["actor"][fc0] if fc0 else free.params["actor"])["fc0"]["w"][rows]
+  np.testing.assert_array_equal(np.asarray(w_full), np.asarray(w_free))
+  if extra:  # the camera critic, which only the full updates train, keeps its target too
+    assert not any(_changed(full.target_params["critic"], free.target_params["critic"]).values())

@@ -78,3 +78,36 @@ def test_clip_by_global_norm_matches_optax(max_norm):
   norm = float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(got))))
   assert norm == pytest.approx(min(max_norm, float(optax.global_norm(g))), rel=1e-6)
   assert optim.clip_by_global_norm(g, 0.0) is g  # 0 = off
+
+
+def test_lazy_adam_keeps_zero_gradient_entries_and_steps_the_others_as_adam():
+  """After a step with gradients everywhere, a step whose gradient is zero on some entries moves
+  the others exactly as Adam does and leaves those entries, and their moments, as they were."""
+  opt = optim.adam(1e-2)
+  params = {"a": jnp.arange(4.0), "b": jnp.ones((2, 2))}
+  state = opt.init(params)
+  g1 = {"a": jnp.array([1.0, -2.0, 3.0, 0.5]), "b": jnp.full((2, 2), 0.3)}
+  u1, state = opt.update(g1, state)
+  params = optim.apply_updates(params, u1)
+  g2 = {"a": jnp.array([0.7, 0.0, -1.0, 0.0]), "b": jnp.zeros((2, 2))}
+  plain_u, plain = opt.update(g2, state)
+  lazy_u, lazy = optim.lazy_where_zero(g2, plain_u, plain, state)
+  assert np.all(np.asarray(plain_u["b"]) != 0)  # Adam alone steps b on its momentum
+  zero = np.asarray(g2["a"]) == 0
+  np.testing.assert_array_equal(np.asarray(lazy_u["a"])[zero], 0.0)
+  np.testing.assert_array_equal(np.asarray(lazy_u["a"])[~zero], np.asarray(plain_u["a"])[~zero])
+  np.testing.assert_array_equal(np.asarray(lazy_u["b"]), 0.0)
+  for field in ("mu", "nu"):
+    new, old, ref = getattr(lazy, field), getattr(state, field), getattr(plain, field)
+    np.testing.assert_array_equal(np.asarray(new["b"]), np.asarray(old["b"]))
+    np.testing.assert_array_equal(np.asarray(new["a"])[zero], np.asarray(old["a"])[zero])
+    np.testing.assert_array_equal(np.asarray(new["a"])[~zero], np.asarray(ref["a"])[~zero])
+  assert int(lazy.count) == int(plain.count) == 2
+
+
+def test_polyak_where_changed_moves_only_the_targets_of_changed_entries():
+  before = {"w": jnp.array([1.0, 2.0, 3.0])}
+  online = {"w": jnp.array([1.5, 2.0, 4.0])}
+  target = {"w": jnp.array([0.0, 0.0, 0.0])}
+  out = optim.polyak_where_changed(target, online, before, 0.25)
+  np.testing.assert_allclose(np.asarray(out["w"]), [0.375, 0.0, 1.0])

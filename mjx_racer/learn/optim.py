@@ -6,6 +6,10 @@ Polyak averaging.
 
   m_t = b1 m_{t-1} + (1 - b1) g        v_t = b2 v_{t-1} + (1 - b2) g^2
   update = -lr * (m_t / (1 - b1^t)) / (sqrt(v_t / (1 - b2^t)) + eps)
+
+`lazy_where_zero` keeps every entry whose gradient is exactly zero as it is, moments included (a
+lazy Adam): an update that cannot reach some parameters then leaves them alone instead of
+stepping them on the momentum of earlier updates.
 """
 
 import dataclasses
@@ -99,6 +103,21 @@ def clip_by_global_norm(grads: Params, max_norm: float, norm: jax.Array | None =
 def apply_updates(params: Params, updates: Params) -> Params:
   """params + updates, leaf by leaf (keeps each leaf's dtype)."""
   return jax.tree_util.tree_map(lambda p, u: (p + u).astype(p.dtype), params, updates)
+
+
+def lazy_where_zero(grads: Params, updates: Params, new: AdamState, old: AdamState) -> tuple[Params, AdamState]:
+  """(updates, state) of an Adam step with every entry whose gradient is exactly zero left as in `old`."""
+  tmap = jax.tree_util.tree_map
+  idle = tmap(lambda g: g == 0, grads)
+  keep = lambda new_tree, old_tree: tmap(lambda i, n, o: jnp.where(i, o, n), idle, new_tree, old_tree)  # noqa: E731
+  updates = tmap(lambda i, u: jnp.where(i, jnp.zeros_like(u), u), idle, updates)
+  return updates, AdamState(mu=keep(new.mu, old.mu), nu=keep(new.nu, old.nu), count=new.count)
+
+
+def polyak_where_changed(target: Params, online: Params, before: Params, tau: float | jax.Array) -> Params:
+  """polyak(target, online, tau) for the entries of `online` that differ from `before`; the others
+  keep their target (a target follows only the updates of its own parameters)."""
+  return jax.tree_util.tree_map(lambda t, o, b: jnp.where(o != b, (1 - tau) * t + tau * o, t), target, online, before)
 
 
 def polyak(target: Params, online: Params, tau: float | jax.Array) -> Params:

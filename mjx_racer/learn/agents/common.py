@@ -360,24 +360,37 @@ def init_train_state(key: PRNGKey, nets: dict, lrs: dict) -> TrainState:
   )
 
 
-def adam_step(params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0, decay_updates: int = 0):
+def adam_step(
+  params: Params, grads: Params, opt_state, lr: float, clip: float = 0.0, decay_updates: int = 0, lazy: bool = False
+):
   """One Adam step on grads clipped to global norm `clip` (0 = no clipping), at rate `lr` decayed
   linearly to 0 over `decay_updates` updates (0 = constant, AgentConfig.lr_decay_updates); returns
-  (new params, new optimizer state, the gradient's global norm before clipping)."""
+  (new params, new optimizer state, the gradient's global norm before clipping). `lazy`: entries
+  with exactly zero gradient keep their value and moments (optim.lazy_where_zero)."""
   norm = optim.global_norm(grads)
-  updates, opt_state = optim.adam(lr).update(optim.clip_by_global_norm(grads, clip, norm), opt_state)
+  clipped = optim.clip_by_global_norm(grads, clip, norm)
+  updates, new_state = optim.adam(lr).update(clipped, opt_state)
+  if lazy:  # static
+    updates, new_state = optim.lazy_where_zero(clipped, updates, new_state, opt_state)
   if decay_updates:  # static: constant rates add no operation
-    scale = jnp.maximum(0.0, 1.0 - (opt_state.count - 1).astype(jnp.float32) / decay_updates)
+    scale = jnp.maximum(0.0, 1.0 - (new_state.count - 1).astype(jnp.float32) / decay_updates)
     updates = jax.tree_util.tree_map(lambda u: u * scale, updates)
-  return optim.apply_updates(params, updates), opt_state, norm
+  return optim.apply_updates(params, updates), new_state, norm
 
 
-def update_targets(state: TrainState, tau: float) -> TrainState:
-  """Polyak update of target params and target batch-norm statistics."""
+def update_targets(state: TrainState, tau: float, before: TrainState | None = None) -> TrainState:
+  """Polyak update of target params and target batch-norm statistics; with `before` (the state
+  the update started from), only the entries that the update changed move their targets."""
+  if before is None:
+    return dataclasses.replace(
+      state,
+      target_params=optim.polyak(state.target_params, state.params, tau),
+      target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau),
+    )
   return dataclasses.replace(
     state,
-    target_params=optim.polyak(state.target_params, state.params, tau),
-    target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau),
+    target_params=optim.polyak_where_changed(state.target_params, state.params, before.params, tau),
+    target_bn_state=optim.polyak_where_changed(state.target_bn_state, state.bn_state, before.bn_state, tau),
   )
 
 

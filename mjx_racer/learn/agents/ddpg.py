@@ -235,7 +235,11 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def update(state: common.TrainState, batch: Transition, key: PRNGKey, config_probs=None, name="critic"):
     """One update of the actor and critic `name`; `config_probs` (N,) replaces P for the per-sample
-    configurations."""
+    configurations. Given `config_probs` (a camera-free update), it steps and tracks only what its
+    minibatch reaches: Adam is lazy and only changed entries move their targets, so the camera
+    path keeps the pace of the full updates."""
+    lazy = config_probs is not None
+    start = state
     key_mask, key_drop = jax.random.split(key)
     key_smooth = None
     if config.target_noise > 0:  # static: the paper's configuration draws no smoothing noise
@@ -255,6 +259,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       config.critic_lr,
       config.grad_clip,
       config.lr_decay_updates,
+      lazy,
     )
     before = state
     state = dataclasses.replace(
@@ -274,6 +279,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       config.actor_lr,
       config.grad_clip,
       config.lr_decay_updates,
+      lazy,
     )
     state = dataclasses.replace(
       state,
@@ -283,7 +289,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       step=state.step + 1,
     )
     metrics = dict(critic_loss=c_loss, **c_metrics, **a_metrics, critic_grad_norm=c_norm, actor_grad_norm=a_norm)
-    return common.update_targets(state, config.tau), metrics
+    return common.update_targets(state, config.tau, start if lazy else None), metrics
 
   def act_batch(state: common.TrainState, obs, mask):
     if shared:
