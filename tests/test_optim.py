@@ -105,9 +105,9 @@ def test_lazy_adam_keeps_zero_gradient_entries_and_steps_the_others_as_adam():
   assert int(lazy.count) == int(plain.count) == 2
 
 
-def test_polyak_where_changed_moves_only_the_targets_of_changed_entries():
+def test_polyak_with_before_moves_only_the_targets_of_changed_entries():
   before = {"w": jnp.array([1.0, 2.0, 3.0])}
   online = {"w": jnp.array([1.5, 2.0, 4.0])}
   target = {"w": jnp.array([0.0, 0.0, 0.0])}
-  out = optim.polyak_where_changed(target, online, before, 0.25)
+  out = optim.polyak(target, online, 0.25, before)
   np.testing.assert_allclose(np.asarray(out["w"]), [0.375, 0.0, 1.0])

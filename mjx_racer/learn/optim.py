@@ -109,26 +109,31 @@ def lazy_where_zero(grads: Params, updates: Params, new: AdamState, old: AdamSta
   """(updates, state) of an Adam step with every entry whose gradient is exactly zero left as in `old`."""
   tmap = jax.tree_util.tree_map
   idle = tmap(lambda g: g == 0, grads)
-  keep = lambda new_tree, old_tree: tmap(lambda i, n, o: jnp.where(i, o, n), idle, new_tree, old_tree)  # noqa: E731
+
+  def keep(new_tree, old_tree):
+    return tmap(lambda i, n, o: jnp.where(i, o, n), idle, new_tree, old_tree)
+
   updates = tmap(lambda i, u: jnp.where(i, jnp.zeros_like(u), u), idle, updates)
   return updates, AdamState(mu=keep(new.mu, old.mu), nu=keep(new.nu, old.nu), count=new.count)
 
 
-def polyak_where_changed(target: Params, online: Params, before: Params, tau: float | jax.Array) -> Params:
-  """polyak(target, online, tau) for the entries of `online` that differ from `before`; the others
-  keep their target (a target follows only the updates of its own parameters)."""
-  return jax.tree_util.tree_map(lambda t, o, b: jnp.where(o != b, (1 - tau) * t + tau * o, t), target, online, before)
-
-
-def polyak(target: Params, online: Params, tau: float | jax.Array) -> Params:
+def polyak(target: Params, online: Params, tau: float | jax.Array, before: Params | None = None) -> Params:
   """Soft target update: (1 - tau) * target + tau * online.
 
   Args:
     target: target-network pytree.
     online: online-network pytree of the same structure.
     tau: mixing weight in [0, 1]; 1 copies the online network.
+    before: the online pytree before the update, or None. Given, only the entries of `online`
+      that differ from it move their targets (a target follows only its own parameters' updates).
 
   Returns:
     The new target pytree.
   """
-  return jax.tree_util.tree_map(lambda t, o: (1 - tau) * t + tau * o, target, online)
+
+  def mix(t, o):
+    return (1 - tau) * t + tau * o
+
+  if before is None:
+    return jax.tree_util.tree_map(mix, target, online)
+  return jax.tree_util.tree_map(lambda t, o, b: jnp.where(o != b, mix(t, o), t), target, online, before)

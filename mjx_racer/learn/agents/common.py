@@ -381,16 +381,11 @@ def adam_step(
 def update_targets(state: TrainState, tau: float, before: TrainState | None = None) -> TrainState:
   """Polyak update of target params and target batch-norm statistics; with `before` (the state
   the update started from), only the entries that the update changed move their targets."""
-  if before is None:
-    return dataclasses.replace(
-      state,
-      target_params=optim.polyak(state.target_params, state.params, tau),
-      target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau),
-    )
+  params, bn = (None, None) if before is None else (before.params, before.bn_state)
   return dataclasses.replace(
     state,
-    target_params=optim.polyak_where_changed(state.target_params, state.params, before.params, tau),
-    target_bn_state=optim.polyak_where_changed(state.target_bn_state, state.bn_state, before.bn_state, tau),
+    target_params=optim.polyak(state.target_params, state.params, tau, params),
+    target_bn_state=optim.polyak(state.target_bn_state, state.bn_state, tau, bn),
   )
 
 
