@@ -83,6 +83,15 @@ class TrainConfig:
   independently) by a random integer shift of up to this many pixels, its border repeated (DrQ's
   augmentation, `mjx_racer.learn.augment`), so that many updates per transition do not overfit
   the camera encoder; the camera-free updates have no frames to shift. 0 = off."""
+  distill_updates: int = 0
+  """Beyond the paper: Adam steps at the end of training (when the run stops or its steps are
+  done) that teach every Sensor Dropout sub-policy to act as the policy with every sensor does, on
+  states from the replay ring (`mjx_racer.learn.distill`); the last checkpoint then holds the
+  distilled policy. Needs Sensor Dropout and the synchronous loop; 0 = off."""
+  distill_batch_size: int = 128
+  """Replay states per distillation step."""
+  distill_lr: float = 3e-4
+  """Adam's rate in the distillation steps."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -126,6 +135,23 @@ class TrainConfig:
   """Beyond the paper: the brake probability decays with the exploration-noise scale, to
   brake_prob * noise_scale(t) / noise_start at env step t, so that late in the run the car drives
   at the speeds of its own (deterministic) policy; False = brake_prob throughout."""
+
+  def _check_distill(self, usable: int) -> None:
+    """The distillation's batch, rate and what it needs (Sensor Dropout, the synchronous loop)."""
+    _check(
+      _is_int(self.distill_batch_size) and 1 <= self.distill_batch_size <= usable,
+      "distill_batch_size",
+      f"an int in [1, {usable}] (the usable replay size)",
+      self.distill_batch_size,
+    )
+    _check(math.isfinite(self.distill_lr) and self.distill_lr > 0, "distill_lr", "a finite number > 0", self.distill_lr)
+    _check(
+      self.agent.dropout == "sensor",
+      "distill_updates",
+      f"0 without Sensor Dropout (it distils into the sub-policies; dropout is {self.agent.dropout!r})",
+      self.distill_updates,
+    )
+    _check(not self.asynchronous, "distill_updates", "0 in an asynchronous run", self.distill_updates)
 
   def _check_critic_sensors(self, sensors: tuple) -> None:
     """agent.critic_sensors within the sensors; camera_free_updates', agent.free_critic's and
@@ -191,7 +217,7 @@ class TrainConfig:
     ):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 1, name, "an int >= 1", value)
-    for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed", "camera_free_updates"):
+    for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed", "camera_free_updates", "distill_updates"):
       value = getattr(self, name)
       _check(_is_int(value) and value >= 0, name, "an int >= 0", value)
     _check(0 <= self.gamma <= 1, "gamma", "in [0, 1]", self.gamma)
@@ -218,6 +244,8 @@ class TrainConfig:
         f"an int in [1, {usable}] (the usable replay size)",
         self.camera_free_batch_size,
       )
+    if self.distill_updates:
+      self._check_distill(usable)
     _check(
       _is_int(self.camera_shift) and 0 <= self.camera_shift <= 16,
       "camera_shift",
@@ -359,6 +387,9 @@ _OMITTED_AT_DEFAULT = (
   "camera_free_updates",
   "camera_free_batch_size",
   "camera_shift",
+  "distill_updates",
+  "distill_batch_size",
+  "distill_lr",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

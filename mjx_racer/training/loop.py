@@ -26,6 +26,7 @@ from typing import Callable
 import jax
 import numpy as np
 
+from mjx_racer.learn import sensor_dropout
 from mjx_racer.training import asynchronous, checkpoint, config as config_lib, distributed, run_folder
 from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
@@ -195,6 +196,8 @@ def _loop(context: LoopContext, carry, start: int, saved: str) -> int:
     for c in range(start, host.total):
       carry, summary = trainer.chunk(carry, np.int32(c))
       stop = host.after_chunk(c, jax.device_get(summary), lambda: carry.train_state)
+      if trainer.distill is not None and (stop == "lapped" or c + 1 == host.total):
+        carry = host.distill(carry)
       if host.checkpoint_due(c, stop):
         host.save(c, carry)
       if stop:
@@ -274,6 +277,24 @@ class _HostSteps:
       config_lib.crossed(self.context.config.checkpoint_every, before, after) or c + 1 == self.total or stop is not None
     )
 
+  def distill(self, carry):
+    """The run's distillation (trainer.distill) of the final train state, with its progress and
+    the per-configuration action errors at its first and last tenth of steps on stderr."""
+    config, t = self.context.config, time.time()
+    if jax.process_index() == 0:
+      print(
+        f"\ndistilling the all-sensor policy into every sub-policy: {config.distill_updates} steps of "
+        f"{config.distill_batch_size} replay states ...",
+        file=sys.stderr,
+        flush=True,
+      )
+    carry, loss = self.context.trainer.distill(carry)
+    loss = np.asarray(jax.device_get(loss))  # (K, U, N)
+    if jax.process_index() == 0:
+      for line in distill_report(loss, config.sensors, time.time() - t):
+        print(line, file=sys.stderr, flush=True)
+    return carry
+
   def save(self, c: int, carry) -> None:
     """Writes the checkpoint of the whole carry after chunk c."""
     after, context = (c + 1) * self.per_chunk, self.context
@@ -281,3 +302,17 @@ class _HostSteps:
       context.ckpt_path, carry, dict(context.meta, chunks_done=c + 1, env_steps=after, logger=context.logger.state())
     )
     self.saved = f"the last good checkpoint ({context.ckpt_path}, {after} env steps) is kept"
+
+
+def distill_report(loss: np.ndarray, sensors: tuple, seconds: float) -> list:
+  """Lines on a distillation's loss (K, U, N): each configuration's mean squared action error
+  over the seeds at the first and the last tenth of its steps."""
+  names = ["+".join(s for s, on in zip(sensors, row) if on) for row in sensor_dropout.dropping_configs(len(sensors))]
+  tenth = max(1, loss.shape[1] // 10)
+  lines = [
+    f"distilled in {seconds:.1f} s; mean squared action error against the all-sensor policy, first -> last tenth:"
+  ]
+  for j, name in enumerate(names):
+    first, last = np.nanmean(loss[:, :tenth, j]), np.nanmean(loss[:, -tenth:, j])
+    lines.append(f"  {name:<24} {first:.4f} -> {last:.4f}")
+  return lines

@@ -1,4 +1,4 @@
-"""Builds a run's jitted pieces (init, chunk, evaluate) for a config, a track and a device mesh."""
+"""Builds a run's jitted pieces (init, chunk, evaluate, distill) for a config, a track and a device mesh."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from mjx_racer.learn import agents
+from mjx_racer.learn import agents, distill as distill_lib
 from mjx_racer.sim.env import make_env
 from mjx_racer.sim.track import load_track
 from mjx_racer.training import asynchronous, config as config_lib
-from mjx_racer.training.carry import make_init
+from mjx_racer.training.carry import Carry, make_init
 from mjx_racer.training.evaluator import make_evaluate
 from mjx_racer.training.sharding import AXIS, Layout, leaf_spec, make_mesh, over_seeds
 from mjx_racer.training.step import make_train_chunk
@@ -31,6 +31,8 @@ class Trainer:
     chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
     evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps,
       eval_lapped}: (K,) (make_evaluate).
+    distill: Carry (leading K) -> (Carry, loss (K, U, N)): the distillation of config.distill_updates
+      steps into the last train state (distill_carry), or None when the config has none.
     agent, env, eval_env: the built objects.
     layout: the device mesh and where each Carry leaf lies on it (asynchronous: the learner's device).
     pipeline: the asynchronous run's pieces (config.asynchronous), else None.
@@ -44,6 +46,7 @@ class Trainer:
   eval_env: object
   layout: Layout
   pipeline: asynchronous.Pipeline | None = None
+  distill: Callable | None = None
 
 
 def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int | None = None) -> Trainer:
@@ -91,6 +94,11 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   pipeline = (
     asynchronous.make_pipeline(config, agent, env, asynchronous.async_devices(config)) if config.asynchronous else None
   )
+  distill = (
+    jax.jit(over_seeds(distill_carry(config, agent), config.seeds), donate_argnums=0, out_shardings=(carry, replicated))
+    if config.distill_updates
+    else None
+  )
   return Trainer(
     init=jax.jit(init, out_shardings=carry),
     chunk=jax.jit(chunk, donate_argnums=0, out_shardings=(carry, replicated)),
@@ -100,4 +108,20 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
     eval_env=eval_env,
     layout=layout,
     pipeline=pipeline,
+    distill=distill,
   )
+
+
+def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent) -> Callable:
+  """carry -> (carry, loss (U, N)) of one seed: its train state distilled on its own replay ring
+  (distill.make_distill), with a key split from the carry's."""
+  distill = distill_lib.make_distill(
+    agent, config_lib.dropout_probs(config), config.distill_updates, config.distill_batch_size, config.distill_lr
+  )
+
+  def distill_seed(carry: Carry):
+    key, key_distill = jax.random.split(carry.key)
+    train_state, loss = distill(carry.train_state, carry.buffer, key_distill)
+    return dataclasses.replace(carry, train_state=train_state, key=key), loss
+
+  return distill_seed

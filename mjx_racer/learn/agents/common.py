@@ -280,6 +280,8 @@ class Agent:
     config: the validated AgentConfig.
     sensors: sensor names in canonical order.
     feature_widths: K_i of each sensor block.
+    policy_net: the name in TrainState.params of the network `act_batch` differentiates through
+      to its actions ("actor" for DDPG, "mu" for NAF).
   """
 
   init: Callable
@@ -293,6 +295,7 @@ class Agent:
   sensors: tuple
   feature_widths: tuple
   update_camera_free: Callable | None = None
+  policy_net: str = "actor"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -153,4 +153,5 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     config=config,
     sensors=mu_net.sensors,
     feature_widths=mu_net.feature_widths,
+    policy_net="mu",
   )

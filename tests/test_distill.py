@@ -1,0 +1,139 @@
+"""Tests for the distillation of the all-sensor policy into the Sensor Dropout sub-policies
+(mjx_racer.learn.distill), its configuration and its place at the end of a run."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_racer.learn import agents, distill, replay, sensor_dropout
+from mjx_racer.sim.track import load_track
+from mjx_racer.evaluation.policy import load_policy
+from mjx_racer.training import config as config_lib, loop, presets
+from mjx_racer.training import trainer as trainer_lib
+
+TRACK = load_track("tiny").to_json()
+# The smoke preset's device-side settings with a short run: the compile test_train.py shares.
+SHORT = dataclasses.replace(presets.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
+UNIFORM = sensor_dropout.config_probs(2)
+
+
+@pytest.fixture(scope="module")
+def trained():
+  """(agent, seed 0's train state, its replay ring) after four chunks of the smoke preset."""
+  trainer = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
+  carry = trainer.init(np.asarray(jax.random.split(jax.random.PRNGKey(0), SHORT.seeds)))
+  for c in range(4):
+    carry, _ = trainer.chunk(carry, np.int32(c))
+  one = jax.tree_util.tree_map(lambda x: x[0], (carry.train_state, carry.buffer))
+  return trainer.agent, *one
+
+
+def _errors(agent, state, obs, teacher_state):
+  """(N,) mean squared action error of every configuration of `state` against the all-sensor one
+  of `teacher_state` on `obs`."""
+  b, m = obs["physical"].shape[0], len(agent.sensors)
+  teacher = agent.act_batch(teacher_state, obs, sensor_dropout.all_on(b, m))
+  rows = sensor_dropout.dropping_configs(m)
+  return np.array(
+    [
+      float(jnp.mean(jnp.sum(jnp.square(agent.act_batch(state, obs, jnp.broadcast_to(row, (b, m))) - teacher), -1)))
+      for row in rows
+    ]
+  )
+
+
+def _test_states(buffer):
+  return replay.sample(buffer, jax.random.PRNGKey(99), 256).obs
+
+
+def test_distillation_teaches_every_sub_policy_the_all_sensor_actions(trained):
+  agent, state, buffer = trained
+  obs = _test_states(buffer)
+  before = _errors(agent, state, obs, state)
+  after_state, loss = jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3))(state, buffer, jax.random.PRNGKey(1))
+  after = _errors(agent, after_state, obs, state)
+  assert before[-1] == 0.0 and before[0] > 0.1 and before[1] > 1e-3
+  assert after[0] < 0.75 * before[0] and after[1] < 0.5 * before[1], (before, after)  # physical, laser alone
+  assert after[-1] < 0.1 * before[0]  # the all-sensor policy stays near the teacher it was
+  assert loss.shape == (300, 3) and np.all(np.nanmean(loss[-30:], 0) < np.nanmean(loss[:30], 0))
+
+
+def test_distillation_changes_the_policy_network_only(trained):
+  agent, state, buffer = trained
+  after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 5, 32, 1e-3))(state, buffer, jax.random.PRNGKey(2))
+  moved = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(*map(jax.tree_util.tree_leaves, (a, b))))
+  assert moved(after.params["actor"], state.params["actor"])
+  for name in ("target_params", "opt_state", "bn_state", "target_bn_state", "step"):
+    assert not moved(getattr(after, name), getattr(state, name)), name
+  assert not moved(after.params["critic"], state.params["critic"])
+
+
+def test_a_naf_agent_distils_its_mu_network(trained):
+  _, _, buffer = trained
+  agent = agents.make_agent(agents.AgentConfig(algo="naf", dropout="sensor", hidden=16), ("physical", "laser"))
+  assert agent.policy_net == "mu"
+  state = agent.init(jax.random.PRNGKey(3))
+  after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 3, 16, 1e-3))(state, buffer, jax.random.PRNGKey(4))
+  changed = [not np.array_equal(x, y) for x, y in zip(*map(jax.tree_util.tree_leaves, (after.params, state.params)))]
+  mu_leaves = len(jax.tree_util.tree_leaves(state.params["mu"]))
+  names = sorted(state.params)
+  assert names.index("mu") == 0 and any(changed[:mu_leaves]) and not any(changed[mu_leaves:])
+
+
+def test_the_reported_loss_is_the_error_of_the_configurations_drawn(trained):
+  agent, state, buffer = trained
+  key = jax.random.PRNGKey(5)
+  _, loss = jax.jit(distill.make_distill(agent, UNIFORM, 1, 64, 1e-3))(state, buffer, key)
+  key_sample, key_mask = jax.random.split(jax.random.split(key, 1)[0])
+  obs = replay.sample(buffer, key_sample, 64).obs
+  index = np.asarray(sensor_dropout.sample_config_indices(key_mask, jnp.asarray(UNIFORM), 64))
+  teacher = agent.act_batch(state, obs, sensor_dropout.all_on(64, 2))
+  masks = jnp.asarray(sensor_dropout.dropping_configs(2))[index]
+  sq = np.asarray(jnp.sum(jnp.square(agent.act_batch(state, obs, masks) - teacher), -1))
+  for j in range(3):
+    np.testing.assert_allclose(loss[0, j], sq[index == j].mean(), rtol=1e-5)
+
+
+def test_bad_arguments_and_configs_raise():
+  agent = agents.make_agent(agents.AgentConfig(dropout="sensor", hidden=16), ("physical", "laser"))
+  for args in ((0, 16, 1e-3), (5, 0, 1e-3), (5, 16, 0.0)):
+    with pytest.raises(ValueError, match="updates and batch_size"):
+      distill.make_distill(agent, UNIFORM, *args)
+  ok = dataclasses.replace(SHORT, distill_updates=10)
+  assert ok.validate() is ok
+  bad = {
+    "distill_updates": dict(distill_updates=-1),
+    "distill_batch_size": dict(distill_updates=10, distill_batch_size=10**6),
+    "distill_lr": dict(distill_updates=10, distill_lr=float("nan")),
+  }
+  for field, change in bad.items():
+    with pytest.raises(ValueError, match=field):
+      dataclasses.replace(SHORT, **change).validate()
+  no_dropout = dataclasses.replace(ok, agent=dataclasses.replace(ok.agent, dropout="none"))
+  with pytest.raises(ValueError, match="distill_updates.*Sensor Dropout"):
+    no_dropout.validate()
+  with pytest.raises(ValueError, match="distill_updates.*asynchronous"):
+    dataclasses.replace(ok, asynchronous=True).validate()
+  assert config_lib.from_dict(config_lib.to_dict(dataclasses.replace(ok, distill_lr=1e-3))) == dataclasses.replace(
+    ok, distill_lr=1e-3
+  )
+  assert "distill_updates" not in config_lib.to_dict(SHORT)  # earlier runs' records stay valid
+
+
+def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, capsys):
+  config = dataclasses.replace(SHORT, distill_updates=20)
+  runs = {}
+  for name, c in (("plain", SHORT), ("distilled", config)):
+    run_dir = str(tmp_path / name)
+    assert loop.run(c, TRACK, run_dir) == 0
+    runs[name] = load_policy(run_dir).train_state
+  err = capsys.readouterr().err
+  assert "distilled in" in err and "physical+laser" in err
+  plain, distilled = runs["plain"], runs["distilled"]
+  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(*map(jax.tree_util.tree_leaves, (a, b))))
+  assert same(plain.params["critic"], distilled.params["critic"])  # training itself is the same
+  assert not same(plain.params["actor"], distilled.params["actor"])
