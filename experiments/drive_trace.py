@@ -1,6 +1,7 @@
 """Where and how a trained policy drives: one deterministic episode from the track's start.
 
     python -m experiments.drive_trace runs/default [--checkpoint best] [--steps 2500] [--rows 40]
+        [--sensors physical,laser] [--track testing]
 
 Prints the episode's end (steps, meters, why), how many steps braked (accel < 0), the speed
 range, and a trace of forward speed, lateral position, heading, steering and accel (host code).
@@ -21,13 +22,16 @@ import numpy as np
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from mjx_racer.evaluation.policy import WHICH, load_policy  # noqa: E402
+from mjx_racer.sim.track import load_track  # noqa: E402
 from mjx_racer.training import config as config_lib  # noqa: E402
 
 
-def trace(policy, steps: int) -> dict:
-  """Per-step arrays of one episode (fixed start, speed 0, all sensors), cut where it ended."""
-  env = policy.make_env(**config_lib.eval_env_options(policy.config, max_steps=steps + 1))  # done = a real ending
-  full = jnp.ones(len(policy.sensors), bool)
+def trace(policy, steps: int, working=None, track=None) -> dict:
+  """Per-step arrays of one episode (fixed start, speed 0), cut where it ended: the sub-policy of the
+  `working` sensors (None = all) on `track` (a Track; None = the run's)."""
+  options = config_lib.eval_env_options(policy.config, max_steps=steps + 1)  # done = a real ending
+  env = policy.make_env(track=track, **options)
+  full = jnp.asarray([s in (working or policy.sensors) for s in policy.sensors])
 
   def drive_step(state, _):
     action = policy.act(state.obs, full)
@@ -71,8 +75,16 @@ def main(argv=None) -> int:
   parser.add_argument("--seed", type=int, default=0, help="which of the run's seeds drives")
   parser.add_argument("--steps", type=int, default=2500, help="episode limit in control steps")
   parser.add_argument("--rows", type=int, default=40, help="rows of the printed trace")
+  parser.add_argument("--sensors", help="the working sensors, comma-separated (default: all of the run's)")
+  parser.add_argument("--track", help="a track name or JSON file (default: the run's)")
   args = parser.parse_args(argv)
-  t = trace(load_policy(args.run, args.seed, args.checkpoint), args.steps)
+  policy = load_policy(args.run, args.seed, args.checkpoint)
+  working = None
+  if args.sensors:
+    working = tuple(args.sensors.split(","))
+    if not set(working) <= set(policy.sensors):
+      parser.error(f"--sensors must be a subset of the run's sensors {','.join(policy.sensors)}, got {args.sensors}")
+  t = trace(policy, args.steps, working, None if args.track is None else load_track(args.track))
   print(summary(t))
   print(table(t, args.rows))
   return 0

@@ -1,5 +1,7 @@
 """Bench helpers that are not timings: the flat-observation adapter for brax's trainers, the table."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -45,3 +47,5 @@ def test_step_breakdown_times_env_and_update_alone():
   assert config.warmup_steps == 2 and config.agent.aux_weight == 0 and config.agent.dropout == "sensor"
   parts = step_breakdown(config, repeats=1)  # physical only: the cheapest trainer to compile
   assert set(parts) == {"env", "update"} and all(0 < v < 1e3 for v in parts.values())
+  with_distill = step_breakdown(dataclasses.replace(config, distill_updates=10, distill_batch_size=8), repeats=1)
+  assert set(with_distill) == {"env", "update", "distill_step"} and with_distill["distill_step"] > 0

@@ -9,6 +9,7 @@ import functools
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
@@ -264,6 +265,13 @@ def test_drive_trace_summarises_one_deterministic_episode(run_dir, capsys):
   out = capsys.readouterr().out
   assert f"{len(t['done'])} steps" in out and "braking steps (accel < 0): " in out
   assert len(out.strip().splitlines()) == 2 + 1 + min(5, len(t["done"]))
+  laser = drive_trace.trace(policy, 1, ("laser",), load_track("oval"))  # a sub-policy on another track
+  env = policy.make_env(track=load_track("oval"), **config_lib.eval_env_options(policy.config, max_steps=2))
+  obs = env.reset(jax.random.PRNGKey(0)).obs
+  expected = policy.act(obs, jnp.asarray([s == "laser" for s in policy.sensors]))
+  np.testing.assert_allclose(laser["action"][0], np.asarray(expected), rtol=1e-5, atol=1e-6)
+  with pytest.raises(SystemExit):
+    drive_trace.main([run_dir, "--sensors", "sonar"])
 
 
 @pytest.mark.slow

@@ -102,9 +102,11 @@ def step_breakdown(config, repeats: int = 5) -> dict:
   """Milliseconds of the two parts of a training step, each timed alone in a jitted scan of
   chunk_steps (best of `repeats`, one seed): 'env' = one vectorized env step with random actions,
   'update' = one agent update on a fixed minibatch sampled from the trainer's filled buffer, and
-  with camera_free_updates 'camera_free_update' = one camera-free update (its batch size, no frames)."""
+  with camera_free_updates 'camera_free_update' = one camera-free update (its batch size, no frames),
+  with distill_updates 'distill_step' = one distillation step (learn.distill)."""
   from mjx_racer.bench.throughput import warm_trainer
-  from mjx_racer.learn import replay
+  from mjx_racer.learn import distill, replay
+  from mjx_racer.training import config as config_lib
 
   trainer, carry = warm_trainer(config)
   one = jax.tree_util.tree_map(lambda x: x[0], carry)  # the seed axis off
@@ -137,6 +139,10 @@ def step_breakdown(config, repeats: int = 5) -> dict:
   parts = [("env", env_steps, one.env_state), ("update", updates, one.train_state)]
   if config.camera_free_updates:
     parts.append(("camera_free_update", free_updates, one.train_state))
+  if config.distill_updates:
+    probs = config_lib.dropout_probs(config)
+    steps = distill.make_distill(agent, probs, length, config.distill_batch_size, config.distill_lr)
+    parts.append(("distill_step", lambda ts, key: steps(ts, one.buffer, key)[0], one.train_state))
   out = {}
   for name, fn, arg in parts:
     fn = jax.jit(fn)
@@ -177,6 +183,12 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
     ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
   ]
+  if base.distill_updates:
+    d, b = base.distill_updates, base.distill_batch_size
+    rows += [
+      ("multimodal_distill_step_ms", parts["distill_step"], None, "{:.2f}", f"one distillation step (batch {b}) alone"),
+      ("multimodal_distill_s", parts["distill_step"] * d / 1e3, None, "{:.1f}", f"the {d} distillation steps of a run"),
+    ]
   shared_rate, shared_parts = measure(shared_encoder=True)
   rows += [
     (

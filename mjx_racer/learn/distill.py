@@ -31,8 +31,9 @@ def make_distill(agent: common.Agent, probs, updates: int, batch_size: int, lr: 
   """distill(train_state, buffer, key) -> (train_state, loss (updates, N)): `updates` Adam steps
   of `batch_size` replay states each at rate `lr`, one configuration per state drawn from `probs`
   (N,). `loss[u, j]` is the mean squared action error of configuration j in update u (NaN where
-  none was drawn). Only the policy network's parameters change; targets, batch-norm statistics,
-  the critic and the optimiser state of training are left as they are."""
+  none was drawn). The teacher is the all-sensor policy of train_state as it comes in. Only the
+  policy network's parameters change; targets, batch-norm statistics, the critic and the
+  optimiser state of training are left as they are."""
   if updates < 1 or batch_size < 1 or not lr > 0:
     raise ValueError(f"updates and batch_size must be >= 1 and lr > 0, got {updates}, {batch_size}, {lr}")
   name, num_sensors = agent.policy_net, len(agent.sensors)
@@ -51,7 +52,7 @@ def make_distill(agent: common.Agent, probs, updates: int, batch_size: int, lr: 
       params, opt = carry
       key_sample, key_mask = jax.random.split(key)
       obs = replay.sample(buffer, key_sample, batch_size).obs
-      target = jax.lax.stop_gradient(act(train_state.params[name], obs, sensor_dropout.all_on(batch_size, num_sensors)))
+      target = jax.lax.stop_gradient(agent.act_batch(train_state, obs, sensor_dropout.all_on(batch_size, num_sensors)))
       index = sensor_dropout.sample_config_indices(key_mask, probs, batch_size)
       mask = jnp.asarray(configs)[index]
       (_, sq), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, obs, mask, target)
