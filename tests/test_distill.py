@@ -4,6 +4,9 @@
 import dataclasses
 import json
 
+import os
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,8 +15,11 @@ import pytest
 from mjx_racer.learn import agents, distill, replay, sensor_dropout
 from mjx_racer.sim.track import load_track
 from mjx_racer.evaluation.policy import load_policy
-from mjx_racer.training import config as config_lib, loop, presets
+from mjx_racer.training import config as config_lib, loop, presets, run_folder
 from mjx_racer.training import trainer as trainer_lib
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from experiments import distill_run  # noqa: E402
 
 TRACK = load_track("tiny").to_json()
 # The smoke preset's device-side settings with a short run: the compile test_train.py shares.
@@ -137,3 +143,13 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(*map(jax.tree_util.tree_leaves, (a, b))))
   assert same(plain.params["critic"], distilled.params["critic"])  # training itself is the same
   assert not same(plain.params["actor"], distilled.params["actor"])
+  # distilling the finished plain run afterwards gives the run that distilled at its end
+  after = str(tmp_path / "after")
+  lines = distill_run.distill_run(str(tmp_path / "plain"), after, 20, SHORT.distill_batch_size, SHORT.distill_lr)
+  assert lines[0].startswith("distilled in") and len(lines) == 1 + 3
+  assert same(load_policy(after).train_state, distilled)
+  assert run_folder.read_run(after)[0] == config
+  with pytest.raises(ValueError, match="exists"):
+    distill_run.distill_run(str(tmp_path / "plain"), after, 20, 128, 3e-4)
+  with pytest.raises(ValueError, match="not a training run"):
+    distill_run.distill_run(str(tmp_path), str(tmp_path / "x"), 20, 128, 3e-4)
