@@ -153,3 +153,12 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
     distill_run.distill_run(str(tmp_path / "plain"), after, 20, 128, 3e-4)
   with pytest.raises(ValueError, match="not a training run"):
     distill_run.distill_run(str(tmp_path), str(tmp_path / "x"), 20, 128, 3e-4)
+
+
+def test_the_presets_distil_only_where_it_applies():
+  assert presets.resolve("cpu-default").distill_updates == 2000
+  for override in (dict(dropout="none"), dict(sensors="laser"), dict(asynchronous=True)):
+    assert presets.resolve("cpu-default", **override).distill_updates == 0, override
+  assert presets.resolve("cpu-default", sensors="physical,laser").distill_updates == 2000
+  with pytest.raises(ValueError, match="distill_updates"):
+    presets.resolve("cpu-default", dropout="none", distill_updates=100)  # asked for: an error, not ignored

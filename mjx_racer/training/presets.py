@@ -76,6 +76,7 @@ CPU_DEFAULT = TrainConfig(
   brake_prob=0.1,
   brake_anneal=True,
   stop_when_lapped=True,
+  distill_updates=2000,
 )
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
@@ -89,7 +90,9 @@ CPU_DEFAULT = TrainConfig(
   and Bellman targets that normalise next states with their own batch statistics.
 - Evaluation: 8 deterministic episodes (the track's start and 7 random starts, speed 0) every
   16k env steps; best.npz keeps the one with the most laps; the run stops at the first
-  evaluation in which every episode of every seed laps (stop_when_lapped)."""
+  evaluation in which every episode of every seed laps (stop_when_lapped).
+- Distillation: at the end, 2,000 steps of 128 replay states teach every sub-policy the actions
+  of the final all-sensor policy (distill_updates; off where distills() says it does not apply)."""
 
 CPU_NAF = dataclasses.replace(
   CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
@@ -146,7 +149,16 @@ def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
   if "sensors" in train_over:
     train_over["sensors"] = _sensor_tuple(train_over["sensors"])
   config = dataclasses.replace(config, agent=agent, **train_over)
+  if "distill_updates" not in train_over and not distills(config):
+    config = dataclasses.replace(config, distill_updates=0)
   return config.validate()
+
+
+def distills(config: TrainConfig) -> bool:
+  """Whether a preset's distillation applies to `config`: Sensor Dropout over two sensors or more,
+  in the synchronous loop. resolve turns a preset's distill_updates off where it does not (a
+  `--dropout none` or `--sensors laser` override), unless the overrides set it themselves."""
+  return config.agent.dropout == "sensor" and len(config.sensors) > 1 and not config.asynchronous
 
 
 def _sensor_tuple(sensors) -> tuple:
