@@ -124,6 +124,8 @@ def test_bad_arguments_and_configs_raise():
     no_dropout.validate()
   with pytest.raises(ValueError, match="distill_updates.*asynchronous"):
     dataclasses.replace(ok, asynchronous=True).validate()
+  with pytest.raises(ValueError, match="distill_updates.*two sensors"):  # one sensor: nothing to distil into
+    dataclasses.replace(ok, sensors=("laser",)).validate()
   assert config_lib.from_dict(config_lib.to_dict(dataclasses.replace(ok, distill_lr=1e-3))) == dataclasses.replace(
     ok, distill_lr=1e-3
   )

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_racer.learn import agents, sensor_dropout
+from mjx_racer.learn.sensor_dropout import subset_name
 from mjx_racer.sim import spec, wrappers
 from mjx_racer.sim.env import make_env as make_racer_env
 from mjx_racer.evaluation import rollout as rollout_lib
@@ -52,11 +53,6 @@ LONG_SWEEP_STEPS = 200_000  # env steps from which a sweep reports its progress 
 def print_stderr(msg: str) -> None:
   """The sweeps' default progress printer."""
   print(msg, file=sys.stderr, flush=True)
-
-
-def subset_name(mask: Sequence[bool], sensors: Sequence[str]) -> str:
-  """'physical+laser+camera'-style name of the working sensors (canonical order)."""
-  return "+".join(s for s, on in zip(sensors, mask) if on)
 
 
 def parse_noise(spec: Union[float, str, Mapping[str, float]], sensors: Sequence[str]) -> Dict[str, float]:

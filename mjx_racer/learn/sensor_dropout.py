@@ -86,6 +86,11 @@ def config_probs(num_sensors: int, probs: Sequence[float] | None = None) -> np.n
   return p
 
 
+def subset_name(mask: Sequence[bool], sensors: Sequence[str]) -> str:
+  """'physical+laser+camera'-style name of the sensors a mask keeps on (canonical order)."""
+  return "+".join(s for s, on in zip(sensors, mask) if on)
+
+
 def sample_config_indices(key: PRNGKey, probs: jax.Array, batch: int) -> jax.Array:
   """Draws configuration indices (rows of `dropping_configs`).
 

@@ -146,12 +146,13 @@ class TrainConfig:
     )
     _check(math.isfinite(self.distill_lr) and self.distill_lr > 0, "distill_lr", "a finite number > 0", self.distill_lr)
     _check(
-      self.agent.dropout == "sensor",
+      distill_applies(self),
       "distill_updates",
-      f"0 without Sensor Dropout (it distils into the sub-policies; dropout is {self.agent.dropout!r})",
+      "0 unless the run has Sensor Dropout over two sensors or more and is not asynchronous (it distils "
+      f"into the sub-policies; dropout {self.agent.dropout!r}, {len(self.sensors)} sensor(s), "
+      f"asynchronous {self.asynchronous})",
       self.distill_updates,
     )
-    _check(not self.asynchronous, "distill_updates", "0 in an asynchronous run", self.distill_updates)
 
   def _check_critic_sensors(self, sensors: tuple) -> None:
     """agent.critic_sensors within the sensors; camera_free_updates', agent.free_critic's and
@@ -291,6 +292,13 @@ class TrainConfig:
     except ValueError as e:
       raise ValueError(f"env option {e}") from None
     return self
+
+
+def distill_applies(config: TrainConfig) -> bool:
+  """Whether a config has sub-policies to distil into: Sensor Dropout over two sensors or more, in
+  the synchronous loop (TrainConfig.distill_updates needs it; presets.resolve turns a preset's
+  distillation off where it does not hold)."""
+  return config.agent.dropout == "sensor" and len(config.sensors) > 1 and not config.asynchronous
 
 
 def _is_int(x) -> bool:

@@ -307,7 +307,7 @@ class _HostSteps:
 def distill_report(loss: np.ndarray, sensors: tuple, seconds: float) -> list:
   """Lines on a distillation's loss (K, U, N): each configuration's mean squared action error
   over the seeds at the first and the last tenth of its steps."""
-  names = ["+".join(s for s, on in zip(sensors, row) if on) for row in sensor_dropout.dropping_configs(len(sensors))]
+  names = [sensor_dropout.subset_name(row, sensors) for row in sensor_dropout.dropping_configs(len(sensors))]
   tenth = max(1, loss.shape[1] // 10)
   lines = [
     f"distilled in {seconds:.1f} s; mean squared action error against the all-sensor policy, first -> last tenth:"

@@ -12,7 +12,7 @@ import dataclasses
 
 from mjx_racer.learn.agents import AgentConfig
 from mjx_racer.sim import spec
-from mjx_racer.training.config import AGENT_FIELDS, TRAIN_FIELDS, TrainConfig
+from mjx_racer.training.config import AGENT_FIELDS, TRAIN_FIELDS, TrainConfig, distill_applies
 
 SMOKE = TrainConfig(
   track="tiny",
@@ -92,7 +92,7 @@ CPU_DEFAULT = TrainConfig(
   16k env steps; best.npz keeps the one with the most laps; the run stops at the first
   evaluation in which every episode of every seed laps (stop_when_lapped).
 - Distillation: at the end, 2,000 steps of 128 replay states teach every sub-policy the actions
-  of the final all-sensor policy (distill_updates; off where distills() says it does not apply)."""
+  of the final all-sensor policy (distill_updates; off where config.distill_applies does not hold)."""
 
 CPU_NAF = dataclasses.replace(
   CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
@@ -149,16 +149,9 @@ def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
   if "sensors" in train_over:
     train_over["sensors"] = _sensor_tuple(train_over["sensors"])
   config = dataclasses.replace(config, agent=agent, **train_over)
-  if "distill_updates" not in train_over and not distills(config):
+  if "distill_updates" not in train_over and not distill_applies(config):  # a preset's, where it cannot apply
     config = dataclasses.replace(config, distill_updates=0)
   return config.validate()
-
-
-def distills(config: TrainConfig) -> bool:
-  """Whether a preset's distillation applies to `config`: Sensor Dropout over two sensors or more,
-  in the synchronous loop. resolve turns a preset's distill_updates off where it does not (a
-  `--dropout none` or `--sensors laser` override), unless the overrides set it themselves."""
-  return config.agent.dropout == "sensor" and len(config.sensors) > 1 and not config.asynchronous
 
 
 def _sensor_tuple(sensors) -> tuple:
