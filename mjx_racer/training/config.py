@@ -87,7 +87,7 @@ class TrainConfig:
   """Beyond the paper: Adam steps at the end of training (when the run stops or its steps are
   done) that teach every Sensor Dropout sub-policy to act as the policy with every sensor does, on
   states from the replay ring (`mjx_racer.learn.distill`); the last checkpoint then holds the
-  distilled policy. Needs Sensor Dropout and the synchronous loop; 0 = off."""
+  distilled policy. Needs Sensor Dropout over two sensors or more and the synchronous loop; 0 = off."""
   distill_batch_size: int = 128
   """Replay states per distillation step."""
   distill_lr: float = 3e-4
