@@ -5,6 +5,7 @@ import dataclasses
 import json
 
 import os
+import shutil
 import sys
 
 import jax
@@ -15,7 +16,7 @@ import pytest
 from mjx_racer.learn import agents, distill, replay, sensor_dropout
 from mjx_racer.sim.track import load_track
 from mjx_racer.evaluation.policy import load_policy
-from mjx_racer.training import config as config_lib, loop, presets, run_folder
+from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder
 from mjx_racer.training import trainer as trainer_lib
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -25,6 +26,7 @@ TRACK = load_track("tiny").to_json()
 # The smoke preset's device-side settings with a short run: the compile test_train.py shares.
 SHORT = dataclasses.replace(presets.SMOKE, steps=3_200, log_every=800, eval_every=1_600, checkpoint_every=1_600)
 UNIFORM = sensor_dropout.config_probs(2)
+SHORT_AGENT = agents.make_agent(SHORT.agent, SHORT.sensors)
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +68,35 @@ def test_distillation_teaches_every_sub_policy_the_all_sensor_actions(trained):
   assert after[0] < 0.75 * before[0] and after[1] < 0.5 * before[1], (before, after)  # physical, laser alone
   assert after[-1] < 0.1 * before[0]  # the all-sensor policy stays near the teacher it was
   assert loss.shape == (300, 3) and np.all(np.nanmean(loss[-30:], 0) < np.nanmean(loss[:30], 0))
+
+
+def test_a_low_accelerator_expectile_teaches_students_to_accelerate_less(trained):
+  agent, state, buffer = trained
+  obs = _test_states(buffer)
+  b = obs["physical"].shape[0]
+  teacher = agent.act_batch(state, obs, sensor_dropout.all_on(b, 2))
+
+  def distilled(tau):
+    step = jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3, accel_expectile=tau))
+    return step(state, buffer, jax.random.PRNGKey(1))[0]
+
+  mean, careful = distilled(0.5), distilled(0.1)
+  gaps = []  # (configuration, fit): the mean accelerator above the teacher's
+  for row in sensor_dropout.dropping_configs(2):
+    mask = jnp.broadcast_to(row, (b, 2))
+    gaps.append([float(jnp.mean(agent.act_batch(s, obs, mask)[:, 1] - teacher[:, 1])) for s in (mean, careful)])
+  gaps = np.array(gaps)
+  # Physical alone cannot see the track: it learns to accelerate less (here by 0.027), and so,
+  # by less, do the others.
+  assert gaps[0, 1] < gaps[0, 0] - 0.015 and np.all(gaps[:, 1] < gaps[:, 0]), gaps
+  # The steering term is the squared error in both.
+  physical = jnp.broadcast_to(sensor_dropout.dropping_configs(2)[0], (b, 2))
+  steer = [
+    float(jnp.mean(jnp.square(agent.act_batch(s, obs, physical)[:, 0] - teacher[:, 0]))) for s in (mean, careful)
+  ]
+  assert steer[1] < 2 * steer[0] + 1e-3, steer
+  with pytest.raises(ValueError, match="accel_expectile"):
+    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, accel_expectile=1.0)
 
 
 def test_distillation_changes_the_policy_network_only(trained):
@@ -115,6 +146,8 @@ def test_bad_arguments_and_configs_raise():
     "distill_updates": dict(distill_updates=-1),
     "distill_batch_size": dict(distill_updates=10, distill_batch_size=10**6),
     "distill_lr": dict(distill_updates=10, distill_lr=float("nan")),
+    "distill_accel_expectile": dict(distill_updates=10, distill_accel_expectile=0.0),
+    "distill_teacher": dict(distill_updates=10, distill_teacher="first"),
   }
   for field, change in bad.items():
     with pytest.raises(ValueError, match=field):
@@ -122,6 +155,8 @@ def test_bad_arguments_and_configs_raise():
   no_dropout = dataclasses.replace(ok, agent=dataclasses.replace(ok.agent, dropout="none"))
   with pytest.raises(ValueError, match="distill_updates.*Sensor Dropout"):
     no_dropout.validate()
+  with pytest.raises(ValueError, match="distill_teacher.*eval_every"):
+    dataclasses.replace(ok, distill_teacher="best", eval_every=0).validate()
   with pytest.raises(ValueError, match="distill_updates.*asynchronous"):
     dataclasses.replace(ok, asynchronous=True).validate()
   with pytest.raises(ValueError, match="distill_updates.*two sensors"):  # one sensor: nothing to distil into
@@ -151,6 +186,29 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   assert lines[0].startswith("distilled in") and len(lines) == 1 + 3
   assert same(load_policy(after).train_state, distilled)
   assert run_folder.read_run(after)[0] == config
+  # distill_teacher="best": the best evaluation's train state, its actor distilled
+  best_dir = str(tmp_path / "best")
+  assert loop.run(dataclasses.replace(config, distill_teacher="best"), TRACK, best_dir) == 0
+  teacher, taught = load_policy(str(tmp_path / "plain"), which="best").train_state, load_policy(best_dir).train_state
+  assert same(teacher.params["critic"], taught.params["critic"]) and same(teacher.bn_state, taught.bn_state)
+  assert not same(teacher.params["actor"], taught.params["actor"])
+  after_best = str(tmp_path / "after-best")
+  distill_run.distill_run(
+    str(tmp_path / "plain"), after_best, 20, SHORT.distill_batch_size, SHORT.distill_lr, teacher="best"
+  )
+  assert same(load_policy(after_best).train_state, taught)
+  # here the best evaluation is the last one; one whose best.npz holds another train state
+  swapped = str(tmp_path / "swapped")
+  shutil.copytree(str(tmp_path / "plain"), swapped)
+  other = SHORT_AGENT.init(jax.random.PRNGKey(7))
+  best_path = os.path.join(swapped, checkpoint.BEST_FILENAME)
+  stacked = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], other)  # the one seed's
+  checkpoint.save(best_path, stacked, checkpoint.read_manifest(best_path)["meta"])
+  distill_run.distill_run(swapped, str(tmp_path / "swapped-d"), 20, 128, 3e-4, teacher="best")
+  taught = load_policy(str(tmp_path / "swapped-d")).train_state
+  assert same(taught.params["critic"], other.params["critic"]) and not same(
+    taught.params["critic"], plain.params["critic"]
+  )
   with pytest.raises(ValueError, match="exists"):
     distill_run.distill_run(str(tmp_path / "plain"), after, 20, 128, 3e-4)
   with pytest.raises(ValueError, match="not a training run"):

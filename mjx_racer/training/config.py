@@ -22,6 +22,9 @@ from mjx_racer.sim import spec
 from mjx_racer.sim.env_config import EnvConfig
 from mjx_racer.learn.agents import AgentConfig
 
+DISTILL_TEACHERS = ("last", "best")
+"""TrainConfig.distill_teacher's values."""
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -92,6 +95,16 @@ class TrainConfig:
   """Replay states per distillation step."""
   distill_lr: float = 3e-4
   """Adam's rate in the distillation steps."""
+  distill_teacher: str = "last"
+  """Which all-sensor policy the distillation teaches: "last" (the train state where training
+  stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
+  checkpoint then holds distilled). The training evaluations' starts are not the ones
+  `mjx-racer eval` draws, so picking by them leaves those held out."""
+  distill_accel_expectile: float = 0.5
+  """The expectile tau of the accelerator that the distillation fits (`mjx_racer.learn.distill`):
+  0.5 = the squared error; below it, a student whose sensors leave the teacher's accelerator
+  uncertain learns a lower one (it brakes where the teacher might), and one that sees what the
+  teacher sees still learns the teacher's. In (0, 1)."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -145,6 +158,21 @@ class TrainConfig:
       self.distill_batch_size,
     )
     _check(math.isfinite(self.distill_lr) and self.distill_lr > 0, "distill_lr", "a finite number > 0", self.distill_lr)
+    _check(
+      self.distill_teacher in DISTILL_TEACHERS, "distill_teacher", f"one of {DISTILL_TEACHERS}", self.distill_teacher
+    )
+    _check(
+      self.distill_teacher == "last" or self.eval_every > 0,
+      "distill_teacher",
+      '"last" when eval_every is 0 (no evaluation picks a best policy)',
+      self.distill_teacher,
+    )
+    _check(
+      0 < self.distill_accel_expectile < 1,
+      "distill_accel_expectile",
+      "a number in (0, 1)",
+      self.distill_accel_expectile,
+    )
     _check(
       distill_applies(self),
       "distill_updates",
@@ -398,6 +426,8 @@ _OMITTED_AT_DEFAULT = (
   "distill_updates",
   "distill_batch_size",
   "distill_lr",
+  "distill_teacher",
+  "distill_accel_expectile",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

@@ -278,13 +278,16 @@ class _HostSteps:
     )
 
   def distill(self, carry):
-    """The run's distillation (trainer.distill) of the final train state, with its progress and
-    the per-configuration action errors at its first and last tenth of steps on stderr."""
+    """The run's distillation (trainer.distill) of the final train state, or of each seed's best
+    evaluated one (config.distill_teacher), with its progress and the per-configuration action
+    errors at its first and last tenth of steps on stderr."""
     config, t = self.context.config, time.time()
+    if config.distill_teacher == "best":
+      carry = run_folder.with_best_train_state(self.context.trainer, config, carry, self.context.best.path)
     if jax.process_index() == 0:
       print(
-        f"\ndistilling the all-sensor policy into every sub-policy: {config.distill_updates} steps of "
-        f"{config.distill_batch_size} replay states ...",
+        f"\ndistilling the {config.distill_teacher} all-sensor policy into every sub-policy: "
+        f"{config.distill_updates} steps of {config.distill_batch_size} replay states ...",
         file=sys.stderr,
         flush=True,
       )

@@ -11,6 +11,7 @@ process calls these alike and only process 0 writes.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from typing import TYPE_CHECKING
@@ -126,6 +127,16 @@ def restore(trainer: Trainer, config, ckpt_path: str, meta: dict) -> tuple:
     raise ValueError(f"steps must be >= the {saved.get('env_steps')} env steps this run has done, got {config.steps}")
   tree, saved = checkpoint.load(ckpt_path, _template(trainer, config))
   return jax.device_put(tree, trainer.layout.shardings()), done, saved.get("logger")
+
+
+def with_best_train_state(trainer: Trainer, config, carry: Carry, best_path: str) -> Carry:
+  """carry with each seed's train state replaced by the one of its best training evaluation
+  (RUN/best.npz), placed as the carry's; ValueError when there is none yet."""
+  if not os.path.isfile(best_path):
+    raise ValueError(f"{best_path}: no best evaluation to distil from (the run has not evaluated yet)")
+  template = _template(trainer, config).train_state
+  tree, _ = checkpoint.load(best_path, template)
+  return dataclasses.replace(carry, train_state=jax.device_put(tree, trainer.layout.shardings().train_state))
 
 
 def save_checkpoint(ckpt_path: str, carry: Carry, meta: dict) -> None:
