@@ -304,7 +304,12 @@ def variant_of(name: str) -> str:
 def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
   """The validated TrainConfig of a run."""
   overrides = dict(
-    profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds_of(spec), stop_when_lapped=False
+    profile.train,
+    algo=spec.algo,
+    sensors=",".join(spec.sensors),
+    seeds=profile.seeds_of(spec),
+    stop_when_lapped=False,
+    stop_patience=0,
   )  # the training curves cover the whole budget
   overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
   if spec.variant == "sd-aux":

@@ -132,8 +132,15 @@ def test_a_config_json_written_by_465820a_still_loads_with_its_hash():
     record = json.load(f)
   config, track_json = config_lib.from_record(record)
   expected = presets.resolve(
-    "cpu-default", track="tiny", sensors="physical,laser", steps=8000, eval_every=4000, distill_updates=0
-  )  # the preset distils since; a record without the field means no distillation
+    "cpu-default",
+    track="tiny",
+    sensors="physical,laser",
+    steps=8000,
+    eval_every=4000,
+    distill_updates=0,
+    distill_teacher="last",
+    stop_patience=0,
+  )  # the preset distils and stops on patience since; a record without the fields means neither
   assert config == expected and (config.batch_size, config.gamma, config.n_step) == (16, 0.97, 3)
   assert track_json["name"] == "tiny" and record["preset"] == "cpu-default"
   assert config_lib.config_hash(config, track_json) == "fab13d4c937f85be"  # its hash at 465820a: it resumes

@@ -13,6 +13,7 @@ import pytest
 
 from mjx_racer.cli import train as train_cli
 from mjx_racer.evaluation import rollout
+from mjx_racer.evaluation.policy import load_policy
 from mjx_racer.training import acting, checkpoint, config as config_lib, evaluator, loop, presets, run_folder
 from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
@@ -108,8 +109,6 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
 
 
 def test_best_checkpoint_is_the_best_evaluation_and_reproduces_it(tmp_path, capsys):
-  from mjx_racer.evaluation.policy import load_policy
-
   run_dir, _ = _train(tmp_path, "best", record=config_lib.run_record(SHORT, TRACK, "smoke"))
   evals = [(float(r["eval_return"]), int(r["env_steps"])) for r in _rows(run_dir) if r["eval_return"] != ""]
   assert len(evals) == 2
@@ -152,6 +151,49 @@ def test_stop_when_lapped_ends_the_run_at_the_first_evaluation_where_every_episo
   assert int(rows[-1]["env_steps"]) == 3_200 and rows[-1]["eval_return"] != ""
   assert "stopping at 3,200 env steps" in capsys.readouterr().err
   assert checkpoint.read_manifest(os.path.join(run_dir, "checkpoint.npz"))["meta"]["env_steps"] == 3_200
+
+
+@pytest.mark.slow
+def test_stop_patience_ends_the_run_when_no_evaluation_beats_the_best_and_distils_it(tmp_path, monkeypatch, capsys):
+  """The real loop and trainer; the evaluations (set) lap and their returns fall from the first on,
+  so with a patience of 2 the run stops at the third of four evaluations and distils the first's
+  policy."""
+  config = dataclasses.replace(
+    SHORT, steps=6_400, stop_patience=2, distill_updates=5, distill_batch_size=16, distill_teacher="best"
+  )
+  real = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  calls = []
+
+  def evaluate(state):
+    result = dict(real.evaluate(state))
+    calls.append(len(calls))
+    result["eval_return"] = jnp.full_like(result["eval_return"], 100.0 - len(calls))
+    result["eval_laps"] = jnp.full_like(result["eval_return"], 0.5)  # some episodes lapped
+    result["eval_lapped"] = jnp.zeros_like(result["eval_lapped"])
+    return result
+
+  monkeypatch.setattr(trainer_lib, "make_trainer", lambda *a, **k: dataclasses.replace(real, evaluate=evaluate))
+  run_dir, status = _train(tmp_path, "patience", config)
+  err = capsys.readouterr().err
+  assert status == 0 and len(calls) == 3
+  assert "stopping at 4,800 env steps" in err and "stop_patience" in err and "distilling the best" in err
+  assert checkpoint.read_manifest(os.path.join(run_dir, "checkpoint.npz"))["meta"]["env_steps"] == 4_800
+  best = checkpoint.read_manifest(os.path.join(run_dir, "best.npz"))["meta"]["best"][0]
+  assert best["env_steps"] == 1_600
+  taught, teacher = load_policy(run_dir).train_state, load_policy(run_dir, which="best").train_state
+  leaves = lambda tree: jax.tree_util.tree_leaves(tree)
+  assert all(np.array_equal(a, b) for a, b in zip(leaves(taught.params["critic"]), leaves(teacher.params["critic"])))
+
+
+def test_evaluations_since_best_counts_from_the_youngest_seed(tmp_path):
+  meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
+  keeper = run_folder.BestKeeper(str(tmp_path), meta, 2, resume=False)
+  assert keeper.evaluations_since_best(100, 100) == 0  # nothing evaluated yet
+  result = lambda a, b, laps: {"eval_return": np.array([a, b]), "eval_laps": np.array(laps)}
+  keeper.add(result(5.0, 1.0, [1.0, 0.0]), {"w": np.zeros((2, 1))}, 100)
+  assert keeper.evaluations_since_best(400, 100) == 0  # seed 1 has not lapped yet
+  keeper.add(result(4.0, 3.0, [1.0, 0.5]), {"w": np.ones((2, 1))}, 200)  # seed 1 laps at 200
+  assert keeper.evaluations_since_best(400, 100) == 2
 
 
 def test_best_keeper_merges_seeds_and_survives_resume(tmp_path):
@@ -331,6 +373,8 @@ def test_episode_means_average_lap_time_over_the_lapping_episodes_only():
     (dict(simultaneous_updates=1), "simultaneous_updates"),
     (dict(stop_when_lapped=1), "stop_when_lapped"),
     (dict(stop_when_lapped=True, eval_every=0), "stop_when_lapped"),
+    (dict(stop_patience=-1), "stop_patience"),
+    (dict(stop_patience=2, eval_every=0), "stop_patience"),
     (dict(algo="naf", simultaneous_updates=True), "simultaneous_updates"),
   ],
 )

@@ -58,6 +58,11 @@ class TrainConfig:
   """Beyond the paper: stop the run (with a checkpoint, exit status 0) at the first evaluation in
   which every episode of every seed drove a full lap, so that its last checkpoint is a policy that
   laps; False = always train `steps` env steps."""
+  stop_patience: int = 0
+  """Beyond the paper: once every seed's best evaluation (best.npz) has driven a lap, stop the run
+  (as stop_when_lapped does) at the first evaluation that leaves none of them younger than
+  `stop_patience` evaluations: past its peak, training only costs time where the run keeps its
+  best policy (distill_teacher="best"). 0 = off."""
   agent: AgentConfig = AgentConfig(algo="ddpg", dropout="sensor")
   """Network and loss hyper-parameters of the agent."""
   num_envs: int = 16
@@ -310,6 +315,12 @@ class TrainConfig:
     _check(isinstance(self.asynchronous, bool), "asynchronous", "True or False", self.asynchronous)
     _check(isinstance(self.stop_when_lapped, bool), "stop_when_lapped", "True or False", self.stop_when_lapped)
     _check(
+      _is_int(self.stop_patience) and self.stop_patience >= 0 and (self.stop_patience == 0 or self.eval_every > 0),
+      "stop_patience",
+      "an int >= 0, and 0 when eval_every is 0 (it counts evaluations)",
+      self.stop_patience,
+    )
+    _check(
       not self.stop_when_lapped or self.eval_every > 0,
       "stop_when_lapped",
       "False when eval_every is 0 (it stops at an evaluation)",
@@ -410,6 +421,7 @@ _OMITTED_AT_DEFAULT = (
   "brake_anneal",
   "eval_episodes",
   "stop_when_lapped",
+  "stop_patience",
   "start_history",
   "agent.lr_decay_updates",
   "agent.simultaneous_updates",

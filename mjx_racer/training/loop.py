@@ -196,7 +196,7 @@ def _loop(context: LoopContext, carry, start: int, saved: str) -> int:
     for c in range(start, host.total):
       carry, summary = trainer.chunk(carry, np.int32(c))
       stop = host.after_chunk(c, jax.device_get(summary), lambda: carry.train_state)
-      if trainer.distill is not None and (stop == "lapped" or c + 1 == host.total):
+      if trainer.distill is not None and (stop in ("lapped", "patience") or c + 1 == host.total):
         carry = host.distill(carry)
       if host.checkpoint_due(c, stop):
         host.save(c, carry)
@@ -235,18 +235,21 @@ class _HostSteps:
 
   def after_chunk(self, c: int, summary: dict, train_state: Callable) -> str | None:
     """Checks, logs and evaluates chunk c (train_state() = the state to evaluate). Returns None to go
-    on, or why to stop now: "interrupted" (SIGINT) or "lapped" (stop_when_lapped)."""
+    on, or why to stop now: "interrupted" (SIGINT), "lapped" (stop_when_lapped) or "patience"
+    (stop_patience)."""
     config, logger = self.context.config, self.context.logger
     before, after, last = c * self.per_chunk, (c + 1) * self.per_chunk, c + 1 == self.total
     _check_finite(summary, before, after, self.saved)
     logger.add_chunk(summary)
-    lapped = False
+    lapped = waited = False
     if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
       state = train_state()
       result = jax.device_get(self.context.trainer.evaluate(state))
       lapped = bool(np.all(result.pop("eval_lapped") >= 1.0)) and config.stop_when_lapped and not last
       logger.add_eval(result)
       self.context.best.add(result, state, after)
+      patient = config.stop_patience and not last and not lapped
+      waited = patient and self.context.best.evaluations_since_best(after, config.eval_every) >= config.stop_patience
     if config_lib.crossed(config.log_every, before, after) or last or lapped:
       logger.write_rows(after)
     now = time.time()
@@ -268,7 +271,14 @@ class _HostSteps:
         file=sys.stderr,
         flush=True,
       )
-    return "lapped" if lapped else None
+    if waited and jax.process_index() == 0:
+      print(
+        f"\nstopping at {after:,} env steps: no seed's evaluation has beaten its best for "
+        f"{config.stop_patience} evaluations (stop_patience)",
+        file=sys.stderr,
+        flush=True,
+      )
+    return "lapped" if lapped else "patience" if waited else None
 
   def checkpoint_due(self, c: int, stop: str | None) -> bool:
     """A checkpoint after chunk c: at checkpoint_every, at the end, and before stopping."""

@@ -76,7 +76,9 @@ CPU_DEFAULT = TrainConfig(
   brake_prob=0.1,
   brake_anneal=True,
   stop_when_lapped=True,
+  stop_patience=2,
   distill_updates=2000,
+  distill_teacher="best",
 )
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
@@ -90,9 +92,11 @@ CPU_DEFAULT = TrainConfig(
   and Bellman targets that normalise next states with their own batch statistics.
 - Evaluation: 8 deterministic episodes (the track's start and 7 random starts, speed 0) every
   16k env steps; best.npz keeps the one with the most laps; the run stops at the first
-  evaluation in which every episode of every seed laps (stop_when_lapped).
-- Distillation: at the end, 2,000 steps of 128 replay states teach every sub-policy the actions
-  of the final all-sensor policy (distill_updates; off where config.distill_applies does not hold)."""
+  evaluation in which every episode of every seed laps (stop_when_lapped), or once every seed's
+  best has lapped and two evaluations have not beaten it (stop_patience).
+- Distillation: at the end, each seed's best-evaluated all-sensor policy (best.npz) teaches every
+  sub-policy its actions in 2,000 steps of 128 replay states, and the last checkpoint holds the
+  result (distill_updates, distill_teacher; off where config.distill_applies does not hold)."""
 
 CPU_NAF = dataclasses.replace(
   CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
@@ -151,6 +155,10 @@ def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
   config = dataclasses.replace(config, agent=agent, **train_over)
   if "distill_updates" not in train_over and not distill_applies(config):  # a preset's, where it cannot apply
     config = dataclasses.replace(config, distill_updates=0)
+  if "stop_patience" not in train_over and (config.eval_every == 0 or not config.stop_when_lapped):
+    config = dataclasses.replace(config, stop_patience=0)  # asked to train its whole budget, or no evaluations
+  if "distill_teacher" not in train_over and config.eval_every == 0:  # no evaluation picks a best policy
+    config = dataclasses.replace(config, distill_teacher="last")
   return config.validate()
 
 

@@ -207,6 +207,14 @@ class BestKeeper:
       self.best[k] = dict(env_steps=int(env_steps), **{n: float(np.asarray(v)[k]) for n, v in result.items()})
     _write(self.path, self.tree, dict(self.meta, best=self.best), "best checkpoint")
 
+  def evaluations_since_best(self, env_steps: int, eval_every: int) -> int:
+    """How many evaluations ago, at env_steps, the youngest of the seeds' bests was made; 0 while a
+    seed's best has not driven a lap (stop_patience waits for a policy that laps)."""
+    return min(
+      (env_steps - b["env_steps"]) // eval_every if b is not None and b.get("eval_laps", 0) > 0 else 0
+      for b in self.best
+    )
+
   def summary(self) -> list:
     """One line per evaluated seed: its best evaluation and where it is kept."""
     return [
