@@ -1,11 +1,13 @@
 """Distil a finished run's last checkpoint into a new run folder, as `--distill-updates` would have.
 
-    python -m experiments.distill_run runs/NAME runs/NAME-distilled [--updates 2000] [--batch-size 128] [--lr 3e-4] [--accel-expectile 0.5] [--teacher last|best]
+    python -m experiments.distill_run runs/NAME runs/NAME-distilled [--updates 2000] [--batch-size 128] [--lr 3e-4]
+        [--teacher last|best]
 
-Loads RUN/checkpoint.npz (every seed's train state and replay ring), runs the distillation of
-`mjx_racer.learn.distill` on it through the same jitted step as the end of a training run with
-`--distill-updates UPDATES --distill-batch-size B --distill-lr LR --distill-accel-expectile TAU --distill-teacher T` (keys split from each seed's
-carry, so on one machine the result equals that run's), and writes OUT with that configuration
+Loads RUN/checkpoint.npz (every seed's train state and replay ring; with `--teacher best`, each
+seed's train state from RUN/best.npz instead), runs the distillation of `mjx_racer.learn.distill`
+on it through the same jitted step as the end of a training run with `--distill-updates UPDATES
+--distill-batch-size B --distill-lr LR --distill-teacher T` (keys split from each seed's carry,
+so on one machine the result equals that run's), and writes OUT with that configuration
 recorded, the distilled checkpoint and the run's best.npz and metrics.csv. So the distillation
 of an already trained run can be measured against the run itself:
 `mjx-racer eval OUT --checkpoint last --failures all-subsets` beside `mjx-racer eval RUN ...`.
@@ -30,15 +32,7 @@ from mjx_racer.training import checkpoint, config as config_lib, loop, run_folde
 from mjx_racer.training import trainer as trainer_lib  # noqa: E402
 
 
-def distill_run(
-  run_dir: str,
-  out_dir: str,
-  updates: int,
-  batch_size: int,
-  lr: float,
-  accel_expectile: float = 0.5,
-  teacher: str = "last",
-) -> list:
+def distill_run(run_dir: str, out_dir: str, updates: int, batch_size: int, lr: float, teacher: str = "last") -> list:
   """Writes out_dir (see the module docstring); returns the distillation's report lines.
   ValueError for a folder that is not a finished run, an existing out_dir or a bad setting."""
   config, track_json, preset = run_folder.read_run(run_dir)
@@ -48,11 +42,7 @@ def distill_run(
   if os.path.exists(out_dir):
     raise ValueError(f"{out_dir} exists; give a new folder")
   distilled = dataclasses.replace(
-    config,
-    distill_updates=updates,
-    distill_batch_size=batch_size,
-    distill_lr=lr,
-    distill_accel_expectile=accel_expectile,
+    config, distill_updates=updates, distill_batch_size=batch_size, distill_lr=lr, distill_teacher=teacher
   ).validate()
   trainer = trainer_lib.make_trainer(distilled, json.dumps(track_json, sort_keys=True))
   carry, _, _ = run_folder.restore(trainer, config, ckpt, run_folder.checkpoint_meta(config, track_json))
@@ -87,14 +77,11 @@ def main(argv=None) -> int:
   parser.add_argument("--batch-size", type=int, default=128, help="replay states per step (--distill-batch-size)")
   parser.add_argument("--lr", type=float, default=3e-4, help="Adam's rate (--distill-lr)")
   parser.add_argument(
-    "--accel-expectile", type=float, default=0.5, help="the accelerator's expectile (--distill-accel-expectile)"
-  )
-  parser.add_argument(
     "--teacher", choices=config_lib.DISTILL_TEACHERS, default="last", help="which policy teaches (--distill-teacher)"
   )
   args = parser.parse_args(argv)
   try:
-    lines = distill_run(args.run, args.out, args.updates, args.batch_size, args.lr, args.accel_expectile, args.teacher)
+    lines = distill_run(args.run, args.out, args.updates, args.batch_size, args.lr, args.teacher)
   except ValueError as e:
     print(f"distill_run: error: {e}", file=sys.stderr)
     return 2

@@ -70,35 +70,6 @@ def test_distillation_teaches_every_sub_policy_the_all_sensor_actions(trained):
   assert loss.shape == (300, 3) and np.all(np.nanmean(loss[-30:], 0) < np.nanmean(loss[:30], 0))
 
 
-def test_a_low_accelerator_expectile_teaches_students_to_accelerate_less(trained):
-  agent, state, buffer = trained
-  obs = _test_states(buffer)
-  b = obs["physical"].shape[0]
-  teacher = agent.act_batch(state, obs, sensor_dropout.all_on(b, 2))
-
-  def distilled(tau):
-    step = jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3, accel_expectile=tau))
-    return step(state, buffer, jax.random.PRNGKey(1))[0]
-
-  mean, careful = distilled(0.5), distilled(0.1)
-  gaps = []  # (configuration, fit): the mean accelerator above the teacher's
-  for row in sensor_dropout.dropping_configs(2):
-    mask = jnp.broadcast_to(row, (b, 2))
-    gaps.append([float(jnp.mean(agent.act_batch(s, obs, mask)[:, 1] - teacher[:, 1])) for s in (mean, careful)])
-  gaps = np.array(gaps)
-  # Physical alone cannot see the track: it learns to accelerate less (here by 0.027), and so,
-  # by less, do the others.
-  assert gaps[0, 1] < gaps[0, 0] - 0.015 and np.all(gaps[:, 1] < gaps[:, 0]), gaps
-  # The steering term is the squared error in both.
-  physical = jnp.broadcast_to(sensor_dropout.dropping_configs(2)[0], (b, 2))
-  steer = [
-    float(jnp.mean(jnp.square(agent.act_batch(s, obs, physical)[:, 0] - teacher[:, 0]))) for s in (mean, careful)
-  ]
-  assert steer[1] < 2 * steer[0] + 1e-3, steer
-  with pytest.raises(ValueError, match="accel_expectile"):
-    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, accel_expectile=1.0)
-
-
 def test_distillation_changes_the_policy_network_only(trained):
   agent, state, buffer = trained
   after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 5, 32, 1e-3))(state, buffer, jax.random.PRNGKey(2))
@@ -146,7 +117,6 @@ def test_bad_arguments_and_configs_raise():
     "distill_updates": dict(distill_updates=-1),
     "distill_batch_size": dict(distill_updates=10, distill_batch_size=10**6),
     "distill_lr": dict(distill_updates=10, distill_lr=float("nan")),
-    "distill_accel_expectile": dict(distill_updates=10, distill_accel_expectile=0.0),
     "distill_teacher": dict(distill_updates=10, distill_teacher="first"),
   }
   for field, change in bad.items():

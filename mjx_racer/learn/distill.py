@@ -7,11 +7,7 @@ configuration c_i ~ P per sample, to reproduce those actions:
     L = mean_i || mu_{c_i}(s_i) - stopgrad(mu_teacher(s_i)) ||^2
 
 in eval mode (the running batch-norm statistics the deployed policy uses), with Adam on the
-policy network's parameters only. With `accel_expectile` tau below 0.5 the accelerator's term is
-asymmetric, 2 |tau - 1[a_student > a_teacher]| (a_student - a_teacher)^2 (expectile regression):
-where the sensors a sub-policy has left do not tell which of several teacher actions applies
-(the physical state alone does not show the next corner), it learns a low expectile of them, the
-more careful one, instead of their mean; where they do, every expectile is the teacher's action. This is the paper's auxiliary loss (section 4) with the
+policy network's parameters only. This is the paper's auxiliary loss (section 4) with the
 full-sensor policy as its fixed target and a supervised objective alone, so each sub-policy
 learns to act as the teacher does from the sensors it has left. The ring holds the states that
 every configuration's episodes visited while acting (one configuration per episode), so the
@@ -31,20 +27,15 @@ from mjx_racer.learn.agents import common
 from mjx_racer.types import PRNGKey
 
 
-def make_distill(
-  agent: common.Agent, probs, updates: int, batch_size: int, lr: float, accel_expectile: float = 0.5
-) -> Callable:
+def make_distill(agent: common.Agent, probs, updates: int, batch_size: int, lr: float) -> Callable:
   """distill(train_state, buffer, key) -> (train_state, loss (updates, N)): `updates` Adam steps
   of `batch_size` replay states each at rate `lr`, one configuration per state drawn from `probs`
-  (N,), the accelerator fitted at expectile `accel_expectile` (0.5: the squared error). `loss[u, j]`
-  is the mean squared action error of configuration j in update u (NaN where none was drawn).
-  The teacher is the all-sensor policy of train_state as it comes in. Only the policy network's
-  parameters change; targets, batch-norm statistics, the critic and the optimiser state of
-  training are left as they are."""
+  (N,). `loss[u, j]` is the mean squared action error of configuration j in update u (NaN where
+  none was drawn). The teacher is the all-sensor policy of train_state as it comes in. Only the
+  policy network's parameters change; targets, batch-norm statistics, the critic and the
+  optimiser state of training are left as they are."""
   if updates < 1 or batch_size < 1 or not lr > 0:
     raise ValueError(f"updates and batch_size must be >= 1 and lr > 0, got {updates}, {batch_size}, {lr}")
-  if not 0 < accel_expectile < 1:
-    raise ValueError(f"accel_expectile must be in (0, 1), got {accel_expectile}")
   name, num_sensors = agent.policy_net, len(agent.sensors)
   configs = sensor_dropout.dropping_configs(num_sensors)
   probs = jnp.asarray(probs)
@@ -54,12 +45,8 @@ def make_distill(
       return agent.act_batch(dataclasses.replace(train_state, params={**train_state.params, name: params}), obs, mask)
 
     def loss_fn(params, obs, mask, target):
-      diff = act(params, obs, mask) - target  # (B, 2): steer, accel
-      sq = jnp.sum(jnp.square(diff), axis=-1)  # (B,)
-      if accel_expectile == 0.5:
-        return jnp.mean(sq), sq
-      weight = 2.0 * jnp.where(diff[:, 1] > 0, 1.0 - accel_expectile, accel_expectile)
-      return jnp.mean(jnp.square(diff[:, 0]) + weight * jnp.square(diff[:, 1])), sq
+      sq = jnp.sum(jnp.square(act(params, obs, mask) - target), axis=-1)  # (B,)
+      return jnp.mean(sq), sq
 
     def distill_step(carry, key):
       params, opt = carry

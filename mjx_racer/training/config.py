@@ -105,11 +105,6 @@ class TrainConfig:
   stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
   checkpoint then holds distilled). The training evaluations' starts are not the ones
   `mjx-racer eval` draws, so picking by them leaves those held out."""
-  distill_accel_expectile: float = 0.5
-  """The expectile tau of the accelerator that the distillation fits (`mjx_racer.learn.distill`):
-  0.5 = the squared error; below it, a student whose sensors leave the teacher's accelerator
-  uncertain learns a lower one (it brakes where the teacher might), and one that sees what the
-  teacher sees still learns the teacher's. In (0, 1)."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -171,12 +166,6 @@ class TrainConfig:
       "distill_teacher",
       '"last" when eval_every is 0 (no evaluation picks a best policy)',
       self.distill_teacher,
-    )
-    _check(
-      0 < self.distill_accel_expectile < 1,
-      "distill_accel_expectile",
-      "a number in (0, 1)",
-      self.distill_accel_expectile,
     )
     _check(
       distill_applies(self),
@@ -439,7 +428,6 @@ _OMITTED_AT_DEFAULT = (
   "distill_batch_size",
   "distill_lr",
   "distill_teacher",
-  "distill_accel_expectile",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

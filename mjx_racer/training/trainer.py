@@ -116,12 +116,7 @@ def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent) -> Callab
   """carry -> (carry, loss (U, N)) of one seed: its train state distilled on its own replay ring
   (distill.make_distill), with a key split from the carry's."""
   distill = distill_lib.make_distill(
-    agent,
-    config_lib.dropout_probs(config),
-    config.distill_updates,
-    config.distill_batch_size,
-    config.distill_lr,
-    config.distill_accel_expectile,
+    agent, config_lib.dropout_probs(config), config.distill_updates, config.distill_batch_size, config.distill_lr
   )
 
   def distill_seed(carry: Carry):
