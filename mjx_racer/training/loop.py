@@ -248,8 +248,9 @@ class _HostSteps:
       lapped = bool(np.all(result.pop("eval_lapped") >= 1.0)) and config.stop_when_lapped and not last
       logger.add_eval(result)
       self.context.best.add(result, state, after)
-      patient = config.stop_patience and not last and not lapped
-      waited = patient and self.context.best.evaluations_since_best(after, config.eval_every) >= config.stop_patience
+      if config.stop_patience:  # process 0's best.npz decides (the others keep no bests)
+        since = self.context.best.evaluations_since_best(after, config.eval_every)
+        waited = distributed.any_process(since >= config.stop_patience) and not last and not lapped
     if config_lib.crossed(config.log_every, before, after) or last or lapped:
       logger.write_rows(after)
     now = time.time()

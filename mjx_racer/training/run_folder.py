@@ -131,7 +131,8 @@ def restore(trainer: Trainer, config, ckpt_path: str, meta: dict) -> tuple:
 
 def with_best_train_state(trainer: Trainer, config, carry: Carry, best_path: str) -> Carry:
   """carry with each seed's train state replaced by the one of its best training evaluation
-  (RUN/best.npz), placed as the carry's; ValueError when there is none yet."""
+  (RUN/best.npz, which process 0 writes and every process reads), placed as the carry's;
+  ValueError when there is none yet."""
   if not os.path.isfile(best_path):
     raise ValueError(f"{best_path}: no best evaluation to distil from (the run has not evaluated yet)")
   template = _template(trainer, config).train_state
