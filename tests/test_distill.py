@@ -194,7 +194,8 @@ def test_the_presets_distil_only_where_it_applies():
   no_eval = presets.resolve("cpu-default", eval_every=0, stop_when_lapped=False)
   assert no_eval.distill_updates == 2000 and no_eval.distill_teacher == "last"  # nothing picks a best one
   assert presets.resolve("cpu-default").stop_patience == 2 and no_eval.stop_patience == 0
-  assert presets.resolve("cpu-naf", stop_when_lapped=False).stop_patience == 0  # the whole budget
-  assert presets.resolve("cpu-naf", stop_when_lapped=False, stop_patience=3).stop_patience == 3
+  assert presets.resolve("cpu-default", stop_when_lapped=False).stop_patience == 0  # the whole budget
+  assert presets.resolve("cpu-default", stop_when_lapped=False, stop_patience=3).stop_patience == 3
+  assert presets.resolve("cpu-naf").stop_patience == 0 and presets.resolve("cpu-naf").distill_teacher == "best"
   with pytest.raises(ValueError, match="distill_updates"):
     presets.resolve("cpu-default", dropout="none", distill_updates=100)  # asked for: an error, not ignored

@@ -99,10 +99,15 @@ CPU_DEFAULT = TrainConfig(
   result (distill_updates, distill_teacher; off where config.distill_applies does not hold)."""
 
 CPU_NAF = dataclasses.replace(
-  CPU_DEFAULT, agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3), ou_mean_accel=0.3
+  CPU_DEFAULT,
+  agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3),
+  ou_mean_accel=0.3,
+  stop_patience=0,
 )
 """NAF + Sensor Dropout, otherwise cpu-default. NAF's mu learns only through the advantage term, so it
-gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator)."""
+gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator). It
+does not stop on patience: its evaluations can fall for many evaluations and then rise above their
+best (docs/sensor-dropout.md)."""
 
 PAPER = TrainConfig(
   track="training",
