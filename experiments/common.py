@@ -304,13 +304,8 @@ def variant_of(name: str) -> str:
 def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
   """The validated TrainConfig of a run."""
   overrides = dict(
-    profile.train,
-    algo=spec.algo,
-    sensors=",".join(spec.sensors),
-    seeds=profile.seeds_of(spec),
-    stop_when_lapped=False,
-    stop_patience=0,
-  )  # the training curves cover the whole budget
+    profile.train, algo=spec.algo, sensors=",".join(spec.sensors), seeds=profile.seeds_of(spec), stop_when_lapped=False
+  )  # the training curves cover the whole budget (presets.resolve turns the preset's patience off too)
   overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
   if spec.variant == "sd-aux":
     overrides["aux_weight"] = profile.aux_weight

@@ -137,7 +137,7 @@ def test_bad_arguments_and_configs_raise():
   assert "distill_updates" not in config_lib.to_dict(SHORT)  # earlier runs' records stay valid
 
 
-def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, capsys):
+def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, capsys, monkeypatch):
   config = dataclasses.replace(SHORT, distill_updates=20)
   runs = {}
   for name, c in (("plain", SHORT), ("distilled", config)):
@@ -156,18 +156,28 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   assert lines[0].startswith("distilled in") and len(lines) == 1 + 3
   assert same(load_policy(after).train_state, distilled)
   assert run_folder.read_run(after)[0] == config
-  # distill_teacher="best": the best evaluation's train state, its actor distilled
+  # distill_teacher="best": the best evaluation's train state, its actor distilled. The
+  # evaluations' returns are set to fall, so the best is the first (1,600 env steps), not the last.
+  best_config = dataclasses.replace(config, distill_teacher="best")
+  real = trainer_lib.make_trainer(best_config, json.dumps(TRACK, sort_keys=True))
+  calls = []
+
+  def evaluate(state):
+    calls.append(len(calls))
+    result = dict(real.evaluate(state))
+    return dict(result, eval_return=jnp.full_like(result["eval_return"], 100.0 - len(calls)))
+
   best_dir = str(tmp_path / "best")
-  assert loop.run(dataclasses.replace(config, distill_teacher="best"), TRACK, best_dir) == 0
-  teacher, taught = load_policy(str(tmp_path / "plain"), which="best").train_state, load_policy(best_dir).train_state
+  monkeypatch.setattr(trainer_lib, "make_trainer", lambda *a, **k: dataclasses.replace(real, evaluate=evaluate))
+  assert loop.run(best_config, TRACK, best_dir) == 0 and len(calls) == 2
+  assert "distilling the best" in capsys.readouterr().err
+  teacher, taught = load_policy(best_dir, which="best"), load_policy(best_dir).train_state
+  assert teacher.evaluation["env_steps"] == 1_600
+  teacher = teacher.train_state
   assert same(teacher.params["critic"], taught.params["critic"]) and same(teacher.bn_state, taught.bn_state)
+  assert not same(taught.params["critic"], plain.params["critic"])  # not the state where training stopped
   assert not same(teacher.params["actor"], taught.params["actor"])
-  after_best = str(tmp_path / "after-best")
-  distill_run.distill_run(
-    str(tmp_path / "plain"), after_best, 20, SHORT.distill_batch_size, SHORT.distill_lr, teacher="best"
-  )
-  assert same(load_policy(after_best).train_state, taught)
-  # here the best evaluation is the last one; one whose best.npz holds another train state
+  # distill_run --teacher best: a best.npz that holds another train state is the one distilled
   swapped = str(tmp_path / "swapped")
   shutil.copytree(str(tmp_path / "plain"), swapped)
   other = SHORT_AGENT.init(jax.random.PRNGKey(7))
