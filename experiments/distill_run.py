@@ -1,12 +1,13 @@
 """Distil a finished run's last checkpoint into a new run folder, as `--distill-updates` would have.
 
     python -m experiments.distill_run runs/NAME runs/NAME-distilled [--updates 2000] [--batch-size 128] [--lr 3e-4]
-        [--teacher last|best]
+        [--teacher last|best] [--rounds R] [--collect-steps S]
 
 Loads RUN/checkpoint.npz (every seed's train state and replay ring; with `--teacher best`, each
 seed's train state from RUN/best.npz instead), runs the distillation of `mjx_racer.learn.distill`
 on it through the same jitted step as the end of a training run with `--distill-updates UPDATES
---distill-batch-size B --distill-lr LR --distill-teacher T` (keys split from each seed's carry,
+--distill-batch-size B --distill-lr LR --distill-teacher T --distill-rounds R
+--distill-collect-steps S` (keys split from each seed's carry,
 so on one machine the result equals that run's), and writes OUT with that configuration
 recorded, the distilled checkpoint and the run's best.npz and metrics.csv. So the distillation
 of an already trained run can be measured against the run itself:
@@ -32,7 +33,16 @@ from mjx_racer.training import checkpoint, config as config_lib, loop, run_folde
 from mjx_racer.training import trainer as trainer_lib  # noqa: E402
 
 
-def distill_run(run_dir: str, out_dir: str, updates: int, batch_size: int, lr: float, teacher: str = "last") -> list:
+def distill_run(
+  run_dir: str,
+  out_dir: str,
+  updates: int,
+  batch_size: int,
+  lr: float,
+  teacher: str = "last",
+  rounds: int = 1,
+  collect_steps: int = 1000,
+) -> list:
   """Writes out_dir (see the module docstring); returns the distillation's report lines.
   ValueError for a folder that is not a finished run, an existing out_dir or a bad setting."""
   config, track_json, preset = run_folder.read_run(run_dir)
@@ -42,14 +52,22 @@ def distill_run(run_dir: str, out_dir: str, updates: int, batch_size: int, lr: f
   if os.path.exists(out_dir):
     raise ValueError(f"{out_dir} exists; give a new folder")
   distilled = dataclasses.replace(
-    config, distill_updates=updates, distill_batch_size=batch_size, distill_lr=lr, distill_teacher=teacher
+    config,
+    distill_updates=updates,
+    distill_batch_size=batch_size,
+    distill_lr=lr,
+    distill_teacher=teacher,
+    distill_rounds=rounds,
+    distill_collect_steps=collect_steps,
   ).validate()
   trainer = trainer_lib.make_trainer(distilled, json.dumps(track_json, sort_keys=True))
   carry, _, _ = run_folder.restore(trainer, config, ckpt, run_folder.checkpoint_meta(config, track_json))
   if teacher == "best":
     carry = run_folder.with_best_train_state(trainer, config, carry, os.path.join(run_dir, checkpoint.BEST_FILENAME))
   print(
-    f"distilling {run_dir}: {updates} steps of {batch_size} replay states per seed ...", file=sys.stderr, flush=True
+    f"distilling {run_dir}: {updates} steps of {batch_size} replay states per seed in {rounds} round(s) ...",
+    file=sys.stderr,
+    flush=True,
   )
   t = time.time()
   carry, loss = trainer.distill(carry)
@@ -79,9 +97,15 @@ def main(argv=None) -> int:
   parser.add_argument(
     "--teacher", choices=config_lib.DISTILL_TEACHERS, default="last", help="which policy teaches (--distill-teacher)"
   )
+  parser.add_argument("--rounds", type=int, default=1, help="rounds (--distill-rounds)")
+  parser.add_argument(
+    "--collect-steps", type=int, default=1000, help="steps the students drive before a round (--distill-collect-steps)"
+  )
   args = parser.parse_args(argv)
   try:
-    lines = distill_run(args.run, args.out, args.updates, args.batch_size, args.lr, args.teacher)
+    lines = distill_run(
+      args.run, args.out, args.updates, args.batch_size, args.lr, args.teacher, args.rounds, args.collect_steps
+    )
   except ValueError as e:
     print(f"distill_run: error: {e}", file=sys.stderr)
     return 2

@@ -16,7 +16,8 @@ import pytest
 from mjx_racer.learn import agents, distill, replay, sensor_dropout
 from mjx_racer.sim.track import load_track
 from mjx_racer.evaluation.policy import load_policy
-from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder
+from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder, step
+from mjx_racer.training.sharding import over_seeds
 from mjx_racer.training import trainer as trainer_lib
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -52,6 +53,14 @@ def _errors(agent, state, obs, teacher_state):
       for row in rows
     ]
   )
+
+
+def _replay_count(run_dir: str) -> int:
+  """Seed 0's replay inserts in RUN/checkpoint.npz."""
+  path = os.path.join(run_dir, checkpoint.FILENAME)
+  paths = checkpoint.read_manifest(path)["paths"]
+  with np.load(path) as data:
+    return int(data[f"leaf_{paths.index('.buffer.count'):05d}"][0])
 
 
 def _test_states(buffer):
@@ -118,6 +127,8 @@ def test_bad_arguments_and_configs_raise():
     "distill_batch_size": dict(distill_updates=10, distill_batch_size=10**6),
     "distill_lr": dict(distill_updates=10, distill_lr=float("nan")),
     "distill_teacher": dict(distill_updates=10, distill_teacher="first"),
+    "distill_rounds": dict(distill_updates=10, distill_rounds=3),  # 10 steps do not split into 3 rounds
+    "distill_collect_steps": dict(distill_updates=10, distill_rounds=2, distill_collect_steps=0),
   }
   for field, change in bad.items():
     with pytest.raises(ValueError, match=field):
@@ -135,6 +146,35 @@ def test_bad_arguments_and_configs_raise():
     ok, distill_lr=1e-3
   )
   assert "distill_updates" not in config_lib.to_dict(SHORT)  # earlier runs' records stay valid
+  assert "distill_rounds" not in config_lib.to_dict(ok)
+  two = dataclasses.replace(ok, distill_rounds=2, distill_collect_steps=7)
+  assert config_lib.from_dict(config_lib.to_dict(two)) == two
+
+
+def test_a_collection_stores_the_steps_the_sub_policies_drive():
+  """step.make_collect: fresh episodes, each under a configuration of P, driven by the policy (no
+  noise here) and stored in the ring; the train state is left as it is."""
+  config = dataclasses.replace(SHORT, noise_end=0.0, brake_prob=0.0)
+  trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  collect = jax.jit(over_seeds(step.make_collect(config, trainer.agent, trainer.env, trainer.layout, 20), 1))
+  start = trainer.init(np.asarray(jax.random.split(jax.random.PRNGKey(3), 1)))
+  start = dataclasses.replace(start, episodes=start.episodes + 5)  # a count the collection adds to
+  one = lambda c: jax.tree_util.tree_map(lambda x: np.asarray(x[0]), c)
+  before, after = one(start), one(collect(start))
+  assert after.buffer.count == before.buffer.count + 20
+  assert all(
+    np.array_equal(x, y) for x, y in zip(*map(jax.tree_util.tree_leaves, (before.train_state, after.train_state)))
+  )
+  slot = int(before.buffer.insert_pos)
+  assert after.buffer.is_first[slot].all()  # every env started a new episode
+  rows = {tuple(r) for r in sensor_dropout.dropping_configs(2)}
+  assert all(tuple(m) in rows for m in after.mask)
+  kept = after.episodes == before.episodes  # envs still in their first collected episode: mask = its mask
+  assert kept.any()
+  frames = after.buffer.frames
+  obs = {"physical": frames["physical"][slot], "laser": np.repeat(frames["laser"][slot][:, None], 4, axis=1)}
+  policy = np.asarray(trainer.agent.act_batch(after.train_state, obs, jnp.asarray(after.mask)))
+  np.testing.assert_allclose(after.buffer.action[slot][kept], policy[kept], atol=1e-6)
 
 
 def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, capsys, monkeypatch):
@@ -156,6 +196,13 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   assert lines[0].startswith("distilled in") and len(lines) == 1 + 3
   assert same(load_policy(after).train_state, distilled)
   assert run_folder.read_run(after)[0] == config
+  # two rounds: the students drive 10 steps between them, stored in the ring, and the result differs
+  rounds = str(tmp_path / "rounds")
+  lines = distill_run.distill_run(
+    str(tmp_path / "plain"), rounds, 20, 128, SHORT.distill_lr, rounds=2, collect_steps=10
+  )
+  assert len(lines) == 1 + 3 and not same(load_policy(rounds).train_state.params["actor"], distilled.params["actor"])
+  assert _replay_count(rounds) == _replay_count(after) + 10
   # distill_teacher="best": the best evaluation's train state, its actor distilled. The
   # evaluations' returns are set to fall, so the best is the first (1,600 env steps), not the last.
   best_config = dataclasses.replace(config, distill_teacher="best")

@@ -105,6 +105,15 @@ class TrainConfig:
   stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
   checkpoint then holds distilled). The training evaluations' starts are not the ones
   `mjx-racer eval` draws, so picking by them leaves those held out."""
+  distill_rounds: int = 1
+  """Rounds the distillation's distill_updates steps are split into, evenly. Before each round
+  after the first, every env starts a fresh episode driven by the distilled sub-policies (one
+  configuration per episode, drawn from P, at the end of the exploration noise) for
+  distill_collect_steps vectorized steps, stored in the replay ring: the next round then teaches
+  the states that the students reach, not only those of training (DAgger, Ross et al. 2011).
+  1 = one round on the training states."""
+  distill_collect_steps: int = 1000
+  """Vectorized steps of all envs that the students drive before each round after the first."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -166,6 +175,14 @@ class TrainConfig:
       "distill_teacher",
       '"last" when eval_every is 0 (no evaluation picks a best policy)',
       self.distill_teacher,
+    )
+    for name in ("distill_rounds", "distill_collect_steps"):
+      _check(_is_int(getattr(self, name)) and getattr(self, name) >= 1, name, "an int >= 1", getattr(self, name))
+    _check(
+      self.distill_updates % self.distill_rounds == 0,
+      "distill_rounds",
+      f"a divisor of distill_updates ({self.distill_updates}: each round takes an equal share)",
+      self.distill_rounds,
     )
     _check(
       distill_applies(self),
@@ -428,6 +445,8 @@ _OMITTED_AT_DEFAULT = (
   "distill_batch_size",
   "distill_lr",
   "distill_teacher",
+  "distill_rounds",
+  "distill_collect_steps",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

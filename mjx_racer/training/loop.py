@@ -298,7 +298,13 @@ class _HostSteps:
     if jax.process_index() == 0:
       print(
         f"\ndistilling the {config.distill_teacher} all-sensor policy into every sub-policy: "
-        f"{config.distill_updates} steps of {config.distill_batch_size} replay states ...",
+        f"{config.distill_updates} steps of {config.distill_batch_size} replay states"
+        + (
+          f" in {config.distill_rounds} rounds, the students driving {config.distill_collect_steps} steps "
+          "before each but the first ..."
+          if config.distill_rounds > 1
+          else " ..."
+        ),
         file=sys.stderr,
         flush=True,
       )

@@ -144,6 +144,49 @@ def make_env_step(config, agent, env, num_shards: int) -> Callable:
   return env_step
 
 
+def make_collect(config, agent, env, layout: Layout, steps: int) -> Callable:
+  """carry -> carry of one seed: every env starts a fresh training episode under a configuration
+  drawn from P, and the envs act `steps` vectorized steps with the carry's policy at the end of
+  the exploration noise, each step stored in the replay ring, without learning. A distillation
+  round after it teaches the states that the sub-policies themselves reach (TrainConfig.distill_rounds)."""
+  mesh, env_spec = layout.mesh, P(AXIS)
+  transition = make_transition(config, agent, env)
+  late = max(config.noise_decay_steps, config.warmup_steps) // config.num_envs + 1  # past warm-up and decay
+
+  def restart(carry: Carry, reset_keys, masks):
+    zeros = jnp.zeros_like(carry.episode_return)
+    return dataclasses.replace(
+      carry,
+      env_state=jax.vmap(env.reset)(reset_keys),
+      ou=jnp.zeros_like(carry.ou),
+      mask=masks,
+      is_first=jnp.ones_like(carry.is_first),
+      episode_return=zeros,
+    )
+
+  def store(carry: Carry, draws: StepDraws):
+    carry, data, _ = transition(carry, draws, late)
+    return dataclasses.replace(carry, buffer=replay.insert(carry.buffer, data))
+
+  sharded = dict(mesh=mesh, out_specs=layout.specs, check_vma=False)
+  restart = jax.shard_map(restart, in_specs=(layout.specs, env_spec, env_spec), **sharded)
+  store = jax.shard_map(store, in_specs=(layout.specs, env_spec), **sharded)
+  split_envs = NamedSharding(mesh, env_spec)
+
+  def collect_step(carry: Carry, _):
+    key, key_draws = jax.random.split(carry.key)
+    draws = jax.lax.with_sharding_constraint(make_draws(config, carry.ou, late, key_draws), split_envs)
+    return dataclasses.replace(store(carry, draws), key=key), None
+
+  def collect(carry: Carry) -> Carry:
+    key, key_draws = jax.random.split(carry.key)
+    draws = jax.lax.with_sharding_constraint(make_draws(config, carry.ou, late, key_draws), split_envs)
+    carry = dataclasses.replace(restart(carry, draws.reset_keys, draws.masks), key=key)
+    return jax.lax.scan(collect_step, carry, None, length=steps)[0]
+
+  return collect
+
+
 def make_update_step(config, agent, camera_free: bool = False) -> Callable:
   """The gradient-update scan body: (TrainState, (minibatch (B, ...), key)) -> (TrainState, metrics);
   with config.camera_shift, the full updates' camera stacks are shifted first (augment.shift_cameras)."""

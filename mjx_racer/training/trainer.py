@@ -19,7 +19,7 @@ from mjx_racer.training import asynchronous, config as config_lib
 from mjx_racer.training.carry import Carry, make_init
 from mjx_racer.training.evaluator import make_evaluate
 from mjx_racer.training.sharding import AXIS, Layout, leaf_spec, make_mesh, over_seeds
-from mjx_racer.training.step import make_train_chunk
+from mjx_racer.training.step import make_collect, make_train_chunk
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +95,14 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
     asynchronous.make_pipeline(config, agent, env, asynchronous.async_devices(config)) if config.asynchronous else None
   )
   distill = (
-    jax.jit(over_seeds(distill_carry(config, agent), config.seeds), donate_argnums=0, out_shardings=(carry, replicated))
+    jax.jit(
+      over_seeds(
+        distill_carry(config, agent, make_collect(config, agent, env, layout, config.distill_collect_steps)),
+        config.seeds,
+      ),
+      donate_argnums=0,
+      out_shardings=(carry, replicated),
+    )
     if config.distill_updates
     else None
   )
@@ -112,16 +119,32 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   )
 
 
-def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent) -> Callable:
+def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent, collect: Callable) -> Callable:
   """carry -> (carry, loss (U, N)) of one seed: its train state distilled on its own replay ring
-  (distill.make_distill), with a key split from the carry's."""
+  (distill.make_distill), in config.distill_rounds rounds of an equal share of the steps, each
+  round after the first preceded by `collect` (step.make_collect: the students drive and their
+  states join the ring); keys split from the carry's."""
   distill = distill_lib.make_distill(
-    agent, config_lib.dropout_probs(config), config.distill_updates, config.distill_batch_size, config.distill_lr
+    agent,
+    config_lib.dropout_probs(config),
+    config.distill_updates // config.distill_rounds,
+    config.distill_batch_size,
+    config.distill_lr,
   )
 
-  def distill_seed(carry: Carry):
+  def distill_round(carry: Carry):
     key, key_distill = jax.random.split(carry.key)
     train_state, loss = distill(carry.train_state, carry.buffer, key_distill)
     return dataclasses.replace(carry, train_state=train_state, key=key), loss
+
+  def collect_and_distill(carry: Carry, _):
+    return distill_round(collect(carry))
+
+  def distill_seed(carry: Carry):
+    carry, loss = distill_round(carry)
+    if config.distill_rounds == 1:
+      return carry, loss
+    carry, more = jax.lax.scan(collect_and_distill, carry, None, length=config.distill_rounds - 1)
+    return carry, jnp.concatenate([loss, more.reshape((-1,) + loss.shape[1:])])
 
   return distill_seed
