@@ -11,7 +11,9 @@ policy network's parameters only. This is the paper's auxiliary loss (section 4)
 full-sensor policy as its fixed target and a supervised objective alone, so each sub-policy
 learns to act as the teacher does from the sensors it has left. The ring holds the states that
 every configuration's episodes visited while acting (one configuration per episode), so the
-students are also taught how the teacher recovers from where they drift.
+students are also taught how the teacher recovers from where they drift. With
+TrainConfig.distill_rounds > 1 the students drive fresh episodes into the ring between rounds
+(training.step.make_collect), so that later rounds label the states they reach themselves.
 """
 
 from __future__ import annotations
