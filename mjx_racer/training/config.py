@@ -111,7 +111,7 @@ class TrainConfig:
   configuration per episode, drawn from P, at the end of the exploration noise) for
   distill_collect_steps vectorized steps, stored in the replay ring: the next round then teaches
   the states that the students reach, not only those of training (DAgger, Ross et al. 2011).
-  1 = one round on the training states."""
+  Each round starts Adam afresh. 1 = one round on the training states."""
   distill_collect_steps: int = 1000
   """Vectorized steps of all envs that the students drive before each round after the first."""
   buffer_capacity: int = 65_536

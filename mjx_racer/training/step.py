@@ -173,14 +173,16 @@ def make_collect(config, agent, env, layout: Layout, steps: int) -> Callable:
   store = jax.shard_map(store, in_specs=(layout.specs, env_spec), **sharded)
   split_envs = NamedSharding(mesh, env_spec)
 
-  def collect_step(carry: Carry, _):
+  def draw(carry: Carry):
     key, key_draws = jax.random.split(carry.key)
-    draws = jax.lax.with_sharding_constraint(make_draws(config, carry.ou, late, key_draws), split_envs)
+    return key, jax.lax.with_sharding_constraint(make_draws(config, carry.ou, late, key_draws), split_envs)
+
+  def collect_step(carry: Carry, _):
+    key, draws = draw(carry)
     return dataclasses.replace(store(carry, draws), key=key), None
 
   def collect(carry: Carry) -> Carry:
-    key, key_draws = jax.random.split(carry.key)
-    draws = jax.lax.with_sharding_constraint(make_draws(config, carry.ou, late, key_draws), split_envs)
+    key, draws = draw(carry)
     carry = dataclasses.replace(restart(carry, draws.reset_keys, draws.masks), key=key)
     return jax.lax.scan(collect_step, carry, None, length=steps)[0]
 
