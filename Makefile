@@ -22,8 +22,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# NAF + Sensor Dropout: over 8 seeds its distilled sub-policies lap from about twice as many held-out
+# starts without the camera as cpu-default's DDPG, and no subset does worse (docs/presets.md).
 train: $(STAMP)
-	$(BIN)/mjx-racer train --config cpu-default --out runs/default
+	$(BIN)/mjx-racer train --config cpu-naf --out runs/default
 
 # Two pytest-xdist workers, one test file at a time each: the suite is mostly XLA compilation,
 # which runs on one core per program. --no-loadscope-reorder hands out the files in the order

@@ -256,3 +256,15 @@ def test_the_presets_distil_only_where_it_applies():
   assert presets.resolve("cpu-naf").stop_patience == 0 and presets.resolve("cpu-naf").distill_teacher == "best"
   with pytest.raises(ValueError, match="distill_updates"):
     presets.resolve("cpu-default", dropout="none", distill_updates=100)  # asked for: an error, not ignored
+
+
+def test_make_train_runs_a_preset_that_trains_and_distils_sensor_dropout():
+  """`make train` names a preset whose run distils into every sub-policy of all three sensors."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  with open(os.path.join(root, "Makefile")) as f:
+    lines = f.read().splitlines()
+  recipe = lines[lines.index("train: $(STAMP)") + 1].split()
+  assert recipe[:2] == ["$(BIN)/mjx-racer", "train"] and "--out" in recipe
+  config = presets.resolve(recipe[recipe.index("--config") + 1])
+  assert config.sensors == ("physical", "laser", "camera") and config.agent.dropout == "sensor"
+  assert config.distill_updates > 0 and config.distill_teacher == "best" and config.stop_when_lapped
