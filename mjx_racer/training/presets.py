@@ -105,10 +105,10 @@ CPU_NAF = dataclasses.replace(
   stop_patience=0,
 )
 """NAF + Sensor Dropout, otherwise cpu-default; what `make train` runs, because its distilled
-sub-policies without the camera drive from more starts than cpu-default's. NAF's mu learns only through the advantage term, so it
-gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise (OU mean 0.3 on the accelerator). It
-does not stop on patience: its evaluations can fall for many evaluations and then rise above their
-best (docs/sensor-dropout.md)."""
+sub-policies without the camera drive from more starts than cpu-default's. NAF's mu learns only
+through the advantage term, so it gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise
+(OU mean 0.3 on the accelerator). It does not stop on patience: its evaluations can fall for many
+evaluations and then rise above their best (docs/sensor-dropout.md)."""
 
 PAPER = TrainConfig(
   track="training",
