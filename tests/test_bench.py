@@ -49,3 +49,31 @@ def test_step_breakdown_times_env_and_update_alone():
   assert set(parts) == {"env", "update"} and all(0 < v < 1e3 for v in parts.values())
   with_distill = step_breakdown(dataclasses.replace(config, distill_updates=10, distill_batch_size=8), repeats=1)
   assert set(with_distill) == {"env", "update", "distill_step"} and with_distill["distill_step"] > 0
+
+
+def test_preset_learner_times_the_presets_own_algorithm_and_names_its_rows(monkeypatch):
+  """`make train`'s learner is NAF: its rows must time cpu-naf's NAF, not the bench's DDPG default."""
+  import argparse
+
+  from mjx_racer.bench import learn, throughput
+
+  seen = []
+  monkeypatch.setattr(throughput, "throughput", lambda *a, **k: seen.append(k["algo"]) or 1600.0)
+  monkeypatch.setattr(
+    learn, "step_breakdown", lambda config, repeats: {"env": 2.0, "update": 7.0, "distill_step": 27.0}
+  )
+  args = argparse.Namespace(track="training", repeats=1)
+  rows, _, _ = learn.preset_learner(args, "cpu-naf", "make_train")
+  values = {name: value for name, value, *_ in rows}
+  assert seen == ["naf"]
+  assert values == {
+    "make_train_train_env_steps_per_s": 1600.0,
+    "make_train_updates_per_s": 100.0,  # 16 envs, one update per vectorized step
+    "make_train_env_step_ms": 2.0,
+    "make_train_update_ms": 7.0,
+    "make_train_distill_step_ms": 27.0,
+    "make_train_distill_s": 54.0,  # 2,000 steps
+  }
+  assert "cpu-naf (naf)" in rows[0][-1]
+  learn.preset_learner(args, "cpu-default", "multimodal")
+  assert seen == ["naf", "ddpg"]

@@ -156,16 +156,17 @@ def step_breakdown(config, repeats: int = 5) -> dict:
   return out
 
 
-def multimodal_rows(args, preset: str = "cpu-default"):
-  """Rows for the all-sensor learner at a preset's settings (its envs, minibatch, updates per step,
-  networks and fusion): env steps/s and updates/s of the one-device training loop, and the env step
-  and the update each timed alone."""
+def preset_learner(args, preset: str, prefix: str):
+  """(rows, measure) for the all-sensor learner of a preset (its algorithm, envs, minibatch,
+  updates per step, networks and fusion): env steps/s and updates/s of the one-device training
+  loop, the env step, the update and (where the preset distils) one distillation step each timed
+  alone, as rows named `prefix`_...; `measure(**extra)` times the same with further options."""
   from mjx_racer.bench import throughput
   from mjx_racer.training import presets
 
   base = presets.PRESETS[preset]
   n, batch, u = base.num_envs, base.batch_size, base.updates_per_step
-  options = dict(hidden=base.agent.hidden, preset=preset)
+  options = dict(hidden=base.agent.hidden, preset=preset, algo=base.agent.algo)
 
   def measure(**extra):
     """(the training loop's env steps/s, step_breakdown) at the preset's settings plus `extra`."""
@@ -176,19 +177,32 @@ def multimodal_rows(args, preset: str = "cpu-default"):
     return rate, step_breakdown(config, repeats=args.repeats)
 
   rate, parts = measure()
-  what = f"{preset}: all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
+  what = f"{preset} ({base.agent.algo}): all sensors, {n} envs, batch {batch}, U={u}, fusion {base.agent.fusion}"
   rows = [
-    ("multimodal_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
-    ("multimodal_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
-    ("multimodal_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
-    ("multimodal_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
+    (f"{prefix}_train_env_steps_per_s", rate, None, "{:,.0f}", f"{what}, one device"),
+    (f"{prefix}_updates_per_s", rate / n * u, None, "{:,.0f}", "the same loop's gradient updates/s"),
+    (f"{prefix}_env_step_ms", parts["env"], None, "{:.2f}", f"{n} env steps alone (all sensors)"),
+    (f"{prefix}_update_ms", parts["update"], None, "{:.2f}", f"one update (batch {batch}) alone"),
   ]
   if base.distill_updates:
     d, b = base.distill_updates, base.distill_batch_size
     rows += [
-      ("multimodal_distill_step_ms", parts["distill_step"], None, "{:.2f}", f"one distillation step (batch {b}) alone"),
-      ("multimodal_distill_s", parts["distill_step"] * d / 1e3, None, "{:.1f}", f"the {d} distillation steps of a run"),
+      (f"{prefix}_distill_step_ms", parts["distill_step"], None, "{:.2f}", f"one distillation step (batch {b}) alone"),
+      (f"{prefix}_distill_s", parts["distill_step"] * d / 1e3, None, "{:.1f}", f"the {d} distillation steps of a run"),
     ]
+  return rows, (rate, parts), measure
+
+
+def multimodal_rows(args, preset: str = "cpu-default"):
+  """Rows for the all-sensor learner at a preset's settings (preset_learner), and what the shared
+  encoder and the camera-free critic change in it."""
+  from mjx_racer.bench import throughput
+  from mjx_racer.training import presets
+
+  base = presets.PRESETS[preset]
+  n, batch, u = base.num_envs, base.batch_size, base.updates_per_step
+  options = dict(hidden=base.agent.hidden, preset=preset, algo=base.agent.algo)
+  rows, (rate, parts), measure = preset_learner(args, preset, "multimodal")
   shared_rate, shared_parts = measure(shared_encoder=True)
   rows += [
     (
@@ -406,4 +420,5 @@ def learn_rows(args):
       f"our fastest loop ({which}) / brax SAC's faster row; goal >= 1.5x",
     )
   )
-  return rows + multimodal_rows(args) + camera_shift_rows(args)
+  make_train = preset_learner(args, "cpu-naf", "make_train")[0]  # the learner of `make train`, NAF
+  return rows + multimodal_rows(args) + make_train + camera_shift_rows(args)
