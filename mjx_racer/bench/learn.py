@@ -157,10 +157,11 @@ def step_breakdown(config, repeats: int = 5) -> dict:
 
 
 def preset_learner(args, preset: str, prefix: str):
-  """(rows, measure) for the all-sensor learner of a preset (its algorithm, envs, minibatch,
-  updates per step, networks and fusion): env steps/s and updates/s of the one-device training
-  loop, the env step, the update and (where the preset distils) one distillation step each timed
-  alone, as rows named `prefix`_...; `measure(**extra)` times the same with further options."""
+  """(rows, (rate, parts), measure) for the all-sensor learner of a preset (its algorithm, envs,
+  minibatch, updates per step, networks and fusion): env steps/s and updates/s of the one-device
+  training loop, the env step, the update and (where the preset distils) one distillation step
+  each timed alone, as rows named `prefix`_...; (rate, parts) are the loop's env steps/s and the
+  step_breakdown behind them; `measure(**extra)` times the same with further options."""
   from mjx_racer.bench import throughput
   from mjx_racer.training import presets
 
