@@ -156,6 +156,24 @@ def step_breakdown(config, repeats: int = 5) -> dict:
   return out
 
 
+def preset_config(preset: str, **extra):
+  """(the preset, the `throughput` keywords of its all-sensor learner: algorithm, envs, minibatch,
+  updates per step and networks, plus `extra`)."""
+  from mjx_racer.training import presets
+
+  base = presets.PRESETS[preset]
+  options = dict(
+    num_envs=base.num_envs,
+    batch_size=base.batch_size,
+    updates_per_step=base.updates_per_step,
+    steps=base.num_envs * 200,
+    hidden=base.agent.hidden,
+    preset=preset,
+    algo=base.agent.algo,
+  )
+  return base, {**options, **extra}
+
+
 def preset_learner(args, preset: str, prefix: str):
   """(rows, (rate, parts), measure) for the all-sensor learner of a preset (its algorithm, envs,
   minibatch, updates per step, networks and fusion): env steps/s and updates/s of the one-device
@@ -163,18 +181,15 @@ def preset_learner(args, preset: str, prefix: str):
   each timed alone, as rows named `prefix`_...; (rate, parts) are the loop's env steps/s and the
   step_breakdown behind them; `measure(**extra)` times the same with further options."""
   from mjx_racer.bench import throughput
-  from mjx_racer.training import presets
 
-  base = presets.PRESETS[preset]
+  base, _ = preset_config(preset)
   n, batch, u = base.num_envs, base.batch_size, base.updates_per_step
-  options = dict(hidden=base.agent.hidden, preset=preset, algo=base.agent.algo)
 
   def measure(**extra):
     """(the training loop's env steps/s, step_breakdown) at the preset's settings plus `extra`."""
-    rate = throughput.throughput(
-      args.track, base.sensors, num_envs=n, batch_size=batch, updates_per_step=u, steps=n * 200, **options, **extra
-    )
-    config = throughput.throughput_config(args.track, base.sensors, n, batch, u, n * 200, **options, **extra)
+    options = preset_config(preset, **extra)[1]
+    rate = throughput.throughput(args.track, base.sensors, **options)
+    config = throughput.throughput_config(args.track, base.sensors, **options)
     return rate, step_breakdown(config, repeats=args.repeats)
 
   rate, parts = measure()
@@ -198,11 +213,7 @@ def multimodal_rows(args, preset: str = "cpu-default"):
   """Rows for the all-sensor learner at a preset's settings (preset_learner), and what the shared
   encoder and the camera-free critic change in it."""
   from mjx_racer.bench import throughput
-  from mjx_racer.training import presets
 
-  base = presets.PRESETS[preset]
-  n, batch, u = base.num_envs, base.batch_size, base.updates_per_step
-  options = dict(hidden=base.agent.hidden, preset=preset, algo=base.agent.algo)
   rows, (rate, parts), measure = preset_learner(args, preset, "multimodal")
   shared_rate, shared_parts = measure(shared_encoder=True)
   rows += [
@@ -228,8 +239,9 @@ def multimodal_rows(args, preset: str = "cpu-default"):
       "the training loop's env steps/s, --shared-encoder / separate extractors",
     ),
   ]
+  base = preset_config(preset)[0]
   free_config = throughput.throughput_config(
-    args.track, base.sensors, n, batch, u, n * 200, **options, **camera_free_options(base)
+    args.track, base.sensors, **preset_config(preset, **camera_free_options(base))[1]
   )
   free_parts = step_breakdown(free_config, repeats=args.repeats)
   c, free = free_config.camera_free_updates, free_config.camera_free_batch_size
