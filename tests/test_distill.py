@@ -254,6 +254,7 @@ def test_the_presets_distil_only_where_it_applies():
   assert presets.resolve("cpu-default", stop_when_lapped=False).stop_patience == 0  # the whole budget
   assert presets.resolve("cpu-default", stop_when_lapped=False, stop_patience=3).stop_patience == 3
   assert presets.resolve("cpu-naf").stop_patience == 0 and presets.resolve("cpu-naf").distill_teacher == "best"
+  assert (presets.resolve("cpu-naf").distill_batch_size, presets.resolve("cpu-default").distill_batch_size) == (64, 128)
   with pytest.raises(ValueError, match="distill_updates"):
     presets.resolve("cpu-default", dropout="none", distill_updates=100)  # asked for: an error, not ignored
 

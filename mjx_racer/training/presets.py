@@ -103,12 +103,15 @@ CPU_NAF = dataclasses.replace(
   agent=dataclasses.replace(CPU_DEFAULT.agent, algo="naf", preact_reg=1e-3),
   ou_mean_accel=0.3,
   stop_patience=0,
+  distill_batch_size=64,
 )
 """NAF + Sensor Dropout, otherwise cpu-default; what `make train` runs, because its distilled
 sub-policies without the camera drive from more starts than cpu-default's. NAF's mu learns only
 through the advantage term, so it gets a weaker pre-tanh penalty (1e-3) and throttle-biased noise
 (OU mean 0.3 on the accelerator). It does not stop on patience: its evaluations can fall for many
-evaluations and then rise above their best (docs/sensor-dropout.md)."""
+evaluations and then rise above their best (docs/sensor-dropout.md). Its distillation draws 64
+replay states per step instead of 128: as many held-out starts lap, and the distillation takes
+60-75% of the time."""
 
 PAPER = TrainConfig(
   track="training",
