@@ -1,6 +1,7 @@
 """Tests for mjx_racer.training.checkpoint: exact round trip, atomic writes, damaged and foreign files."""
 
 import os
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -148,3 +149,47 @@ def test_saving_a_large_leaf_does_not_copy_it(tmp_path):
   assert manifest["sha256"] == [hashlib.sha256(frames.tobytes()).hexdigest()]  # the same digest as before
   loaded, _ = checkpoint.load(path, {"frames": jax.ShapeDtypeStruct(frames.shape, frames.dtype)})
   np.testing.assert_array_equal(loaded["frames"], frames)
+
+
+def test_checkpoint_writer_writes_a_host_copy_and_raises_a_failed_write_later(tmp_path, monkeypatch):
+  from mjx_racer.training import run_folder
+
+  path = str(tmp_path / "c.npz")
+  writer = run_folder.CheckpointWriter(path)
+  tree = _tree(1.0)
+  expected = jax.tree_util.tree_map(np.array, tree)  # copies (a view of a buffer would keep jit from donating it)
+  donated, real_save = threading.Event(), checkpoint.save
+
+  def save_after_donation(*args):
+    donated.wait()
+    real_save(*args)
+
+  monkeypatch.setattr(checkpoint, "save", save_after_donation)
+  writer.save(tree, {"n": 1})
+  try:
+    jax.jit(lambda t: jax.tree_util.tree_map(lambda x: x + 1, t), donate_argnums=0)(tree)  # the next chunk's
+    deleted = [x.is_deleted() for x in jax.tree_util.tree_leaves(tree)]
+  finally:
+    donated.set()
+  writer.wait()
+  assert any(deleted), deleted  # the write read its copy, not these buffers
+  monkeypatch.undo()
+  loaded, meta = checkpoint.load(path, _spec(expected))
+  assert meta["n"] == 1
+  for a, b in zip(jax.tree_util.tree_leaves(expected), jax.tree_util.tree_leaves(loaded)):
+    np.testing.assert_array_equal(a, b)
+
+  def boom(f, **arrays):
+    raise OSError(28, "No space left on device")
+
+  monkeypatch.setattr(np, "savez", boom)
+  writer.save(_tree(9.0), {"n": 2})
+  with pytest.raises(OSError, match="previous one is kept"):
+    writer.wait()
+  writer.wait()  # raised once
+  monkeypatch.undo()
+  assert checkpoint.load(path, _spec(expected))[1]["n"] == 1
+  writer.save(_tree(9.0), {"n": 3})
+  writer.check()  # a write still running raises nothing; a finished one raises its error, if any
+  writer.wait()
+  assert checkpoint.load(path, _spec(expected))[1]["n"] == 3

@@ -340,6 +340,12 @@ def test_nonfinite_parameters_stop_training_and_keep_the_last_checkpoint(tmp_pat
 
     return dataclasses.replace(trainer, chunk=chunk)
 
+  def save_and_wait(writer, carry, meta):  # the checkpoint at 1600 steps is on disk when chunk 3 reads it
+    real_save(writer, carry, meta)
+    writer.wait()
+
+  real_save = run_folder.CheckpointWriter.save
+  monkeypatch.setattr(run_folder.CheckpointWriter, "save", save_and_wait)
   monkeypatch.setattr(trainer_lib, "make_trainer", make_diverging_trainer)
   monkeypatch.setitem(presets.PRESETS, "smoke", dataclasses.replace(SHORT, steps=presets.SMOKE.steps))
   code, lines = _cli(capsys, "--config", "smoke", "--steps", 3200, "--out", tmp_path / "run")

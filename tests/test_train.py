@@ -19,6 +19,8 @@ from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
 from mjx_racer.sim.track import load_track
 
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # jax._src.dispatch.BACKEND_COMPILE_EVENT
+
 TIMING = ("wall_time_s", "steps_per_s")
 TRACK = load_track("tiny").to_json()
 # The smoke preset's device-side settings with a short run: every test below shares ONE compile.
@@ -183,6 +185,26 @@ def test_stop_patience_ends_the_run_when_no_evaluation_beats_the_best_and_distil
   taught, teacher = load_policy(run_dir).train_state, load_policy(run_dir, which="best").train_state
   leaves = lambda tree: jax.tree_util.tree_leaves(tree)
   assert all(np.array_equal(a, b) for a, b in zip(leaves(taught.params["critic"]), leaves(teacher.params["critic"])))
+
+
+def test_compile_ahead_leaves_the_evaluation_and_the_distillation_compiled():
+  """The loop's first evaluation and its distillation reuse what the background thread compiled."""
+  config = dataclasses.replace(SHORT, eval_episodes=2, distill_updates=3, distill_batch_size=8)  # its own compile
+  trainer = trainer_lib.make_trainer(config, json.dumps(TRACK, sort_keys=True))
+  carry = trainer.init(np.asarray(seed_keys(config)))
+  trainer_lib.compile_ahead(trainer, config, carry).join()
+  trainer_lib.compile_ahead(trainer, dataclasses.replace(config, eval_every=0), carry).join()  # distils only
+  plain = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
+  assert trainer_lib.compile_ahead(plain, dataclasses.replace(SHORT, eval_every=0), carry) is None  # nothing to do
+  compiled = []
+  listener = lambda event, seconds, **kw: compiled.append(kw.get("fun_name")) if event == BACKEND_COMPILE else None
+  jax.monitoring.register_event_duration_secs_listener(listener)
+  try:
+    jax.block_until_ready(trainer.evaluate(carry.train_state))
+    jax.block_until_ready(trainer.distill(carry))
+  finally:
+    jax.monitoring.unregister_event_duration_listener(listener)
+  assert compiled == []
 
 
 def test_evaluations_since_best_counts_from_the_youngest_seed(tmp_path):

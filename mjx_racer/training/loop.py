@@ -20,6 +20,7 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 from typing import Callable
 
@@ -120,6 +121,7 @@ def run(
     if resume:
       print(f"{ckpt_path}: no checkpoint yet; starting the run from the beginning", file=sys.stderr)
     carry, start, log_state = trainer.init(np.asarray(seed_keys(config))), 0, None
+  ahead = trainer_lib.compile_ahead(trainer, config, carry)
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
   logger = distributed.NoLogger()
   if jax.process_index() == 0:
@@ -133,14 +135,26 @@ def run(
     if start
     else "no checkpoint had been written yet"
   )
+  writer = run_folder.CheckpointWriter(ckpt_path)
   try:
     best = run_folder.BestKeeper(run_dir, meta, config.seeds, resume)
     context = LoopContext(
-      config=config, trainer=trainer, logger=logger, meta=meta, best=best, ckpt_path=ckpt_path, on_chunk=on_chunk
+      config=config,
+      trainer=trainer,
+      logger=logger,
+      meta=meta,
+      best=best,
+      ckpt_path=ckpt_path,
+      writer=writer,
+      on_chunk=on_chunk,
+      ahead=ahead,
     )
     code = _loop(context, carry, start, saved)
   finally:
-    logger.close()
+    try:
+      writer.wait()  # the last checkpoint is on disk when run returns or raises
+    finally:
+      logger.close()
   if code == 0 and jax.process_index() == 0:
     for line in best.summary():
       print(line, file=sys.stderr, flush=True)
@@ -173,7 +187,9 @@ class LoopContext:
     meta: the manifest entries of this run's checkpoints (run_folder.checkpoint_meta).
     best: the keeper of RUN/best.npz.
     ckpt_path: RUN/checkpoint.npz.
+    writer: what writes it (run_folder.CheckpointWriter, in a background thread).
     on_chunk: hook called with the finished chunk count after each chunk, or None.
+    ahead: the thread that compiles the evaluation and the distillation (trainer.compile_ahead), or None.
   """
 
   config: config_lib.TrainConfig
@@ -182,7 +198,14 @@ class LoopContext:
   meta: dict
   best: run_folder.BestKeeper
   ckpt_path: str
+  writer: run_folder.CheckpointWriter
   on_chunk: Callable | None = None
+  ahead: threading.Thread | None = None
+
+  def compiled(self) -> None:
+    """Waits until the evaluation and the distillation compiled ahead are ready."""
+    if self.ahead is not None:
+      self.ahead.join()
 
 
 def _loop(context: LoopContext, carry, start: int, saved: str) -> int:
@@ -239,11 +262,13 @@ class _HostSteps:
     (stop_patience)."""
     config, logger = self.context.config, self.context.logger
     before, after, last = c * self.per_chunk, (c + 1) * self.per_chunk, c + 1 == self.total
+    self.context.writer.check()  # a checkpoint write that failed stops the run
     _check_finite(summary, before, after, self.saved)
     logger.add_chunk(summary)
     lapped = waited = False
     if config_lib.crossed(config.eval_every, before, after) or (last and config.eval_every > 0):
       state = train_state()
+      self.context.compiled()
       result = jax.device_get(self.context.trainer.evaluate(state))
       lapped = bool(np.all(result.pop("eval_lapped") >= 1.0)) and config.stop_when_lapped and not last
       logger.add_eval(result)
@@ -293,6 +318,7 @@ class _HostSteps:
     evaluated one (config.distill_teacher), with its progress and the per-configuration action
     errors at its first and last tenth of steps on stderr."""
     config, t = self.context.config, time.time()
+    self.context.compiled()
     if config.distill_teacher == "best":
       carry = run_folder.with_best_train_state(self.context.trainer, config, carry, self.context.best.path)
     if jax.process_index() == 0:
@@ -316,11 +342,9 @@ class _HostSteps:
     return carry
 
   def save(self, c: int, carry) -> None:
-    """Writes the checkpoint of the whole carry after chunk c."""
+    """Starts writing the checkpoint of the whole carry after chunk c (the writer's thread)."""
     after, context = (c + 1) * self.per_chunk, self.context
-    run_folder.save_checkpoint(
-      context.ckpt_path, carry, dict(context.meta, chunks_done=c + 1, env_steps=after, logger=context.logger.state())
-    )
+    context.writer.save(carry, dict(context.meta, chunks_done=c + 1, env_steps=after, logger=context.logger.state()))
     self.saved = f"the last good checkpoint ({context.ckpt_path}, {after} env steps) is kept"
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import threading
 from typing import TYPE_CHECKING
 
 import jax
@@ -140,13 +141,58 @@ def with_best_train_state(trainer: Trainer, config, carry: Carry, best_path: str
   return dataclasses.replace(carry, train_state=jax.device_put(tree, trainer.layout.shardings().train_state))
 
 
+class CheckpointWriter:
+  """Host only: writes RUN/checkpoint.npz in a background thread, one write at a time.
+
+  `save` copies the carry to host memory before it returns, so that the next chunk may reuse its
+  device buffers; hashing and writing the file (about 3 s for the 0.8 GB replay ring of a camera
+  run on a 2-core machine) then overlap training. A failed write raises its OSError (which says
+  that the previous checkpoint is kept) from the next `check`, `save` or `wait`. Under
+  jax.distributed every process gathers the whole carry (a collective) and process 0 writes it.
+  """
+
+  def __init__(self, path: str):
+    self.path = path
+    self._thread: threading.Thread | None = None
+    self._error: BaseException | None = None
+
+  def save(self, carry: Carry, meta: dict) -> None:
+    """Waits for the previous write (raising its error), then starts writing `carry` with `meta`."""
+    self.wait()
+    if jax.process_count() > 1:
+      carry = multihost_utils.process_allgather(carry, tiled=True)
+    if jax.process_index() != 0:
+      return
+    host = jax.tree_util.tree_map(np.array, carry)  # copies: the device buffers may be donated next
+    self._thread = threading.Thread(target=self._write, args=(host, meta), name="checkpoint-writer")
+    self._thread.start()
+
+  def _write(self, tree, meta: dict) -> None:
+    try:
+      _write(self.path, tree, meta, "checkpoint")
+    except BaseException as e:  # noqa: BLE001 - raised in the host loop's thread by wait()
+      self._error = e
+
+  def check(self) -> None:
+    """Raises the error of a write that has finished; does not wait for one still running."""
+    if self._thread is not None and not self._thread.is_alive():
+      self.wait()
+
+  def wait(self) -> None:
+    """Waits until the last checkpoint is on disk; raises its write's error."""
+    if self._thread is not None:
+      self._thread.join()
+      self._thread = None
+    error, self._error = self._error, None
+    if error is not None:
+      raise error
+
+
 def save_checkpoint(ckpt_path: str, carry: Carry, meta: dict) -> None:
-  """Every process gathers the whole carry (a collective under jax.distributed); process 0 writes it."""
-  if jax.process_count() > 1:
-    carry = multihost_utils.process_allgather(carry, tiled=True)
-  if jax.process_index() != 0:
-    return
-  _write(ckpt_path, carry, meta, "checkpoint")
+  """CheckpointWriter's save and wait: the checkpoint is on disk when it returns."""
+  writer = CheckpointWriter(ckpt_path)
+  writer.save(carry, meta)
+  writer.wait()
 
 
 def _write(path: str, tree, meta: dict, what: str) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import threading
 from typing import Callable
 
 import jax
@@ -148,3 +149,37 @@ def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent, collect: 
     return carry, jnp.concatenate([loss, more.reshape((-1,) + loss.shape[1:])])
 
   return distill_seed
+
+
+def compile_ahead(trainer: Trainer, config: config_lib.TrainConfig, carry: Carry) -> threading.Thread | None:
+  """Starts compiling the evaluation and the distillation for `carry`'s shapes in a background thread.
+
+  XLA compiles one program on one core, so on a fresh machine these compile beside the first chunk
+  instead of after it, which has the second core idle. Each jitted function keeps its executable,
+  and the later real call reuses it. The thread's errors are dropped: the real call raises them.
+  Join the thread before the first evaluation or distillation. None when there is nothing to
+  compile ahead, or for an asynchronous or multi-process run.
+  """
+  jobs = []
+  if config.eval_every > 0:
+    jobs.append((trainer.evaluate, carry.train_state))
+  if trainer.distill is not None:
+    jobs.append((trainer.distill, carry))
+  if not jobs or trainer.pipeline is not None or jax.process_count() > 1:
+    return None
+  jobs = [(fn, jax.tree_util.tree_map(_abstract, arg)) for fn, arg in jobs]  # no buffer the chunk donates
+
+  def compile_all():
+    for fn, arg in jobs:
+      try:
+        fn.lower(arg).compile()
+      except Exception:  # noqa: BLE001 - the real call compiles again and raises it
+        pass
+
+  thread = threading.Thread(target=compile_all, name="compile-ahead", daemon=True)
+  thread.start()
+  return thread
+
+
+def _abstract(x: jax.Array) -> jax.ShapeDtypeStruct:
+  return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=x.aval.weak_type)
