@@ -8,8 +8,8 @@ continues from it. It raises TrainingDiverged (the CLI: status 3) when a chunk l
 non-finite parameters or losses: nothing of that chunk is logged or checkpointed.
 
 Faults: a process killed at any moment loses at most the chunks since the last
-checkpoint: the checkpoint, config.json and the rewritten metrics.csv are replaced
-atomically. Under jax.distributed every process runs the same loop and only process 0
+checkpoint written in full (a background thread writes each one while the next chunks
+run): the checkpoint, config.json and the rewritten metrics.csv are replaced atomically. Under jax.distributed every process runs the same loop and only process 0
 writes RUN.
 """
 
