@@ -140,9 +140,7 @@ def test_a_config_json_written_by_465820a_still_loads_with_its_hash():
     distill_updates=0,
     distill_teacher="last",
     stop_patience=0,
-    batch_size=16,
-    updates_per_step=1,
-  )  # the preset distils, stops on patience and gives camera-free runs 4 updates of 128 since; the record holds neither
+  )  # the preset distils and stops on patience since; a record without the fields means neither
   assert config == expected and (config.batch_size, config.gamma, config.n_step) == (16, 0.97, 3)
   assert track_json["name"] == "tiny" and record["preset"] == "cpu-default"
   assert config_lib.config_hash(config, track_json) == "fab13d4c937f85be"  # its hash at 465820a: it resumes

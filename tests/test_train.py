@@ -425,12 +425,11 @@ def test_presets_validate_and_record_round_trips():
   assert config_lib.from_record(record)[0].agent.critic_dropout is True
 
 
-def test_camera_free_runs_of_the_cpu_presets_take_four_updates_of_128_per_step():
+def test_laser_only_runs_of_the_cpu_presets_take_four_updates_of_128_per_step():
   for name in ("cpu-default", "cpu-naf"):
-    for sensors in ("laser", "physical", "physical,laser"):
-      config = presets.resolve(name, sensors=sensors)
-      assert (config.batch_size, config.updates_per_step) == (128, 4), (name, sensors)
-    for sensors in ("physical,laser,camera", "laser,camera", "camera"):
+    config = presets.resolve(name, sensors="laser")
+    assert (config.batch_size, config.updates_per_step) == (128, 4), name
+    for sensors in ("physical", "physical,laser", "physical,laser,camera", "laser,camera", "camera"):
       config = presets.resolve(name, sensors=sensors)
       assert (config.batch_size, config.updates_per_step) == (16, 1), (name, sensors)
     config = presets.resolve(name, sensors="laser", batch_size=32)

@@ -4,8 +4,8 @@
 
 Resolution order: the preset's TrainConfig, then overrides through `dataclasses.replace`
 (agent fields such as `algo`, `dropout`, `aux_weight` go into the nested AgentConfig), then the
-settings that follow from the result where the overrides do not set them: the camera-free
-learner (CAMERA_FREE), and no distillation, patience or best-policy teacher where they cannot apply.
+settings that follow from the result where the overrides do not set them: the laser-only learner
+(LASER_ONLY), and no distillation, patience or best-policy teacher where they cannot apply.
 """
 
 from __future__ import annotations
@@ -140,11 +140,13 @@ PAPER = TrainConfig(
 
 PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
 
-CAMERA_FREE = {name: dict(batch_size=128, updates_per_step=4) for name in ("cpu-default", "cpu-naf")}
-"""The learner of these presets for a run without the camera: 4 updates of 128 per vectorized step
-of 16 envs, 32 minibatch samples per transition collected instead of 1. Without the camera an update
-costs little, and with these samples the camera-less policies lap from many more held-out starts
-(docs/presets.md, "Without the camera")."""
+LASER_ONLY = {name: dict(batch_size=128, updates_per_step=4) for name in ("cpu-default", "cpu-naf")}
+"""The learner of these presets for a run of the laser alone: 4 updates of 128 per vectorized step of
+16 envs, 32 minibatch samples per transition collected instead of 1. Without the camera an update
+costs little, and with these samples the laser policies' last checkpoints lap from many more
+held-out starts. Measured as no better elsewhere, so not applied there: NAF's physical+laser Sensor
+Dropout runs lapped from fewer starts, and DDPG's physical ones no more (docs/presets.md, "The laser
+alone")."""
 
 
 def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
@@ -170,8 +172,8 @@ def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
   if "sensors" in train_over:
     train_over["sensors"] = _sensor_tuple(train_over["sensors"])
   config = dataclasses.replace(config, agent=agent, **train_over)
-  if preset in CAMERA_FREE and "camera" not in config.sensors:
-    config = dataclasses.replace(config, **{k: v for k, v in CAMERA_FREE[preset].items() if k not in train_over})
+  if preset in LASER_ONLY and config.sensors == ("laser",):
+    config = dataclasses.replace(config, **{k: v for k, v in LASER_ONLY[preset].items() if k not in train_over})
   if "distill_updates" not in train_over and not distill_applies(config):  # a preset's, where it cannot apply
     config = dataclasses.replace(config, distill_updates=0)
   if "stop_patience" not in train_over and (config.eval_every == 0 or not config.stop_when_lapped):
