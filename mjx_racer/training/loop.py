@@ -9,8 +9,8 @@ non-finite parameters or losses: nothing of that chunk is logged or checkpointed
 
 Faults: a process killed at any moment loses at most the chunks since the last
 checkpoint written in full (a background thread writes each one while the next chunks
-run): the checkpoint, config.json and the rewritten metrics.csv are replaced atomically. Under jax.distributed every process runs the same loop and only process 0
-writes RUN.
+run): the checkpoint, config.json and the rewritten metrics.csv are replaced atomically.
+Under jax.distributed every process runs the same loop and only process 0 writes RUN.
 """
 
 from __future__ import annotations

@@ -154,11 +154,12 @@ def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent, collect: 
 def compile_ahead(trainer: Trainer, config: config_lib.TrainConfig, carry: Carry) -> threading.Thread | None:
   """Starts compiling the evaluation and the distillation for `carry`'s shapes in a background thread.
 
-  XLA compiles one program on one core, so on a fresh machine these compile beside the first chunk
-  instead of after it, which has the second core idle. Each jitted function keeps its executable,
-  and the later real call reuses it. The thread's errors are dropped: the real call raises them.
-  Join the thread before the first evaluation or distillation. None when there is nothing to
-  compile ahead, or for an asynchronous or multi-process run.
+  XLA compiles a program on one core. In the thread these two compile on another core while the
+  first chunk compiles, instead of after it (their XLA compilation took 14 s of a fresh clone's
+  `make train`). Each jitted function keeps its executable, and the later real call reuses it. The
+  thread's errors are dropped: the real call raises them. Join the thread before the first
+  evaluation or distillation. None when there is nothing to compile ahead, or for an asynchronous or
+  multi-process run.
   """
   jobs = []
   if config.eval_every > 0:
