@@ -140,7 +140,8 @@ def test_a_config_json_written_by_465820a_still_loads_with_its_hash():
     distill_updates=0,
     distill_teacher="last",
     stop_patience=0,
-  )  # the preset distils and stops on patience since; a record without the fields means neither
+    keep_best=False,
+  )  # the preset distils, stops on patience and keeps the best since; a record without the fields means none
   assert config == expected and (config.batch_size, config.gamma, config.n_step) == (16, 0.97, 3)
   assert track_json["name"] == "tiny" and record["preset"] == "cpu-default"
   assert config_lib.config_hash(config, track_json) == "fab13d4c937f85be"  # its hash at 465820a: it resumes

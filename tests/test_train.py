@@ -207,6 +207,25 @@ def test_compile_ahead_leaves_the_evaluation_and_the_distillation_compiled():
   assert compiled == []
 
 
+def test_keep_best_ends_the_run_with_the_best_evaluated_train_state(tmp_path, monkeypatch, capsys):
+  """With the first evaluation ranked best, keep_best's last checkpoint holds it; without, the last state."""
+  monkeypatch.setattr(run_folder, "eval_rank", lambda result: 0.0 if "env_steps" in result else -1.0)
+  params = lambda run_dir, which: load_policy(run_dir, which=which).train_state.params
+  kept, status = _train(tmp_path, "kept", dataclasses.replace(SHORT, keep_best=True))
+  assert status == 0 and "holds each seed's best evaluated train state" in capsys.readouterr().err
+  assert load_policy(kept, which="best").evaluation["env_steps"] == 1600
+  plain, _ = _train(tmp_path, "plain")
+  same = lambda a, b: all(
+    np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+  )
+  assert same(params(kept, "last"), params(kept, "best"))
+  assert not same(params(plain, "last"), params(plain, "best")) and same(params(plain, "best"), params(kept, "best"))
+  assert presets.resolve("cpu-default").keep_best and presets.resolve("cpu-naf", sensors="laser").keep_best
+  assert not presets.resolve("cpu-default", eval_every=0, stop_when_lapped=False).keep_best  # nothing to keep
+  with pytest.raises(ValueError, match="keep_best"):
+    dataclasses.replace(SHORT, keep_best=True, eval_every=0).validate()
+
+
 def test_evaluations_since_best_counts_from_the_youngest_seed(tmp_path):
   meta = dict(config_hash="h", sensors=["physical"], algo="ddpg")
   keeper = run_folder.BestKeeper(str(tmp_path), meta, 2, resume=False)
@@ -310,6 +329,7 @@ def test_brake_anneal_scales_the_brake_rate_with_the_noise_scale():
     ("lr_decay_updates", 500),
     ("simultaneous_updates", True),
     ("stop_when_lapped", True),
+    ("keep_best", True),
   ],
 )
 def test_later_fields_are_recorded_only_when_set(field, value):

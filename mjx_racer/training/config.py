@@ -114,6 +114,11 @@ class TrainConfig:
   Each round starts Adam afresh. 1 = one round on the training states."""
   distill_collect_steps: int = 1000
   """Vectorized steps of all envs that the students drive before each round after the first."""
+  keep_best: bool = False
+  """Beyond the paper: where no distillation runs, the last checkpoint holds each seed's best
+  training evaluation (RUN/best.npz) instead of the train state where training stopped, so that a
+  run whose evaluations peaked and fell ends with the policy of the peak. Needs evaluations and
+  the synchronous loop."""
   buffer_capacity: int = 65_536
   """Replay transitions per seed, all envs together (per-env ring = capacity // num_envs)."""
   warmup_steps: int = 5_000
@@ -287,6 +292,12 @@ class TrainConfig:
     if self.distill_updates:
       self._check_distill(usable)
     _check(
+      not self.keep_best or (self.eval_every > 0 and not self.asynchronous),
+      "keep_best",
+      "False without evaluations (eval_every 0) or in an asynchronous run",
+      self.keep_best,
+    )
+    _check(
       _is_int(self.camera_shift) and 0 <= self.camera_shift <= 16,
       "camera_shift",
       "an int in [0, 16]",
@@ -447,6 +458,7 @@ _OMITTED_AT_DEFAULT = (
   "distill_teacher",
   "distill_rounds",
   "distill_collect_steps",
+  "keep_best",
 )
 """Fields added after runs were recorded ("agent.x": AgentConfig's x): to_dict leaves them out while
 they hold their default, so the config.json, the configuration hash (resume) and the experiments'

@@ -219,8 +219,8 @@ def _loop(context: LoopContext, carry, start: int, saved: str) -> int:
     for c in range(start, host.total):
       carry, summary = trainer.chunk(carry, np.int32(c))
       stop = host.after_chunk(c, jax.device_get(summary), lambda: carry.train_state)
-      if trainer.distill is not None and (stop in ("lapped", "patience") or c + 1 == host.total):
-        carry = host.distill(carry)
+      if stop in ("lapped", "patience") or c + 1 == host.total:  # the run's end
+        carry = host.distill(carry) if trainer.distill is not None else host.keep_best(carry)
       if host.checkpoint_due(c, stop):
         host.save(c, carry)
       if stop:
@@ -339,6 +339,19 @@ class _HostSteps:
     if jax.process_index() == 0:
       for line in distill_report(loss, config.sensors, time.time() - t):
         print(line, file=sys.stderr, flush=True)
+    return carry
+
+  def keep_best(self, carry):
+    """carry with each seed's best-evaluated train state where config.keep_best asks for it, said on
+    stderr; else carry as it is."""
+    config = self.context.config
+    if not config.keep_best:
+      return carry
+    carry = run_folder.with_best_train_state(self.context.trainer, config, carry, self.context.best.path)
+    if jax.process_index() == 0:
+      print(
+        "\nthe last checkpoint holds each seed's best evaluated train state (keep_best)", file=sys.stderr, flush=True
+      )
     return carry
 
   def save(self, c: int, carry) -> None:

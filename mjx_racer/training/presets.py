@@ -5,7 +5,7 @@
 Resolution order: the preset's TrainConfig, then overrides through `dataclasses.replace`
 (agent fields such as `algo`, `dropout`, `aux_weight` go into the nested AgentConfig), then the
 settings that follow from the result where the overrides do not set them: the laser-only learner
-(LASER_ONLY), and no distillation, patience or best-policy teacher where they cannot apply.
+(LASER_ONLY), and no distillation, patience, best-policy teacher or kept best where they cannot apply.
 """
 
 from __future__ import annotations
@@ -81,6 +81,7 @@ CPU_DEFAULT = TrainConfig(
   stop_patience=2,
   distill_updates=2000,
   distill_teacher="best",
+  keep_best=True,
 )
 """DDPG + Sensor Dropout, all three sensors, the training circuit, sized for a 2-core CPU.
 
@@ -98,7 +99,8 @@ CPU_DEFAULT = TrainConfig(
   best has lapped and two evaluations have not beaten it (stop_patience).
 - Distillation: at the end, each seed's best-evaluated all-sensor policy (best.npz) teaches every
   sub-policy its actions in 2,000 steps of 128 replay states, and the last checkpoint holds the
-  result (distill_updates, distill_teacher; off where config.distill_applies does not hold)."""
+  result (distill_updates, distill_teacher; off where config.distill_applies does not hold). Where
+  it does not, the last checkpoint holds each seed's best-evaluated train state (keep_best)."""
 
 CPU_NAF = dataclasses.replace(
   CPU_DEFAULT,
@@ -180,6 +182,8 @@ def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
     config = dataclasses.replace(config, stop_patience=0)  # asked to train its whole budget, or no evaluations
   if "distill_teacher" not in train_over and config.eval_every == 0:  # no evaluation picks a best policy
     config = dataclasses.replace(config, distill_teacher="last")
+  if "keep_best" not in train_over and (config.eval_every == 0 or config.asynchronous):
+    config = dataclasses.replace(config, keep_best=False)
   return config.validate()
 
 

@@ -62,7 +62,7 @@ def make_trainer(config: config_lib.TrainConfig, track_json: str, devices: int |
     devices: D devices of the mesh (make_mesh; None = all); ValueError when N or B cannot be split.
       An asynchronous config takes none (it uses asynchronous.async_devices).
   """
-  host_only = dict(steps=0, log_every=0, eval_every=0, checkpoint_every=0)
+  host_only = dict(steps=0, log_every=0, eval_every=0, checkpoint_every=0, keep_best=False)
   config = dataclasses.replace(config, **host_only)
   if config.asynchronous:
     if devices is not None:
