@@ -293,7 +293,10 @@ class _HostSteps:
     if lapped and jax.process_index() == 0:
       print(
         f"\nstopping at {after:,} env steps: every evaluation episode of every seed drove a lap "
-        "(stop_when_lapped); the last checkpoint is this policy",
+        "(stop_when_lapped)"
+        + (
+          "" if config.keep_best or self.context.trainer.distill is not None else "; the last checkpoint is this policy"
+        ),
         file=sys.stderr,
         flush=True,
       )
