@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import signal
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +198,13 @@ def test_compile_ahead_leaves_the_evaluation_and_the_distillation_compiled():
   plain = trainer_lib.make_trainer(SHORT, json.dumps(TRACK, sort_keys=True))
   assert trainer_lib.compile_ahead(plain, dataclasses.replace(SHORT, eval_every=0), carry) is None  # nothing to do
   compiled = []
-  listener = lambda event, seconds, **kw: compiled.append(kw.get("fun_name")) if event == BACKEND_COMPILE else None
+
+  test_thread = threading.current_thread()
+
+  def listener(event, seconds, **kw):  # this thread's compilations only (another test's thread may be compiling)
+    if event == BACKEND_COMPILE and threading.current_thread() is test_thread:
+      compiled.append(kw.get("fun_name"))
+
   jax.monitoring.register_event_duration_secs_listener(listener)
   try:
     jax.block_until_ready(trainer.evaluate(carry.train_state))
