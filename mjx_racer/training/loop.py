@@ -220,7 +220,7 @@ def _loop(context: LoopContext, carry, start: int, saved: str) -> int:
       carry, summary = trainer.chunk(carry, np.int32(c))
       stop = host.after_chunk(c, jax.device_get(summary), lambda: carry.train_state)
       if stop in ("lapped", "patience") or c + 1 == host.total:  # the run's end
-        carry = host.distill(carry) if trainer.distill is not None else host.keep_best(carry)
+        carry = host.finish(carry)
       if host.checkpoint_due(c, stop):
         host.save(c, carry)
       if stop:
@@ -316,14 +316,21 @@ class _HostSteps:
       config_lib.crossed(self.context.config.checkpoint_every, before, after) or c + 1 == self.total or stop is not None
     )
 
-  def distill(self, carry):
-    """The run's distillation (trainer.distill) of the final train state, or of each seed's best
-    evaluated one (config.distill_teacher), with its progress and the per-configuration action
-    errors at its first and last tenth of steps on stderr."""
-    config, t = self.context.config, time.time()
+  def finish(self, carry):
+    """The run's end: each seed's best evaluated train state where the run ends with it (the
+    distillation's best teacher, config.distill_teacher, or config.keep_best where nothing is
+    distilled), then the distillation (trainer.distill) with its progress and the
+    per-configuration action errors at its first and last tenth of steps on stderr."""
+    config, distill, t = self.context.config, self.context.trainer.distill, time.time()
     self.context.compiled()
-    if config.distill_teacher == "best":
+    if (config.distill_teacher == "best") if distill is not None else config.keep_best:
       carry = run_folder.with_best_train_state(self.context.trainer, config, carry, self.context.best.path)
+    if distill is None:
+      if config.keep_best and jax.process_index() == 0:
+        print(
+          "\nthe last checkpoint holds each seed's best evaluated train state (keep_best)", file=sys.stderr, flush=True
+        )
+      return carry
     if jax.process_index() == 0:
       print(
         f"\ndistilling the {config.distill_teacher} all-sensor policy into every sub-policy: "
@@ -337,24 +344,11 @@ class _HostSteps:
         file=sys.stderr,
         flush=True,
       )
-    carry, loss = self.context.trainer.distill(carry)
+    carry, loss = distill(carry)
     loss = np.asarray(jax.device_get(loss))  # (K, U, N)
     if jax.process_index() == 0:
       for line in distill_report(loss, config.sensors, time.time() - t):
         print(line, file=sys.stderr, flush=True)
-    return carry
-
-  def keep_best(self, carry):
-    """carry with each seed's best-evaluated train state where config.keep_best asks for it, said on
-    stderr; else carry as it is."""
-    config = self.context.config
-    if not config.keep_best:
-      return carry
-    carry = run_folder.with_best_train_state(self.context.trainer, config, carry, self.context.best.path)
-    if jax.process_index() == 0:
-      print(
-        "\nthe last checkpoint holds each seed's best evaluated train state (keep_best)", file=sys.stderr, flush=True
-      )
     return carry
 
   def save(self, c: int, carry) -> None:
