@@ -23,6 +23,7 @@ import math
 import multiprocessing
 import os
 import shutil
+import subprocess
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Callable, Dict, List, Optional, Sequence
@@ -38,6 +39,8 @@ from mjx_racer.evaluation.policy import Policy, load_policy
 from mjx_racer.sim.track import load_track
 
 FULL_SUBSET = "+".join(SENSORS)
+CODE_DIR = "_code"
+"""results/runs/_code/<run>.json: the commits of the code that started or resumed each run."""
 """Name of the full-sensor configuration."""
 ROLES = ("training", "testing")
 """The two circuits of the paper, by role."""
@@ -172,7 +175,7 @@ FULL = Profile(
   multi_variants=tuple((algo, ("none", "dropout", "sd", "sd-aux", "sd2")) for algo in ("ddpg", "naf")),
   aux_weight=0.1,
   eval_episodes=8,
-  eval_max_steps=1500,
+  eval_max_steps=2500,
   noise=(("physical", 0.1), ("laser", 1.0), ("camera", 20.0)),
   reference_episodes=6,
   reference_steps=400,
@@ -309,8 +312,7 @@ def train_config(profile: Profile, spec: RunSpec) -> config_lib.TrainConfig:
   overrides.update(VARIANTS.get(spec.variant, dict(dropout="none")))
   if spec.variant == "sd-aux":
     overrides["aux_weight"] = profile.aux_weight
-  preset = profile.naf_preset if spec.algo == "naf" and profile.naf_preset else profile.preset
-  return presets.resolve(preset, **overrides)
+  return presets.resolve(preset_of(profile, spec), **overrides)
 
 
 def run_dir(results: str, name: str) -> str:
@@ -346,53 +348,123 @@ def _train_job(job: tuple) -> str:
 
 
 def ensure_runs(
-  profile: Profile, results: str, names: Optional[Sequence[str]] = None, jobs: Optional[int] = None
+  profile: Profile,
+  results: str,
+  names: Optional[Sequence[str]] = None,
+  jobs: Optional[int] = None,
+  retrain_stale: bool = False,
 ) -> Dict[str, str]:
-  """Trains the runs that are missing or stale (resumes partial ones); returns {name: run dir}.
+  """Trains the runs that are missing (resumes partial ones); returns {name: run dir}.
 
   A run is tried once per process: when its training failed, later calls leave it missing
-  (so the experiments that need it fail, and the others go on).
+  (so the experiments that need it fail, and the others go on). A stale run (its config.json
+  differs from what the profile asks for) is deleted and trained again only with
+  `retrain_stale`: a pass that spans several sittings must not lose hours of runs to a changed
+  preset without being told.
 
   Args:
     profile: the budget profile.
     results: the results folder (runs live in results/runs/<name>).
     names: which runs (default: all of the profile's).
     jobs: training processes side by side (default: profile.jobs).
+    retrain_stale: delete and train again the runs whose configuration changed.
   Raises:
+    ValueError naming the stale runs (before training any run) when not `retrain_stale`.
     RuntimeError naming the runs whose training failed (after training all the others).
   """
   specs = run_specs(profile)
   names = list(specs) if names is None else list(names)
-  jobs_todo = []
+  jobs_todo, stale = [], []
   for name in names:
     if (os.path.abspath(results), name) in _ATTEMPTED:
       continue
-    _ATTEMPTED.add((os.path.abspath(results), name))
     config = train_config(profile, specs[name])
     track_json = load_track(config.track).to_json()
-    record = config_lib.run_record(config, track_json, profile.preset)
+    record = config_lib.run_record(config, track_json, preset_of(profile, specs[name]))
     path = run_dir(results, name)
     state = _run_state(path, record, config)
     if state == "stale":
-      log(f"{name}: the cached run has another configuration; training it again")
-      shutil.rmtree(path)
+      stale.append(name)
     if state != "done":
       jobs_todo.append((name, config, track_json, path, record, state == "partial"))
+  if stale and not retrain_stale:
+    raise ValueError(
+      f"{', '.join(stale)}: the cached run(s) in {os.path.join(results, 'runs')} have another configuration than "
+      "the profile asks for (a preset or the profile changed). Pass --retrain-stale to delete and train them "
+      "again, or move them away."
+    )
+  for name in stale:
+    log(f"{name}: the cached run has another configuration; training it again")
+    shutil.rmtree(run_dir(results, name))
+    _forget_code(results, name)
+  _ATTEMPTED.update((os.path.abspath(results), job[0]) for job in jobs_todo)
   if jobs_todo:
-    _train_all(jobs_todo, jobs or profile.jobs)
+    _train_all(jobs_todo, jobs or profile.jobs, results)
   return {name: run_dir(results, name) for name in names}
 
 
-def _train_all(todo: list, jobs: int) -> None:
-  """Runs the training jobs, the camera ones first, `jobs` processes at a time."""
+def preset_of(profile: Profile, spec: RunSpec) -> str:
+  """The name of the preset a run starts from (NAF runs: the profile's naf_preset, when it has one)."""
+  return profile.naf_preset if spec.algo == "naf" and profile.naf_preset else profile.preset
+
+
+def code_version() -> str:
+  """`git describe --always --dirty` of the checkout the experiments run from ('unknown' outside git)."""
+  try:
+    out = subprocess.run(
+      ["git", "describe", "--always", "--dirty", "--abbrev=7"],
+      capture_output=True,
+      text=True,
+      timeout=10,
+      cwd=os.path.dirname(os.path.abspath(__file__)),
+    )
+    return out.stdout.strip() or "unknown"
+  except (OSError, subprocess.SubprocessError):
+    return "unknown"
+
+
+def _code_path(results: str, name: str) -> str:
+  return os.path.join(results, "runs", CODE_DIR, f"{name}.json")
+
+
+def record_code(results: str, name: str, resumed: bool) -> None:
+  """Appends {'commit', 'started', 'resumed'} to the run's code record (before it trains)."""
+  entries = run_code(results, name) + [
+    {"commit": code_version(), "started": time.strftime("%Y-%m-%d %H:%M:%S"), "resumed": bool(resumed)}
+  ]
+  os.makedirs(os.path.dirname(_code_path(results, name)), exist_ok=True)
+  with open(_code_path(results, name), "w") as f:
+    json.dump(entries, f, indent=1)
+
+
+def run_code(results: str, name: str) -> list:
+  """The run's code record: one entry per start or resume ([] when none was recorded)."""
+  try:
+    with open(_code_path(results, name)) as f:
+      return json.load(f)
+  except (OSError, ValueError):
+    return []
+
+
+def _forget_code(results: str, name: str) -> None:
+  if os.path.isfile(_code_path(results, name)):
+    os.remove(_code_path(results, name))
+
+
+def _train_all(todo: list, jobs: int, results: str) -> None:
+  """Runs the training jobs, the camera ones first, `jobs` processes at a time, recording the
+  code of each before it starts."""
   todo = sorted(todo, key=lambda j: -len(j[1].sensors) - 3 * ("camera" in j[1].sensors))
   t0 = time.time()
-  log(f"training {len(todo)} run(s): {', '.join(j[0] for j in todo)} ({jobs} process(es))")
+  log(f"training {len(todo)} run(s): {', '.join(j[0] for j in todo)} ({jobs} process(es), code {code_version()})")
   failed = []
   if jobs <= 1 or len(todo) == 1:
     for job in todo:
+      record_code(results, job[0], resumed=job[5])
       failed += _try(lambda: _train_job(job), job[0])
   else:
+    for job in todo:
+      record_code(results, job[0], resumed=job[5])
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
       futures = {pool.submit(_train_job, job): job[0] for job in todo}
       for future in as_completed(futures):
@@ -694,7 +766,8 @@ def finish(
   folder; returns the data."""
   figures = [os.path.basename(f) for f in figures]
   body = body.rstrip() + "\n\n" + "\n\n".join(f"![{os.path.splitext(f)[0]}]({f})" for f in figures)
-  data = dict(experiment=number, title=title, profile=profile.name, **data, claims=claims, figures=figures)
+  data = dict(experiment=number, title=title, profile=profile.name, commit=code_version(), **data)
+  data.update(claims=claims, figures=figures)
   write_outputs(folder, stem, data, experiment_markdown(title, profile, body, claims))
   return data
 

@@ -1,6 +1,6 @@
 """The competence check: does each run's last checkpoint (the one experiments 2-8 use) drive?
 
-Per run, seed, circuit and sensor subset, the number of held-out evaluation episodes (the
+Per run, seed, circuit (the profile's every circuit, the transfer one included) and sensor subset, the number of held-out evaluation episodes (the
 profile's seeded starts) that drove at least one lap, from the same cached sweeps as
 experiments 2, 3 and 7. A run *drives* when, with all its sensors on the training circuit, at
 least DRIVES of all its episodes (seeds x starts) lap. A claim that uses a run that does not
@@ -29,7 +29,7 @@ def measure(profile: common.Profile, results: str) -> Dict[str, dict]:
   """{run: {'episodes': starts per seed, 'lapped': {role: {subset: [per seed]}}, 'drives': bool}}."""
   out = {}
   for names in _sweep_groups(profile):
-    for role in common.ROLES:
+    for role in profile.circuits():
       table = common.sweep(profile, results, names, role)
       for name in names:
         run = out.setdefault(name, {"episodes": profile.eval_episodes, "lapped": {}})

@@ -5,9 +5,11 @@
     python -m experiments.run_all --profile full --seeds 1 --algos ddpg --jobs 2   # a first look
     python -m experiments.run_all --report-only           # REPORT.md from the JSON already there
 
-All runs are trained first (results/runs/, reused when their config is unchanged), then
-each experiment reads them. An experiment that fails is reported in REPORT.md and makes
-the exit status 1; the others still run.
+All runs are trained first (results/runs/, reused when their config is unchanged; a run whose
+configuration changed stops the pass unless --retrain-stale), then each experiment reads them.
+An experiment that fails is reported in REPORT.md and makes the exit status 1; the others still
+run. The report names the commits that trained the runs and wrote each experiment, and places
+a person's note from results/notes/<experiment>.md in that experiment's section.
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ import importlib
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 import traceback
+from typing import Callable, Optional, Sequence
 
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -66,20 +68,6 @@ def run_experiment(module: str, profile: common.Profile, results: str) -> dict:
     return {"ok": False, "wall_s": time.time() - t0, "error": traceback.format_exc(limit=4)}
 
 
-def _commit() -> str:
-  try:
-    out = subprocess.run(
-      ["git", "rev-parse", "--short", "HEAD"],
-      capture_output=True,
-      text=True,
-      timeout=10,
-      cwd=os.path.dirname(os.path.abspath(__file__)),
-    )
-    return out.stdout.strip() or "unknown"
-  except (OSError, subprocess.SubprocessError):
-    return "unknown"
-
-
 def _load(results: str, stem: str):
   path = os.path.join(results, f"{stem}.json")
   if not os.path.isfile(path):
@@ -105,6 +93,22 @@ def training_seconds(profile: common.Profile, results: str) -> tuple:
   return total, runs
 
 
+def training_code(profile: common.Profile, results: str) -> str:
+  """Which commits trained the profile's runs (results/runs/_code), for the report's header."""
+  by_commit, unknown = {}, []
+  for name in common.run_specs(profile):
+    entries = common.run_code(results, name)
+    for commit in dict.fromkeys(e["commit"] for e in entries):
+      by_commit.setdefault(commit, []).append(name)
+    if not entries and os.path.isdir(common.run_dir(results, name)):
+      unknown.append(name)
+  parts = [f"`{c}` ({len(n)} run(s){': ' + ', '.join(n) if len(by_commit) > 1 else ''})" for c, n in by_commit.items()]
+  text = "Runs trained (started or resumed) by the code of " + ", ".join(parts) + "." if parts else ""
+  if unknown:
+    text += f" Not recorded for {', '.join(unknown)} (trained before the record existed)."
+  return text.strip()
+
+
 def _experiments_time(status: dict) -> str:
   """' The N experiments run in this pass took M min.' (empty when none ran: --report-only)."""
   ran = [st["wall_s"] for number, st in status.items() if number != 0]
@@ -124,19 +128,52 @@ def _verdict_cell(claim: dict, comp: dict) -> str:
   return f"{NOT_COUNTED} ({text}): {', '.join(failing)} {'does' if len(failing) == 1 else 'do'} not drive"
 
 
+NOTES_DIR = "notes"
+"""results/notes/<experiment stem>.md: a person's paragraph on what changed since the previous
+pass and why; the report places it in the experiment's section (reruns keep it)."""
+MOVED = {"held": ("contradicted", "inconclusive"), "did not hold": ("holds",)}
+"""Verdicts of the previous pass (difference of means) and the new verdicts that count as moved."""
+
+
+def moved(claims: Sequence[dict], before: Callable) -> list:
+  """The claims whose verdict moved since the previous pass: held before and does not hold now,
+  or did not hold before and holds now."""
+  return [c for c in claims if c["verdict"] in MOVED.get(before(c), ())]
+
+
+def since_previous(results: str, stem: str, claims: Sequence[dict], before: Optional[Callable]) -> str:
+  """The experiment's 'Since the previous pass' paragraph: the person's note, and the claims
+  whose verdict moved (a reminder to write the note where there is none)."""
+  path = os.path.join(results, NOTES_DIR, f"{stem}.md")
+  note = open(path).read().strip() if os.path.isfile(path) else ""
+  shifted = moved(claims, before) if before else []
+  if not note and not shifted:
+    return ""
+  lines = ["### Since the previous pass", ""]
+  if shifted:
+    lines += [
+      "Verdicts that moved: " + "; ".join(f"{c['claim']} ({before(c)} -> {c['verdict']})" for c in shifted) + ".",
+      "",
+    ]
+  lines.append(note or f"_No note yet: write what changed and why in `{NOTES_DIR}/{stem}.md`._")
+  return "\n".join(lines) + "\n\n"
+
+
 def report(profile: common.Profile, results: str, status: dict, wall_s: float) -> str:
   """Writes results/REPORT.md: every claim of the paper beside our number, then each experiment."""
   trained_s, runs = training_seconds(profile, results)
   lines = [
     "# Sensor Dropout experiments: our numbers beside the paper's",
     "",
-    f"Profile {common.profile_label(profile)}, commit `{_commit()}`, "
+    f"Profile {common.profile_label(profile)}, commit `{common.code_version()}`, "
     f"written {time.strftime('%Y-%m-%d %H:%M')}, "
     f"{wall_s / 60:.1f} min for this pass (a pass trains only the runs it does not find, and "
     "reuses cached sweeps); "
     f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
     "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
     "side with `--jobs` overlap in time)." + _experiments_time(status),
+    "",
+    training_code(profile, results),
     "",
   ]
   if profile.name in common.TINY_PROFILES:
@@ -189,9 +226,12 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     with open(os.path.join(results, f"{stem}.md")) as f:
       page = _demote(f.read())
     took = f" ({st['wall_s']:.0f} s)" if st else ""
+    written = f" Written by the code of `{data['commit']}`." if data.get("commit") else ""
     sections.append(
       f"## {data['title']}{took}\n\nFiles: `{stem}.json`, `{stem}.md`, "
-      f"{', '.join(f'`{x}`' for x in figures)}.\n\n{page}"
+      f"{', '.join(f'`{x}`' for x in figures)}.{written}\n\n"
+      + since_previous(results, stem, data["claims"], before if earlier else None)
+      + page
     )
   headers = ["exp", "claim", "paper", "ours", "verdict"] + ([previous.label(earlier)] if earlier else [])
   lines.append(common.md_table(headers, [r if earlier else r[:5] for r in rows]))
@@ -230,6 +270,9 @@ def main(argv=None) -> int:
   parser.add_argument("--uni-seeds", type=int, help="seeds per uni-modal run (default: --seeds or the profile's)")
   parser.add_argument("--algos", help="comma list: train and analyse only these algorithms' runs (ddpg,naf)")
   parser.add_argument("--report-only", action="store_true", help="only rewrite REPORT.md from the JSON files")
+  parser.add_argument(
+    "--retrain-stale", action="store_true", help="delete and train again the cached runs whose configuration changed"
+  )
   args = parser.parse_args(argv)
   if args.jobs is not None and args.jobs < 1:
     raise SystemExit("--jobs must be >= 1")
@@ -242,7 +285,9 @@ def main(argv=None) -> int:
   t0, status = time.time(), {}
   if not args.report_only:
     try:
-      common.ensure_runs(profile, results, jobs=args.jobs)
+      common.ensure_runs(profile, results, jobs=args.jobs, retrain_stale=args.retrain_stale)
+    except ValueError as e:
+      raise SystemExit(f"run_all: {e}")
     except RuntimeError as e:  # the experiments that need the failed runs fail below; the others run
       common.log(str(e))
       status[0] = {"ok": False, "wall_s": time.time() - t0, "error": str(e)}

@@ -106,10 +106,12 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
   assert "The 8 experiment(s) run in this pass took" in report
   assert "FAILED" not in report and "not run" not in report
   assert report.index("## Competence check") < report.index("## Claims")
+  assert f"Runs trained (started or resumed) by the code of `{common.code_version()}` (9 run(s))." in report
+  assert all(_json(results, stem)["commit"] == common.code_version() for _, stem, _ in run_all.EXPERIMENTS)
   comp = _json(results, "01_training_curves")["competence"]
   assert set(comp) == set(common.run_specs(PROFILE))
   for name, run in comp.items():
-    assert set(run["lapped"]) == set(common.ROLES)
+    assert set(run["lapped"]) == set(PROFILE.circuits())
     subsets = run["lapped"]["training"]
     assert len(subsets) == (1 if "-multi-" not in name else len(common.CONFIGS))
     k = PROFILE.seeds_of(common.run_specs(PROFILE)[name])
@@ -364,6 +366,45 @@ def test_a_failed_training_run_does_not_stop_the_others(tmp_path, monkeypatch):
   assert sorted(trained) == sorted(n for n in common.run_specs(common.QUICK) if n != "ddpg-laser")
   common.ensure_runs(common.QUICK, str(tmp_path), jobs=1)  # each run is tried once per process
   assert len(trained) == len(common.run_specs(common.QUICK)) - 1
+
+
+def test_a_stale_run_stops_the_pass_unless_retrain_stale(tmp_path, monkeypatch):
+  """A run whose config.json differs from the profile's is neither deleted nor trained without
+  retrain_stale; with it, it is trained again, and every start is recorded with its commit."""
+  trained = []
+  monkeypatch.setattr(common, "_train_job", lambda job: trained.append(job[0]))
+  stale = common.run_dir(str(tmp_path), "ddpg-laser")
+  os.makedirs(stale)
+  with open(os.path.join(stale, "config.json"), "w") as f:
+    json.dump({"steps": 1}, f)
+  with pytest.raises(ValueError, match="ddpg-laser.*--retrain-stale"):
+    common.ensure_runs(common.QUICK, str(tmp_path), jobs=1)
+  assert trained == [] and os.path.isfile(os.path.join(stale, "config.json"))
+  common.ensure_runs(common.QUICK, str(tmp_path), jobs=1, retrain_stale=True)
+  assert sorted(trained) == sorted(common.run_specs(common.QUICK)) and not os.path.exists(stale)
+  (entry,) = common.run_code(str(tmp_path), "ddpg-laser")
+  assert entry["commit"] == common.code_version() and entry["resumed"] is False
+  assert run_all.training_code(common.QUICK, str(tmp_path)).startswith(
+    f"Runs trained (started or resumed) by the code of `{common.code_version()}` (9 run(s))."
+  )
+
+
+def test_the_report_shows_moved_verdicts_and_the_persons_note(tmp_path):
+  claims = [
+    {"claim": "a", "verdict": "inconclusive"},
+    {"claim": "b", "verdict": "holds"},
+    {"claim": "c", "verdict": "holds"},
+  ]
+  before = {"a": "held", "b": "did not hold", "c": "held"}.get
+  text = run_all.since_previous(str(tmp_path), "03_x", claims, lambda c: before(c["claim"]))
+  assert "Verdicts that moved: a (held -> inconclusive); b (did not hold -> holds)." in text
+  assert "_No note yet: write what changed and why in `notes/03_x.md`._" in text
+  os.makedirs(tmp_path / "notes")
+  (tmp_path / "notes" / "03_x.md").write_text("The camera-free sub-policies now drive.\n")
+  assert "The camera-free sub-policies now drive." in run_all.since_previous(
+    str(tmp_path), "03_x", claims[2:], lambda c: before(c["claim"])
+  )
+  assert run_all.since_previous(str(tmp_path), "04_y", claims[2:], lambda c: before(c["claim"])) == ""
 
 
 def test_compile_times_reads_jax_compile_logs_and_names_the_runs(capsys):
