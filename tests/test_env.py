@@ -403,3 +403,67 @@ def test_moving_reset_stacks_show_the_car_moving():
     still = jax.jit(standing.reset)(jax.random.PRNGKey(0)).obs
     for name in ("laser", "camera"):
       assert np.all(np.asarray(still[name]) == np.asarray(still[name][:1])), name
+
+
+# --- driving the circuit backwards ------------------------------------------------------------
+
+
+def _backwards_json(name: str) -> dict:
+  """The track whose control points run the other way: its own spline, the same curve."""
+  from mjx_racer.sim.track import load_track
+
+  data = load_track(name).to_json()
+  return dict(data, name=f"{name}-backwards", points=data["points"][::-1])
+
+
+def test_a_reversed_episode_senses_and_scores_as_the_reversed_circuit():
+  """reverse_prob=1 drives the circuit backwards: from the same car states, the physical sensor,
+  the laser, the reward and the progress equal those of the circuit whose control points run the
+  other way, an independently built centerline."""
+  from mjx_racer.sim.track import make_projector
+
+  sensors = ("physical", "laser")
+  backwards = make_env("tiny", sensors, random_start=True, reverse_prob=1.0)
+  reference = make_env(_backwards_json("tiny"), sensors, random_start=True)
+  ks = keys(3)
+  a = jax.vmap(backwards.reset)(ks)
+  b = jax.vmap(reference.reset)(ks)
+  s, _, _, index = jax.vmap(make_projector(reference.track))(a.pipeline_state.data.qpos[:, :2])
+  b = b.replace(
+    pipeline_state=dataclasses.replace(b.pipeline_state, data=a.pipeline_state.data, s=s, track_index=index)
+  )
+  np.testing.assert_allclose(np.asarray(a.obs["physical"][:, 4]), 0.0, atol=1e-4)  # turned around: no heading error
+  action = jnp.tile(jnp.array([0.05, 0.6]), (BATCH, 1))
+  step_a, step_b = jax.jit(jax.vmap(backwards.step)), jax.jit(jax.vmap(reference.step))
+  for _ in range(6):  # the laser stacks are whole new frames after 4 steps
+    a, b = step_a(a, action), step_b(b, action)
+  np.testing.assert_allclose(np.asarray(a.obs["physical"]), np.asarray(b.obs["physical"]), atol=2e-3)
+  np.testing.assert_allclose(np.asarray(a.obs["laser"]), np.asarray(b.obs["laser"]), atol=0.05)
+  np.testing.assert_allclose(np.asarray(a.reward), np.asarray(b.reward), rtol=1e-2, atol=1e-3)
+  progress = np.asarray(a.metrics["progress"])
+  np.testing.assert_allclose(progress, np.asarray(b.metrics["progress"]), atol=0.02)
+  assert progress.min() > 0.2, f"driving backwards must count as progress, got {progress}"
+  forward = jax.vmap(make_env("tiny", sensors, random_start=True).reset)(ks)
+  np.testing.assert_array_equal(  # the same seeded start points: only the heading turns
+    np.asarray(forward.pipeline_state.data.qpos[:, :2]),
+    np.asarray(jax.vmap(backwards.reset)(ks).pipeline_state.data.qpos[:, :2]),
+  )
+
+
+def test_reverse_prob_draws_both_directions_and_evaluations_drive_forwards():
+  from mjx_racer.training import config as config_lib
+
+  env = make_env("tiny", ("physical",), random_start=True, reverse_prob=0.5)
+  state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64))
+  direction = np.asarray(state.pipeline_state.direction)
+  assert set(direction) == {-1.0, 1.0} and 16 < (direction < 0).sum() < 48, direction
+  np.testing.assert_allclose(np.asarray(state.obs["physical"][:, 4]), 0.0, atol=1e-4)
+  stepped = jax.jit(jax.vmap(env.step))(state, jnp.tile(jnp.array([0.0, 1.0]), (64, 1)))
+  assert np.asarray(stepped.reward).min() > 0, "full throttle along either direction earns reward"
+  with pytest.raises(EnvConfigError, match="reverse_prob"):
+    make_env("tiny", ("physical",), reverse_prob=1.5)
+  with pytest.raises(ValueError, match="reverse_prob"):
+    config_lib.TrainConfig(track="tiny", reverse_prob=-0.1).validate()
+  config = config_lib.TrainConfig(track="tiny", reverse_prob=0.5)
+  assert config_lib.env_options(config)["reverse_prob"] == 0.5
+  assert config_lib.eval_env_options(config)["reverse_prob"] == 0.0

@@ -52,6 +52,7 @@ class RacerState:
   steps: jax.Array  # control steps since reset, int32
   stalled: jax.Array  # consecutive stalled control steps, int32
   bad_actions: jax.Array  # non-finite actions replaced by 0 this episode, int32
+  direction: jax.Array  # +1 the circuit's own direction, -1 backwards (EnvConfig.reverse_prob), float32
 
 
 class RacerEnv(Env):
@@ -108,8 +109,8 @@ class RacerEnv(Env):
     return self.config.lidar_range
 
   def reset(self, rng: jax.Array) -> State:
-    (key_start,) = jax.random.split(rng, 1)
-    qpos, qvel = self._start_state(key_start)
+    direction, key_start = self._direction(rng)
+    qpos, qvel = self._start_state(key_start, direction)
     # No mjx.forward: a physics step recomputes every derived field from qpos and qvel, and
     # nothing reads them in between (to_mujoco runs mj_forward). Leaving it out keeps an
     # autoreset branch's tracing and compilation small.
@@ -119,7 +120,7 @@ class RacerEnv(Env):
     zero_f, zero_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
     rstate = RacerState(
       data=data,
-      physical=self._physical(qpos, qvel, lateral, tangent),
+      physical=self._physical(qpos, qvel, lateral, tangent, direction),
       track_index=index,
       laser_ring=laser_ring if laser_ring is not None else jnp.zeros((0,)),
       camera_ring=camera_ring if camera_ring is not None else jnp.zeros((0,), jnp.uint8),
@@ -131,6 +132,7 @@ class RacerEnv(Env):
       steps=zero_i,
       stalled=zero_i,
       bad_actions=zero_i,
+      direction=direction,
     )
     obs = self._observe(rstate)
     metrics = {k: zero_f for k in _METRIC_NAMES}
@@ -150,7 +152,7 @@ class RacerEnv(Env):
     qvel = finite_or_zero(jnp.where(nonfinite, rs.data.qvel, data.qvel))
     s, lateral, tangent, index = self._project(qpos[:2], rs.track_index)
     laser, frame = self._sense(qpos, s)
-    physical = self._physical(qpos, qvel, lateral, tangent)
+    physical = self._physical(qpos, qvel, lateral, tangent, rs.direction)
     rs = self._advance(rs, data, s, laser, frame, bad=jnp.sum(~finite) > 0, speed=physical[0])
     rs = dataclasses.replace(rs, physical=physical, track_index=index)
     v, track_pos, theta = physical[:3], physical[3], physical[4]
@@ -194,7 +196,18 @@ class RacerEnv(Env):
     )
 
   # --- pieces -------------------------------------------------------------
-  def _start_state(self, key):
+  def _direction(self, rng) -> Tuple[jax.Array, jax.Array]:
+    """(direction, key of the start): +1 (the circuit's own direction) or -1 (backwards, with
+    probability reverse_prob). Without a draw (reverse_prob 0 or 1) the start's key is the one it
+    always was, so seeded starts stay where they were."""
+    p = self.config.reverse_prob
+    if p <= 0.0 or p >= 1.0:
+      (key_start,) = jax.random.split(rng, 1)
+      return jnp.float32(-1.0 if p >= 1.0 else 1.0), key_start
+    key_start, key_direction = jax.random.split(rng)
+    return jnp.where(jax.random.bernoulli(key_direction, p), -1.0, 1.0).astype(jnp.float32), key_start
+
+  def _start_state(self, key, direction):
     tr = self.track
     lo, hi = self.config.start_speed, self.config.start_speed_max
     if hi > lo:
@@ -208,6 +221,7 @@ class RacerEnv(Env):
     else:
       p, h = tr.start_pose
       xy, yaw = jnp.asarray(p, jnp.float32), jnp.float32(h)
+    yaw = jnp.where(direction < 0, wrap_angle(yaw + jnp.pi), yaw)
     qpos = jnp.asarray(self.scene.physics.qpos0, jnp.float32).at[:3].set(jnp.stack([xy[0], xy[1], yaw]))
     qvel = jnp.zeros(self.scene.physics.nv, jnp.float32)
     qvel = qvel.at[:2].set(v * jnp.array([jnp.cos(yaw), jnp.sin(yaw)]))
@@ -266,7 +280,7 @@ class RacerEnv(Env):
   def _advance(self, rs: RacerState, data, s, laser, frame, bad, speed) -> RacerState:
     length = self.track.length
     ds = jnp.mod(s - rs.s + 0.5 * length, length) - 0.5 * length
-    progress = rs.progress + ds
+    progress = rs.progress + rs.direction * ds
     time = (rs.steps + 1) * self.dt
     laps = jnp.maximum(rs.laps, jnp.floor(progress / length).astype(jnp.int32))
     new_lap = laps > rs.laps
@@ -297,10 +311,12 @@ class RacerEnv(Env):
       obs["camera"] = rs.camera_ring
     return obs
 
-  def _physical(self, qpos, qvel, lateral, tangent) -> jax.Array:
-    """[car-frame velocity (3), trackPos, heading error, 4 wheel spins, motor speed] (10,)."""
+  def _physical(self, qpos, qvel, lateral, tangent, direction) -> jax.Array:
+    """[car-frame velocity (3), trackPos, heading error, 4 wheel spins, motor speed] (10,);
+    trackPos and heading error against the centerline driven in `direction` (+1 or -1)."""
     v = _yaw_to_mat(qpos[2]).T @ jnp.stack([qvel[0], qvel[1], jnp.zeros_like(qvel[0])])
-    theta = wrap_angle(qpos[2] - tangent)
+    lateral = direction * lateral  # the left normal of the reversed centerline is the right one
+    theta = wrap_angle(qpos[2] - jnp.where(direction < 0, tangent + jnp.pi, tangent))
     spins = qvel[jnp.asarray(self._ids["spin_dofs"])]
     motor = jnp.mean(spins[2:])
     vec = jnp.concatenate([v, jnp.stack([lateral / (0.5 * self.track.width), theta]), spins, motor[None]])

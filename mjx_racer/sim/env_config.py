@@ -43,6 +43,12 @@ class EnvConfig:
   """When above start_speed, each reset draws its forward speed uniformly from
     [start_speed, start_speed_max] m/s (exploring starts: with random_start, the car then
     meets every corner at every speed, not only at the speed it reaches from a standstill)."""
+  reverse_prob: float = 0.0
+  """Probability that a reset turns the car around to drive the circuit backwards: trackPos,
+    heading error, progress, laps and the reward are then measured against the reversed
+    centerline. The shipped training circuit turns mostly left (372 m of left-hand corners of radius
+    under 200 m, 63 m of right-hand ones); driven backwards, its corners turn right. 0 = always the circuit's own
+    direction, 1 = always backwards."""
   start_history: bool = True
   """The laser and camera stacks of a reset hold the frames the car would have seen in its last
     STACK - 1 control steps had it been driving straight at its start velocity, so that a moving
@@ -61,6 +67,7 @@ class EnvConfig:
         f"image_size must be an int in [8, 512], got {self.image_size}",
       ),
       (self.stall_steps >= 1, f"stall_steps must be >= 1, got {self.stall_steps}"),
+      (0.0 <= self.reverse_prob <= 1.0, f"reverse_prob must be in [0, 1], got {self.reverse_prob}"),
       (0 <= self.start_speed <= 80, f"start_speed must be in [0, 80] m/s, got {self.start_speed}"),
       (
         self.start_speed_max == 0 or self.start_speed <= self.start_speed_max <= 80,

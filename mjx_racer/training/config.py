@@ -43,6 +43,10 @@ class TrainConfig:
   start_speed_max: float = 0.0
   """When above start_speed, training resets draw their speed uniformly from
   [start_speed, start_speed_max] m/s (EnvConfig.start_speed_max); 0 = off."""
+  reverse_prob: float = 0.0
+  """Probability that a training reset drives the circuit backwards (EnvConfig.reverse_prob), so
+  that a circuit of mostly left-hand corners also teaches right-hand ones; evaluations always
+  drive the circuit's own direction. 0 = off."""
   start_history: bool = False
   """The frame stacks of a moving training reset show the car moving (EnvConfig.start_history):
   the frames of the last control steps along its start velocity; False = copies of the first
@@ -375,11 +379,12 @@ def env_options(config: TrainConfig) -> dict:
     start_speed=config.start_speed,
     start_speed_max=config.start_speed_max,
     start_history=config.start_history,
+    reverse_prob=config.reverse_prob,
   )
 
 
-STANDING_START = dict(start_speed=0.0, start_speed_max=0.0)
-"""EnvConfig fields of an evaluation episode's start: speed 0."""
+STANDING_START = dict(start_speed=0.0, start_speed_max=0.0, reverse_prob=0.0)
+"""EnvConfig fields of an evaluation episode's start: speed 0, the circuit's own direction."""
 
 
 def eval_env_options(config: TrainConfig, random_start: bool = False, max_steps: Optional[int] = None) -> dict:
@@ -440,6 +445,7 @@ _OMITTED_AT_DEFAULT = (
   "stop_when_lapped",
   "stop_patience",
   "start_history",
+  "reverse_prob",
   "agent.lr_decay_updates",
   "agent.simultaneous_updates",
   "agent.fusion",
