@@ -39,9 +39,9 @@ from mjx_racer.evaluation.policy import Policy, load_policy
 from mjx_racer.sim.track import load_track
 
 FULL_SUBSET = "+".join(SENSORS)
+"""Name of the full-sensor configuration."""
 CODE_DIR = "_code"
 """results/runs/_code/<run>.json: the commits of the code that started or resumed each run."""
-"""Name of the full-sensor configuration."""
 ROLES = ("training", "testing")
 """The two circuits of the paper, by role."""
 TRANSFER = "transfer"

@@ -144,8 +144,10 @@ def moved(claims: Sequence[dict], before: Callable) -> list:
 def since_previous(results: str, stem: str, claims: Sequence[dict], before: Optional[Callable]) -> str:
   """The experiment's 'Since the previous pass' paragraph: the person's note, and the claims
   whose verdict moved (a reminder to write the note where there is none)."""
-  path = os.path.join(results, NOTES_DIR, f"{stem}.md")
-  note = open(path).read().strip() if os.path.isfile(path) else ""
+  path, note = os.path.join(results, NOTES_DIR, f"{stem}.md"), ""
+  if os.path.isfile(path):
+    with open(path) as f:
+      note = f.read().strip()
   shifted = moved(claims, before) if before else []
   if not note and not shifted:
     return ""
