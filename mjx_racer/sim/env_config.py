@@ -46,9 +46,9 @@ class EnvConfig:
   reverse_prob: float = 0.0
   """Probability that a reset turns the car around to drive the circuit backwards: trackPos,
     heading error, progress, laps and the reward are then measured against the reversed
-    centerline. The shipped training circuit turns mostly left (372 m of left-hand corners of radius
-    under 200 m, 63 m of right-hand ones); driven backwards, its corners turn right. 0 = always the circuit's own
-    direction, 1 = always backwards."""
+    centerline. The shipped training circuit turns mostly left (372 m of left-hand corners of
+    radius under 200 m, 63 m of right-hand ones); driven backwards, its corners turn right.
+    0 = always the circuit's own direction, 1 = always backwards."""
   start_history: bool = True
   """The laser and camera stacks of a reset hold the frames the car would have seen in its last
     STACK - 1 control steps had it been driving straight at its start velocity, so that a moving
