@@ -1,13 +1,13 @@
 """Distil a finished run's last checkpoint into a new run folder, as `--distill-updates` would have.
 
     python -m experiments.distill_run runs/NAME runs/NAME-distilled [--updates 2000] [--batch-size 128] [--lr 3e-4]
-        [--teacher last|best] [--rounds R] [--collect-steps S]
+        [--teacher last|best] [--rounds R] [--collect-steps S] [--throttle-expectile TAU]
 
 Loads RUN/checkpoint.npz (every seed's train state and replay ring; with `--teacher best`, each
 seed's train state from RUN/best.npz instead), runs the distillation of `mjx_racer.learn.distill`
 on it through the same jitted step as the end of a training run with `--distill-updates UPDATES
 --distill-batch-size B --distill-lr LR --distill-teacher T --distill-rounds R
---distill-collect-steps S` (keys split from each seed's carry,
+--distill-collect-steps S --distill-throttle-expectile TAU` (keys split from each seed's carry,
 so on one machine the result equals that run's), and writes OUT with that configuration
 recorded, the distilled checkpoint and the run's best.npz and metrics.csv. So the distillation
 of an already trained run can be measured against the run itself:
@@ -42,6 +42,7 @@ def distill_run(
   teacher: str = "last",
   rounds: int = 1,
   collect_steps: int = 1000,
+  throttle_expectile: float = 0.5,
 ) -> list:
   """Writes out_dir (see the module docstring); returns the distillation's report lines.
   ValueError for a folder that is not a finished run, an existing out_dir or a bad setting."""
@@ -59,6 +60,7 @@ def distill_run(
     distill_teacher=teacher,
     distill_rounds=rounds,
     distill_collect_steps=collect_steps,
+    distill_throttle_expectile=throttle_expectile,
   ).validate()
   trainer = trainer_lib.make_trainer(distilled, json.dumps(track_json, sort_keys=True))
   carry, _, _ = run_folder.restore(trainer, config, ckpt, run_folder.checkpoint_meta(config, track_json))
@@ -101,10 +103,24 @@ def main(argv=None) -> int:
   parser.add_argument(
     "--collect-steps", type=int, default=1000, help="steps the students drive before a round (--distill-collect-steps)"
   )
+  parser.add_argument(
+    "--throttle-expectile",
+    type=float,
+    default=0.5,
+    help="the accelerator's expectile (--distill-throttle-expectile; 0.5 = the squared error)",
+  )
   args = parser.parse_args(argv)
   try:
     lines = distill_run(
-      args.run, args.out, args.updates, args.batch_size, args.lr, args.teacher, args.rounds, args.collect_steps
+      args.run,
+      args.out,
+      args.updates,
+      args.batch_size,
+      args.lr,
+      args.teacher,
+      args.rounds,
+      args.collect_steps,
+      args.throttle_expectile,
     )
   except ValueError as e:
     print(f"distill_run: error: {e}", file=sys.stderr)

@@ -79,6 +79,39 @@ def test_distillation_teaches_every_sub_policy_the_all_sensor_actions(trained):
   assert loss.shape == (300, 3) and np.all(np.nanmean(loss[-30:], 0) < np.nanmean(loss[:30], 0))
 
 
+def test_the_throttle_expectile_is_the_squared_error_at_one_half_and_lowers_the_throttle_below():
+  """Against teachers that brake (-1) and accelerate (+1) from the same student input, the constant
+  throttle of least loss is their tau-expectile, 2 tau - 1; steering keeps the squared error."""
+  error = jnp.array([[0.3, -0.5], [-0.2, 0.4]])
+  np.testing.assert_allclose(distill.action_loss(error), jnp.sum(jnp.square(error), -1))
+  np.testing.assert_allclose(distill.action_loss(error, 0.25), [0.09 + 0.25 * 0.5, 0.04 + 0.16 * 1.5])
+  grid = np.linspace(-1, 1, 401)
+  targets = jnp.array([[0.0, -1.0], [0.0, 1.0]])
+  for tau in (0.5, 0.25, 0.1):
+    loss = [float(jnp.mean(distill.action_loss(jnp.array([[0.0, f]]) - targets, tau))) for f in grid]
+    assert grid[int(np.argmin(loss))] == pytest.approx(2 * tau - 1, abs=0.01), tau
+  with pytest.raises(ValueError, match="throttle_expectile"):
+    distill.make_distill(
+      agents.make_agent(agents.AgentConfig(dropout="sensor", hidden=16), ("physical",)), [1.0], 5, 16, 1e-3, 1.0
+    )
+
+
+def test_a_lower_throttle_expectile_teaches_the_sub_policies_a_lower_throttle(trained):
+  """The physical sub-policy distilled with tau 0.2 throttles less, and above the teacher from
+  fewer states, than with the squared error."""
+  agent, state, buffer = trained
+  obs, key = _test_states(buffer), jax.random.PRNGKey(1)
+  b, m = obs["physical"].shape[0], len(agent.sensors)
+  physical = jnp.broadcast_to(jnp.asarray(sensor_dropout.dropping_configs(m))[0], (b, m))
+  teacher = agent.act_batch(state, obs, sensor_dropout.all_on(b, m))[:, 1]
+  accel, above = {}, {}
+  for tau in (0.5, 0.2):
+    after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3, tau))(state, buffer, key)
+    student = agent.act_batch(after, obs, physical)[:, 1]
+    accel[tau], above[tau] = float(jnp.mean(student)), float(jnp.mean(student > teacher))
+  assert accel[0.2] < accel[0.5] and above[0.2] < above[0.5] - 0.05, (accel, above)
+
+
 def test_distillation_changes_the_policy_network_only(trained):
   agent, state, buffer = trained
   after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 5, 32, 1e-3))(state, buffer, jax.random.PRNGKey(2))
@@ -126,6 +159,7 @@ def test_bad_arguments_and_configs_raise():
     "distill_updates": dict(distill_updates=-1),
     "distill_batch_size": dict(distill_updates=10, distill_batch_size=10**6),
     "distill_lr": dict(distill_updates=10, distill_lr=float("nan")),
+    "distill_throttle_expectile": dict(distill_updates=10, distill_throttle_expectile=1.0),
     "distill_teacher": dict(distill_updates=10, distill_teacher="first"),
     "distill_rounds": dict(distill_updates=10, distill_rounds=3),  # 10 steps do not split into 3 rounds
     "distill_collect_steps": dict(distill_updates=10, distill_rounds=2, distill_collect_steps=0),

@@ -7,7 +7,12 @@ configuration c_i ~ P per sample, to reproduce those actions:
     L = mean_i || mu_{c_i}(s_i) - stopgrad(mu_teacher(s_i)) ||^2
 
 in eval mode (the running batch-norm statistics the deployed policy uses), with Adam on the
-policy network's parameters only. This is the paper's auxiliary loss (section 4) with the
+policy network's parameters only. With a throttle expectile tau below 0.5 the accelerator's
+error is weighted asymmetrically (2 (1 - tau) where the student's throttle is above the
+teacher's, 2 tau where below), so that a student that cannot tell which of the teacher's
+throttles a state calls for (the physical sensor alone does not see the next corner) learns a
+lower one than their mean: an expectile instead of the mean, where the sensors left predict
+the teacher exactly, the same action. This is the paper's auxiliary loss (section 4) with the
 full-sensor policy as its fixed target and a supervised objective alone, so each sub-policy
 learns to act as the teacher does from the sensors it has left. The ring holds the states that
 every configuration's episodes visited while acting (one configuration per episode), so the
@@ -26,18 +31,36 @@ import jax.numpy as jnp
 
 from mjx_racer.learn import optim, replay, sensor_dropout
 from mjx_racer.learn.agents import common
+from mjx_racer.sim import spec
 from mjx_racer.types import PRNGKey
 
 
-def make_distill(agent: common.Agent, probs, updates: int, batch_size: int, lr: float) -> Callable:
+def action_loss(error: jax.Array, throttle_expectile: float = 0.5) -> jax.Array:
+  """(B,) distillation loss of action errors (B, 2), student minus teacher: the squared error,
+  the accelerator's weighted 2 (1 - tau) above the teacher and 2 tau below (tau 0.5: the plain
+  squared error)."""
+  sq = jnp.square(error)
+  if throttle_expectile != 0.5:  # static: the plain loss compiles as it always did
+    accel = error[:, spec.ACCEL]
+    weight = jnp.where(accel > 0, 2.0 * (1.0 - throttle_expectile), 2.0 * throttle_expectile)
+    sq = sq.at[:, spec.ACCEL].multiply(weight)
+  return jnp.sum(sq, axis=-1)
+
+
+def make_distill(
+  agent: common.Agent, probs, updates: int, batch_size: int, lr: float, throttle_expectile: float = 0.5
+) -> Callable:
   """distill(train_state, buffer, key) -> (train_state, loss (updates, N)): `updates` Adam steps
   of `batch_size` replay states each at rate `lr`, one configuration per state drawn from `probs`
-  (N,). `loss[u, j]` is the mean squared action error of configuration j in update u (NaN where
-  none was drawn). The teacher is the all-sensor policy of train_state as it comes in. Only the
-  policy network's parameters change; targets, batch-norm statistics, the critic and the
-  optimiser state of training are left as they are."""
-  if updates < 1 or batch_size < 1 or not lr > 0:
-    raise ValueError(f"updates and batch_size must be >= 1 and lr > 0, got {updates}, {batch_size}, {lr}")
+  (N,), on action_loss with `throttle_expectile`. `loss[u, j]` is the mean squared action error
+  of configuration j in update u (NaN where none was drawn). The teacher is the all-sensor policy
+  of train_state as it comes in. Only the policy network's parameters change; targets,
+  batch-norm statistics, the critic and the optimiser state of training are left as they are."""
+  if updates < 1 or batch_size < 1 or not lr > 0 or not 0 < throttle_expectile < 1:
+    raise ValueError(
+      "updates and batch_size must be >= 1, lr > 0 and throttle_expectile in (0, 1), got "
+      f"{updates}, {batch_size}, {lr}, {throttle_expectile}"
+    )
   name, num_sensors = agent.policy_net, len(agent.sensors)
   configs = sensor_dropout.dropping_configs(num_sensors)
   probs = jnp.asarray(probs)
@@ -47,8 +70,8 @@ def make_distill(agent: common.Agent, probs, updates: int, batch_size: int, lr: 
       return agent.act_batch(dataclasses.replace(train_state, params={**train_state.params, name: params}), obs, mask)
 
     def loss_fn(params, obs, mask, target):
-      sq = jnp.sum(jnp.square(act(params, obs, mask) - target), axis=-1)  # (B,)
-      return jnp.mean(sq), sq
+      error = act(params, obs, mask) - target  # (B, 2)
+      return jnp.mean(action_loss(error, throttle_expectile)), jnp.sum(jnp.square(error), axis=-1)
 
     def distill_step(carry, key):
       params, opt = carry

@@ -36,6 +36,8 @@ IMAGE_SIZE = 64
 
 ACTION_SIZE = 2
 """An action is [steer, accel] in [-1, 1]^2."""
+STEER, ACCEL = 0, 1
+"""Indices of the action's steering and accelerator (above 0 throttle, below it brake)."""
 
 
 class EnvConfigError(ValueError):

@@ -104,6 +104,10 @@ class TrainConfig:
   """Replay states per distillation step."""
   distill_lr: float = 3e-4
   """Adam's rate in the distillation steps."""
+  distill_throttle_expectile: float = 0.5
+  """Below 0.5, the distillation weights a student's accelerator error asymmetrically (an
+  expectile, learn.distill.action_loss), so that a sub-policy that cannot see what makes the
+  teacher brake learns a lower throttle than the mean of the teacher's; 0.5 = the squared error."""
   distill_teacher: str = "last"
   """Which all-sensor policy the distillation teaches: "last" (the train state where training
   stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
@@ -176,6 +180,12 @@ class TrainConfig:
       self.distill_batch_size,
     )
     _check(math.isfinite(self.distill_lr) and self.distill_lr > 0, "distill_lr", "a finite number > 0", self.distill_lr)
+    _check(
+      0 < self.distill_throttle_expectile < 1,
+      "distill_throttle_expectile",
+      "in (0, 1)",
+      self.distill_throttle_expectile,
+    )
     _check(
       self.distill_teacher in DISTILL_TEACHERS, "distill_teacher", f"one of {DISTILL_TEACHERS}", self.distill_teacher
     )
@@ -461,6 +471,7 @@ _OMITTED_AT_DEFAULT = (
   "distill_updates",
   "distill_batch_size",
   "distill_lr",
+  "distill_throttle_expectile",
   "distill_teacher",
   "distill_rounds",
   "distill_collect_steps",

@@ -131,6 +131,7 @@ def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent, collect: 
     config.distill_updates // config.distill_rounds,
     config.distill_batch_size,
     config.distill_lr,
+    config.distill_throttle_expectile,
   )
 
   def distill_round(carry: Carry):
