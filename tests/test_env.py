@@ -426,8 +426,9 @@ def test_a_reversed_episode_senses_and_scores_as_the_reversed_circuit():
   backwards = make_env("tiny", sensors, random_start=True, reverse_prob=1.0)
   reference = make_env(_backwards_json("tiny"), sensors, random_start=True)
   ks = keys(3)
-  a = jax.vmap(backwards.reset)(ks)
-  b = jax.vmap(reference.reset)(ks)
+  a = jax.jit(jax.vmap(backwards.reset))(ks)
+  b = jax.jit(jax.vmap(reference.reset))(ks)
+  a_start = a
   s, _, _, index = jax.vmap(make_projector(reference.track))(a.pipeline_state.data.qpos[:, :2])
   b = b.replace(
     pipeline_state=dataclasses.replace(b.pipeline_state, data=a.pipeline_state.data, s=s, track_index=index)
@@ -443,10 +444,9 @@ def test_a_reversed_episode_senses_and_scores_as_the_reversed_circuit():
   progress = np.asarray(a.metrics["progress"])
   np.testing.assert_allclose(progress, np.asarray(b.metrics["progress"]), atol=0.02)
   assert progress.min() > 0.2, f"driving backwards must count as progress, got {progress}"
-  forward = jax.vmap(make_env("tiny", sensors, random_start=True).reset)(ks)
+  forward = jax.jit(jax.vmap(make_env("tiny", ("physical",), random_start=True).reset))(ks)
   np.testing.assert_array_equal(  # the same seeded start points: only the heading turns
-    np.asarray(forward.pipeline_state.data.qpos[:, :2]),
-    np.asarray(jax.vmap(backwards.reset)(ks).pipeline_state.data.qpos[:, :2]),
+    np.asarray(forward.pipeline_state.data.qpos[:, :2]), np.asarray(a_start.pipeline_state.data.qpos[:, :2])
   )
 
 
