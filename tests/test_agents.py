@@ -292,6 +292,8 @@ def test_standard_dropout_uses_key_and_all_sensors():
     (dict(algo="naf", target_noise=0.2), "DDPG options"),
     (dict(mask_input=1, dropout="sensor"), "mask_input"),
     (dict(mask_input=True), "dropout='sensor'"),
+    (dict(config_critic=1, dropout="sensor"), "config_critic"),
+    (dict(config_critic=True), "dropout=.sensor."),
     (dict(shared_encoder=1), "shared_encoder"),
     (dict(algo="naf", shared_encoder=True), "shared_encoder"),
     (dict(shared_encoder=True, twin_critic=True), "shared_encoder"),
@@ -533,3 +535,43 @@ def test_target_batch_stats_ignore_the_running_statistics(algo):
 
   assert target_q(True, 0.0) == pytest.approx(target_q(True, 0.5), rel=1e-6)
   assert target_q(False, 0.0) != pytest.approx(target_q(False, 0.5), rel=1e-3)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_config_critic_values_each_configuration_by_its_own_sub_policy(algo):
+  """config_critic: the critic reads the configuration, and the Bellman target of a sample with
+  configuration c is r + discount * Q~(s', mu~_c(s'), c) (NAF: V~(s', c)); without it the critic's
+  value does not depend on the configuration."""
+  config = agents.AgentConfig(algo=algo, config_critic=True, **SD)
+  agent, init, _ = _compiled(config)
+  state = init(jax.random.key(2))  # targets = online networks, so eval-mode values are the target's
+  batch = _batch(7)
+  mask = np.array([[True, False], [False, True], [True, True], [True, False]] * 2)
+  every = np.ones_like(mask)
+
+  def value(obs, m):
+    if algo == "naf":
+      return np.asarray(agent.loss_fns["value_terms"](state, obs, m)[0])
+    return np.asarray(agent.q_value(state, obs, agent.act_batch(state, obs, m), m))
+
+  def target_mean(m):
+    if algo == "naf":
+      loss = agent.loss_fns["loss"]
+      _, (_, metrics) = jax.jit(loss)(state.params, state, batch, m, None, None)
+    else:
+      _, (_, metrics, _) = jax.jit(agent.loss_fns["critic"])(state.params["critic"], state, batch, m, None)
+    return float(metrics["target_q_mean"])
+
+  expected = batch.reward + batch.discount * value(batch.next_obs, mask)
+  np.testing.assert_allclose(target_mean(mask), expected.mean(), rtol=1e-5)
+  assert abs(target_mean(mask) - target_mean(every)) > 1e-3  # the configuration changes the target
+  assert np.abs(value(batch.obs, mask) - value(batch.obs, every)).max() > 1e-3
+  # Control: the paper's critic sees every sensor whatever the configuration; so does its value.
+  plain, plain_init, _ = _compiled(agents.AgentConfig(algo=algo, **SD))
+  p_state = plain_init(jax.random.key(2))
+  action = batch.action
+  if algo == "naf":
+    v = [np.asarray(plain.loss_fns["value_terms"](p_state, batch.obs, m)[0]) for m in (mask, every)]
+  else:
+    v = [np.asarray(plain.q_value(p_state, batch.obs, action, m)) for m in (mask, every)]
+  np.testing.assert_allclose(v[0], v[1], rtol=1e-6)

@@ -492,11 +492,20 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   assert config.agent.target_batch_stats is True and config.asynchronous is True and config.brake_anneal is True
   args = cli.build_parser().parse_args(["train", "--config", "smoke", "--out", str(tmp_path / "r")])
   assert train_cli.resolve_args(args)[0].agent.twin_critic is False  # the preset's value is kept
-  argv = ["train", "--config", "smoke", "--mask-input", "--shared-encoder", "--out", str(tmp_path / "r")]
+  argv = [
+    "train",
+    "--config",
+    "smoke",
+    "--mask-input",
+    "--shared-encoder",
+    "--config-critic",
+    "--out",
+    str(tmp_path / "r"),
+  ]
   config = train_cli.resolve_args(cli.build_parser().parse_args(argv))[0]
-  assert config.agent.mask_input is True and config.agent.shared_encoder is True
+  assert config.agent.mask_input is True and config.agent.shared_encoder is True and config.agent.config_critic is True
   assert config_lib.from_dict(config_lib.to_dict(config)) == config
-  for name in ("mask_input", "shared_encoder"):  # older config.json files stay valid
+  for name in ("mask_input", "shared_encoder", "config_critic"):  # older config.json files stay valid
     assert name not in config_lib.to_dict(presets.SMOKE)["agent"]
   argv = ["train", "--config", "smoke", "--sensors", "physical,laser,camera", "--camera-shift", "3"]
   config = train_cli.resolve_args(cli.build_parser().parse_args(argv + ["--out", str(tmp_path / "r")]))[0]

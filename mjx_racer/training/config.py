@@ -464,6 +464,7 @@ _OMITTED_AT_DEFAULT = (
   "agent.free_critic",
   "agent.split_trunk",
   "agent.mask_input",
+  "agent.config_critic",
   "agent.shared_encoder",
   "camera_free_updates",
   "camera_free_batch_size",

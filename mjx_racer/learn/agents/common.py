@@ -86,6 +86,14 @@ class AgentConfig:
   value per sensor, 1 = on) beside the fused state, so that its trunk can tell a sensor that is
   off from one whose zero-mean features read their average, both zeros in the fused state.
   False = the paper's fused state alone."""
+  config_critic: bool = False
+  """Beyond the paper, with dropout='sensor': the critic (NAF: the V-and-L network) reads the
+  sample's dropping configuration (its mask, beside the action at the second layer), and its
+  Bellman target follows that configuration's sub-policy, so that Q(s, a, c) is the value of
+  driving on with mu_c alone. Each sub-policy then maximises its own value instead of the value of
+  a policy that sees every sensor after this step: a sub-policy that cannot see a corner coming
+  learns what its own continuation can drive. The auxiliary loss scores the sub-policies with
+  every sensor's value. False = one critic value for every configuration (the paper's)."""
   shared_encoder: bool = False
   """DDPG only, beyond the paper: the actor has no feature extractors of its own; it reads the
   critic's, behind stop_gradient, so that only the critic's loss trains them (as in SAC-AE and
@@ -189,6 +197,13 @@ class AgentConfig:
     if self.mask_input and self.dropout != "sensor":
       raise ValueError(
         f"mask_input feeds the Sensor Dropout mask to the policy; it needs dropout='sensor', got {self.dropout!r}"
+      )
+    if not isinstance(self.config_critic, bool):
+      raise ValueError(f"config_critic must be True or False, got {self.config_critic!r}")
+    if self.config_critic and self.dropout != "sensor":
+      raise ValueError(
+        "config_critic conditions the critic on the Sensor Dropout configuration; it needs dropout='sensor', "
+        f"got {self.dropout!r}"
       )
     if not isinstance(self.shared_encoder, bool):
       raise ValueError(f"shared_encoder must be True or False, got {self.shared_encoder!r}")
@@ -402,6 +417,20 @@ def training_masks(key: PRNGKey, config: AgentConfig, num_sensors: int, batch: i
     return sensor_dropout.all_on(batch, num_sensors)
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
   return sensor_dropout.sample_masks(key, probs, batch)
+
+
+def condition_size(config: AgentConfig, num_sensors: int) -> int:
+  """Width of the configuration the critic reads beside the action: M with config_critic, else 0."""
+  return num_sensors if config.config_critic else 0
+
+
+def with_condition(config: AgentConfig, extra: jax.Array | None, mask: jax.Array) -> jax.Array | None:
+  """The critic's input beside its first layer: `extra` (the action, or None) followed by the
+  configuration's mask (B, M) as floats with config_critic, else `extra` alone."""
+  if not config.config_critic:
+    return extra
+  cond = mask.astype(jnp.float32)
+  return cond if extra is None else jnp.concatenate([extra, cond.astype(extra.dtype)], axis=-1)
 
 
 def critic_inputs(config: AgentConfig, mask: jax.Array, key):

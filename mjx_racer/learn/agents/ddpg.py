@@ -20,6 +20,10 @@ and the auxiliary loss use the first; the twins' parameters are stacked on a lea
 and `target_noise` smooths the target action a'_i = clip(mu~(s'_i) + clip(eps, -c, c), -1, 1),
 eps ~ N(0, target_noise^2).
 
+With `config_critic` (beyond the paper) the critic reads c_i beside the action, Q(s, a, c), and
+step 1's target follows the sample's sub-policy, y_i = ... + discount_i Q~(s'_i, mu~_{c_i}(s'_i), c_i),
+so that step 2 trains each mu_c on the value of driving on with its own sensors.
+
 With `shared_encoder` (beyond the paper, as in SAC-AE and DrQ) the actor is a trunk without
 extractors: mu reads the critic's features behind stop_gradient, so only step 1 trains them, and
 mu~ reads the target critic's. One extraction of s by the online critic then serves steps 1 and 2
@@ -49,7 +53,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   if config.free_critic and (free_sensors == tuple(sensors) or not free_sensors):
     raise ValueError(f"free_critic needs the camera and another sensor, got sensors {sensors}")
   critic_sets = {"critic": critic_sensors, **({"free_critic": free_sensors} if config.free_critic else {})}
-  critics = {name: common.make_net(config, s, 1, extra_size=spec.ACTION_SIZE) for name, s in critic_sets.items()}
+  cond_size = common.condition_size(config, len(actor.sensors))  # config_critic's mask beside the action
+  critics = {
+    name: common.make_net(config, s, 1, extra_size=spec.ACTION_SIZE + cond_size) for name, s in critic_sets.items()
+  }
   critic = critics["critic"]
   twin = config.twin_critic
   shared = config.shared_encoder
@@ -83,29 +90,32 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     pre = actor.trunk(actor_params, actor.fuse(feats, mask, key), mask=mask)[0]
     return jnp.tanh(pre), pre
 
-  def critic_trunk(critic_params, feats, action, mask, key=None):
-    """(B,) Q(s, a) of the critic's trunk on its extracted features."""
-    return critic.trunk(critic_params, critic.fuse(feats, mask, key), action)[0][:, 0]
+  def critic_trunk(critic_params, feats, action, mask, key=None, cond=None):
+    """(B,) Q(s, a) (Q(s, a, c) for configuration masks `cond` with config_critic) of the critic's
+    trunk on its extracted features."""
+    extra = common.with_condition(config, action, cond) if cond is not None else action
+    return critic.trunk(critic_params, critic.fuse(feats, mask, key), extra)[0][:, 0]
 
   def shared_features(state, obs, target: bool):
     """The features the actor reads with shared_encoder: the (target) critic's in eval mode."""
     p, b = (state.target_params, state.target_bn_state) if target else (state.params, state.bn_state)
     return critic.extract(first(p["critic"]), first(b["critic"]), obs, False)[0]
 
-  def q_fn(params, bn, obs, action, mask, train, key=None, name="critic"):
-    out, new_bn = critics[name].apply(params, bn, obs, mask, train, extra=action, dropout_key=key)
+  def q_fn(params, bn, obs, action, mask, train, key=None, name="critic", cond=None):
+    extra = common.with_condition(config, action, cond) if cond is not None else action
+    out, new_bn = critics[name].apply(params, bn, obs, mask, train, extra=extra, dropout_key=key)
     return out[:, 0], new_bn
 
   def first(tree):
     """The first critic's parameters or statistics (the only one without twin_critic)."""
     return jax.tree_util.tree_map(lambda x: x[0], tree) if twin else tree
 
-  def q_all(params, bn, obs, action, mask, train, key=None, name="critic"):
+  def q_all(params, bn, obs, action, mask, train, key=None, name="critic", cond=None):
     """(K, B) values of critic `name`'s K twins (K = 2 with twin_critic, else 1) and their new BN state."""
     if not twin:
-      q, new_bn = q_fn(params, bn, obs, action, mask, train, key, name)
+      q, new_bn = q_fn(params, bn, obs, action, mask, train, key, name, cond)
       return q[None], new_bn
-    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key, name))(params, bn)
+    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key, name, cond))(params, bn)
 
   def target_action(tp, tb, obs, mask, smooth_key, feats=None):
     """mu~(s') (from the target critic's features `feats` with shared_encoder), plus TD3's clipped
@@ -127,16 +137,17 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     if shared:  # one extraction of s' serves the target action and its value
       next_feats, _ = critic.extract(tp[name], tb[name], batch.next_obs, config.target_batch_stats)
       next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key, next_feats)
-      next_q = critic_trunk(tp[name], next_feats, next_a, c_mask)
+      next_q = critic_trunk(tp[name], next_feats, next_a, c_mask, cond=mask)
       feats, new_bn = critic.extract(critic_params, state.bn_state[name], batch.obs, True)
-      q = critic_trunk(critic_params, feats, batch.action, c_mask, key)[None]
+      q = critic_trunk(critic_params, feats, batch.action, c_mask, key, cond=mask)[None]
       feats = jax.lax.stop_gradient(feats)
     else:
       next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
       next_q = jnp.min(
-        q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, config.target_batch_stats, name=name)[0], axis=0
+        q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, config.target_batch_stats, name=name, cond=mask)[0],
+        axis=0,
       )
-      q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, True, key, name)
+      q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, True, key, name, mask)
       feats = None
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
     loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)
@@ -162,7 +173,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       cfeats, _ = critic.extract(q_params, first(tb["critic"]), batch.obs, False)
     sub = jax.vmap(lambda m: sub_policy(tp["actor"], feats, m)[0])(common.all_config_masks(num_sensors, b))  # (N, B, A)
     fused = critic.fuse(cfeats, sensor_dropout.all_on(b, len(critic_sensors)))
-    q = jax.vmap(lambda a: critic.trunk(q_params, fused, a)[0][:, 0])(sub)  # (N, B)
+    every = sensor_dropout.all_on(b, num_sensors)  # with config_critic: the value with every sensor
+    q = jax.vmap(lambda a: critic.trunk(q_params, fused, common.with_condition(config, a, every))[0][:, 0])(
+      sub
+    )  # (N, B)
     return common.best_config_targets(sub, q, batch.weight, probs)
 
   def online_features(params, state, batch: Transition, feats):
@@ -184,11 +198,11 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       feats = online_features(params, state, batch, feats)
       actions, pre = sub_policy(params["actor"], feats, mask, key)
       new_bn = state.bn_state["actor"]
-      q = critic_trunk(critic_params, feats, actions, c_mask)
+      q = critic_trunk(critic_params, feats, actions, c_mask, cond=mask)
     else:
       pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
       actions = jnp.tanh(pre)
-      q, _ = q_fn(critic_params, first(state.bn_state[name]), batch.obs, actions, c_mask, True, name=name)
+      q, _ = q_fn(critic_params, first(state.bn_state[name]), batch.obs, actions, c_mask, True, name=name, cond=mask)
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (
       aux_term(actions, state, batch)
@@ -213,12 +227,12 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     masks = common.all_config_masks(num_sensors, b)  # (N, B, M)
     pre = jax.vmap(lambda m: sub_policy(params["actor"], feats, m)[1])(masks)  # (N, B, A)
     actions = jnp.tanh(pre)
-    q_of = lambda f, a: critic.trunk(critic_params, f, a)[0][:, 0]
+    q_of = lambda f, a, m: critic.trunk(critic_params, f, common.with_condition(config, a, m))[0][:, 0]
     if config.critic_dropout:  # the critic's fused state per configuration
-      q = jax.vmap(q_of)(jax.vmap(lambda m: critic.fuse(cfeats, m))(masks), actions)  # (N, B)
+      q = jax.vmap(q_of)(jax.vmap(lambda m: critic.fuse(cfeats, m))(masks), actions, masks)  # (N, B)
     else:  # every sensor on: one fused state serves every configuration's action
       all_on = sensor_dropout.all_on(b, len(critic_sensors))
-      q = jax.vmap(q_of, in_axes=(None, 0))(critic.fuse(cfeats, all_on), actions)
+      q = jax.vmap(q_of, in_axes=(None, 0, 0))(critic.fuse(cfeats, all_on), actions, masks)
     p = jnp.asarray(probs)
     per_config = jax.vmap(common.weighted_mean, in_axes=(0, None))
     pg_loss = -jnp.sum(p * per_config(q, batch.weight))
@@ -298,7 +312,9 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def q_value(state: common.TrainState, obs, action, mask):
     c_mask = critic_mask(mask, None)[0]
-    return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, c_mask, False)[0]
+    return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, c_mask, False, cond=mask)[
+      0
+    ]
 
   def policy_features(state: common.TrainState, obs, mask):
     if shared:

@@ -14,6 +14,11 @@ only when critic_dropout (else it sees every sensor). The single loss is
 target P~ and the full-sensor target mu~ (all sensors on); as A~ <= 0 with maximum
 at the full-sensor mu~, c* is the configuration closest to it in the P~ metric
 (the full configuration itself whenever it has positive probability).
+
+With `config_critic` (beyond the paper) the value stack reads the sample's configuration c_i
+beside its first layer: V(s, c), L(s, c), and y_i = ... + discount_i V~(s'_i, c_i), so that
+Q(s, a, c) = V(s, c) + A is the value of driving on with mu_c, whose maximum V(s, c) the
+sub-policy mu_c reaches (the auxiliary loss ranks with c = every sensor).
 """
 
 import dataclasses
@@ -56,17 +61,19 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   """Builds a NAF agent (config must be validated)."""
   n_l = len(_ROWS)
   mu_net = common.make_policy_net(config, sensors)
-  value_net = common.make_net(config, sensors, 1 + n_l)
-  nets, lrs = {"mu": mu_net, "value": value_net}, {"mu": config.actor_lr, "value": config.critic_lr}
   num_sensors = len(mu_net.sensors)
+  value_net = common.make_net(config, sensors, 1 + n_l, extra_size=common.condition_size(config, num_sensors))
+  nets, lrs = {"mu": mu_net, "value": value_net}, {"mu": config.actor_lr, "value": config.critic_lr}
   probs = sensor_dropout.config_probs(num_sensors, config.dropout_probs)
 
   def policy(params, bn, obs, mask, train, key=None):
     out, new_bn = mu_net.apply(params, bn, obs, mask, train, dropout_key=key)
     return jnp.tanh(out), new_bn
 
-  def value(params, bn, obs, mask, train, key=None):
-    out, new_bn = value_net.apply(params, bn, obs, mask, train, dropout_key=key)
+  def value(params, bn, obs, mask, train, key=None, cond=None):
+    """(V, L, new BN state); with config_critic V(s, c) and L(s, c) of the configuration masks `cond`."""
+    extra = common.with_condition(config, None, cond) if cond is not None else None
+    out, new_bn = value_net.apply(params, bn, obs, mask, train, extra=extra, dropout_key=key)
     return out[:, 0], lower_triangular(out[:, 1:], config.naf_min_diag), new_bn
 
   def aux_term(mu, state, batch: Transition):
@@ -78,7 +85,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       common.all_config_masks(num_sensors, b)
     )  # (N, B, A)
     mu_full, _ = policy(tp["mu"], tb["mu"], batch.obs, full, False)
-    _, l, _ = value(tp["value"], tb["value"], batch.obs, full, False)
+    _, l, _ = value(tp["value"], tb["value"], batch.obs, full, False, cond=full)
     # Q~ = V~ + A~; V~(s_i) is the same for every configuration, so only A~ is ranked
     # (adding V~ first would round small advantages away in float32).
     q = jax.vmap(lambda a: advantage(a, mu_full, l))(sub)  # (N, B)
@@ -88,11 +95,11 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def loss(params, state, batch: Transition, mask, key_mu, key_value):
     tp, tb, bn = state.target_params, state.target_bn_state, state.bn_state
     v_mask, key_value = common.critic_inputs(config, mask, key_value)
-    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, config.target_batch_stats)
+    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, config.target_batch_stats, cond=mask)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_v)
     mu_pre, mu_bn = mu_net.apply(params["mu"], bn["mu"], batch.obs, mask, True, dropout_key=key_mu)
     mu = jnp.tanh(mu_pre)
-    v, l, v_bn = value(params["value"], bn["value"], batch.obs, v_mask, True, key_value)
+    v, l, v_bn = value(params["value"], bn["value"], batch.obs, v_mask, True, key_value, cond=mask)
     q = v + advantage(batch.action, mu, l)
     td = common.weighted_mean(jnp.square(q - y), batch.weight)
     aux, best = aux_term(mu, state, batch) if config.aux_weight > 0 else (jnp.zeros(()), jnp.full((), -1, jnp.int32))
@@ -129,7 +136,8 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def q_value(state: common.TrainState, obs, action, mask):
     mu = act_batch(state, obs, mask)
-    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, mask, False)
+    v_mask = common.critic_inputs(config, mask, None)[0]  # what V and L read in training
+    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, v_mask, False, cond=mask)
     return v + advantage(action, mu, l)
 
   def policy_features(state: common.TrainState, obs, mask):
@@ -138,8 +146,10 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     return fused, mu_net.trunk(state.params["mu"], fused, mask=mask)[1]
 
   def value_terms(state: common.TrainState, obs, mask):
-    """(V (B,), L (B, A, A), mu (B, A)) of the online networks in eval mode."""
-    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, mask, False)
+    """(V (B,), L (B, A, A), mu (B, A)) of the online networks in eval mode; V and L read what they
+    read in training (every sensor unless critic_dropout)."""
+    v_mask = common.critic_inputs(config, mask, None)[0]
+    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, v_mask, False, cond=mask)
     return v, l, act_batch(state, obs, mask)
 
   return common.Agent(
