@@ -425,7 +425,7 @@ def condition_size(config: AgentConfig, num_sensors: int) -> int:
 
 
 def with_condition(config: AgentConfig, extra: jax.Array | None, mask: jax.Array) -> jax.Array | None:
-  """The critic's input beside its first layer: `extra` (the action, or None) followed by the
+  """What joins the critic after its first layer: `extra` (the action, or None) followed by the
   configuration's mask (B, M) as floats with config_critic, else `extra` alone."""
   if not config.config_critic:
     return extra

@@ -312,9 +312,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
 
   def q_value(state: common.TrainState, obs, action, mask):
     c_mask = critic_mask(mask, None)[0]
-    return q_fn(first(state.params["critic"]), first(state.bn_state["critic"]), obs, action, c_mask, False, cond=mask)[
-      0
-    ]
+    params, bn = first(state.params["critic"]), first(state.bn_state["critic"])
+    return q_fn(params, bn, obs, action, c_mask, False, cond=mask)[0]
 
   def policy_features(state: common.TrainState, obs, mask):
     if shared:

@@ -16,7 +16,7 @@ at the full-sensor mu~, c* is the configuration closest to it in the P~ metric
 (the full configuration itself whenever it has positive probability).
 
 With `config_critic` (beyond the paper) the value stack reads the sample's configuration c_i
-beside its first layer: V(s, c), L(s, c), and y_i = ... + discount_i V~(s'_i, c_i), so that
+after its first layer: V(s, c), L(s, c), and y_i = ... + discount_i V~(s'_i, c_i), so that
 Q(s, a, c) = V(s, c) + A is the value of driving on with mu_c, whose maximum V(s, c) the
 sub-policy mu_c reaches (the auxiliary loss ranks with c = every sensor).
 """
