@@ -90,10 +90,10 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     pre = actor.trunk(actor_params, actor.fuse(feats, mask, key), mask=mask)[0]
     return jnp.tanh(pre), pre
 
-  def critic_trunk(critic_params, feats, action, mask, key=None, cond=None):
-    """(B,) Q(s, a) (Q(s, a, c) for configuration masks `cond` with config_critic) of the critic's
+  def critic_trunk(critic_params, feats, action, mask, cond, key=None):
+    """(B,) Q(s, a) (Q(s, a, c) of the configuration masks `cond` with config_critic) of the critic's
     trunk on its extracted features."""
-    extra = common.with_condition(config, action, cond) if cond is not None else action
+    extra = common.with_condition(config, action, cond)
     return critic.trunk(critic_params, critic.fuse(feats, mask, key), extra)[0][:, 0]
 
   def shared_features(state, obs, target: bool):
@@ -101,8 +101,8 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     p, b = (state.target_params, state.target_bn_state) if target else (state.params, state.bn_state)
     return critic.extract(first(p["critic"]), first(b["critic"]), obs, False)[0]
 
-  def q_fn(params, bn, obs, action, mask, train, key=None, name="critic", cond=None):
-    extra = common.with_condition(config, action, cond) if cond is not None else action
+  def q_fn(params, bn, obs, action, mask, cond, train, key=None, name="critic"):
+    extra = common.with_condition(config, action, cond)
     out, new_bn = critics[name].apply(params, bn, obs, mask, train, extra=extra, dropout_key=key)
     return out[:, 0], new_bn
 
@@ -110,12 +110,12 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     """The first critic's parameters or statistics (the only one without twin_critic)."""
     return jax.tree_util.tree_map(lambda x: x[0], tree) if twin else tree
 
-  def q_all(params, bn, obs, action, mask, train, key=None, name="critic", cond=None):
+  def q_all(params, bn, obs, action, mask, cond, train, key=None, name="critic"):
     """(K, B) values of critic `name`'s K twins (K = 2 with twin_critic, else 1) and their new BN state."""
     if not twin:
-      q, new_bn = q_fn(params, bn, obs, action, mask, train, key, name, cond)
+      q, new_bn = q_fn(params, bn, obs, action, mask, cond, train, key, name)
       return q[None], new_bn
-    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, train, key, name, cond))(params, bn)
+    return jax.vmap(lambda p, b: q_fn(p, b, obs, action, mask, cond, train, key, name))(params, bn)
 
   def target_action(tp, tb, obs, mask, smooth_key, feats=None):
     """mu~(s') (from the target critic's features `feats` with shared_encoder), plus TD3's clipped
@@ -137,17 +137,16 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     if shared:  # one extraction of s' serves the target action and its value
       next_feats, _ = critic.extract(tp[name], tb[name], batch.next_obs, config.target_batch_stats)
       next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key, next_feats)
-      next_q = critic_trunk(tp[name], next_feats, next_a, c_mask, cond=mask)
+      next_q = critic_trunk(tp[name], next_feats, next_a, c_mask, mask)
       feats, new_bn = critic.extract(critic_params, state.bn_state[name], batch.obs, True)
-      q = critic_trunk(critic_params, feats, batch.action, c_mask, key, cond=mask)[None]
+      q = critic_trunk(critic_params, feats, batch.action, c_mask, mask, key)[None]
       feats = jax.lax.stop_gradient(feats)
     else:
       next_a = target_action(tp, tb, batch.next_obs, mask, smooth_key)
       next_q = jnp.min(
-        q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, config.target_batch_stats, name=name, cond=mask)[0],
-        axis=0,
+        q_all(tp[name], tb[name], batch.next_obs, next_a, c_mask, mask, config.target_batch_stats, name=name)[0], axis=0
       )
-      q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, True, key, name, mask)
+      q, new_bn = q_all(critic_params, state.bn_state[name], batch.obs, batch.action, c_mask, mask, True, key, name)
       feats = None
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_q)
     loss = common.weighted_mean(jnp.mean(jnp.square(q - y[None]), axis=0), batch.weight)
@@ -198,11 +197,11 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       feats = online_features(params, state, batch, feats)
       actions, pre = sub_policy(params["actor"], feats, mask, key)
       new_bn = state.bn_state["actor"]
-      q = critic_trunk(critic_params, feats, actions, c_mask, cond=mask)
+      q = critic_trunk(critic_params, feats, actions, c_mask, mask)
     else:
       pre, new_bn = actor.apply(params["actor"], state.bn_state["actor"], batch.obs, mask, True, dropout_key=key)
       actions = jnp.tanh(pre)
-      q, _ = q_fn(critic_params, first(state.bn_state[name]), batch.obs, actions, c_mask, True, name=name, cond=mask)
+      q, _ = q_fn(critic_params, first(state.bn_state[name]), batch.obs, actions, c_mask, mask, True, name=name)
     pg_loss = -common.weighted_mean(q, batch.weight)
     aux, best = (
       aux_term(actions, state, batch)
@@ -313,7 +312,7 @@ def make_ddpg(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def q_value(state: common.TrainState, obs, action, mask):
     c_mask = critic_mask(mask, None)[0]
     params, bn = first(state.params["critic"]), first(state.bn_state["critic"])
-    return q_fn(params, bn, obs, action, c_mask, False, cond=mask)[0]
+    return q_fn(params, bn, obs, action, c_mask, mask, False)[0]
 
   def policy_features(state: common.TrainState, obs, mask):
     if shared:

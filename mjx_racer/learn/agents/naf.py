@@ -70,9 +70,9 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     out, new_bn = mu_net.apply(params, bn, obs, mask, train, dropout_key=key)
     return jnp.tanh(out), new_bn
 
-  def value(params, bn, obs, mask, train, key=None, cond=None):
+  def value(params, bn, obs, mask, cond, train, key=None):
     """(V, L, new BN state); with config_critic V(s, c) and L(s, c) of the configuration masks `cond`."""
-    extra = common.with_condition(config, None, cond) if cond is not None else None
+    extra = common.with_condition(config, None, cond)
     out, new_bn = value_net.apply(params, bn, obs, mask, train, extra=extra, dropout_key=key)
     return out[:, 0], lower_triangular(out[:, 1:], config.naf_min_diag), new_bn
 
@@ -85,7 +85,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
       common.all_config_masks(num_sensors, b)
     )  # (N, B, A)
     mu_full, _ = policy(tp["mu"], tb["mu"], batch.obs, full, False)
-    _, l, _ = value(tp["value"], tb["value"], batch.obs, full, False, cond=full)
+    _, l, _ = value(tp["value"], tb["value"], batch.obs, full, full, False)
     # Q~ = V~ + A~; V~(s_i) is the same for every configuration, so only A~ is ranked
     # (adding V~ first would round small advantages away in float32).
     q = jax.vmap(lambda a: advantage(a, mu_full, l))(sub)  # (N, B)
@@ -95,11 +95,11 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def loss(params, state, batch: Transition, mask, key_mu, key_value):
     tp, tb, bn = state.target_params, state.target_bn_state, state.bn_state
     v_mask, key_value = common.critic_inputs(config, mask, key_value)
-    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, config.target_batch_stats, cond=mask)
+    next_v, _, _ = value(tp["value"], tb["value"], batch.next_obs, v_mask, mask, config.target_batch_stats)
     y = jax.lax.stop_gradient(config.reward_scale * batch.reward + batch.discount * next_v)
     mu_pre, mu_bn = mu_net.apply(params["mu"], bn["mu"], batch.obs, mask, True, dropout_key=key_mu)
     mu = jnp.tanh(mu_pre)
-    v, l, v_bn = value(params["value"], bn["value"], batch.obs, v_mask, True, key_value, cond=mask)
+    v, l, v_bn = value(params["value"], bn["value"], batch.obs, v_mask, mask, True, key_value)
     q = v + advantage(batch.action, mu, l)
     td = common.weighted_mean(jnp.square(q - y), batch.weight)
     aux, best = aux_term(mu, state, batch) if config.aux_weight > 0 else (jnp.zeros(()), jnp.full((), -1, jnp.int32))
@@ -137,7 +137,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
   def q_value(state: common.TrainState, obs, action, mask):
     mu = act_batch(state, obs, mask)
     v_mask = common.critic_inputs(config, mask, None)[0]  # what V and L read in training
-    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, v_mask, False, cond=mask)
+    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, v_mask, mask, False)
     return v + advantage(action, mu, l)
 
   def policy_features(state: common.TrainState, obs, mask):
@@ -149,7 +149,7 @@ def make_naf(config: common.AgentConfig, sensors: tuple) -> common.Agent:
     """(V (B,), L (B, A, A), mu (B, A)) of the online networks in eval mode; V and L read what they
     read in training (every sensor unless critic_dropout)."""
     v_mask = common.critic_inputs(config, mask, None)[0]
-    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, v_mask, False, cond=mask)
+    v, l, _ = value(state.params["value"], state.bn_state["value"], obs, v_mask, mask, False)
     return v, l, act_batch(state, obs, mask)
 
   return common.Agent(
