@@ -112,6 +112,41 @@ def test_a_lower_throttle_expectile_teaches_the_sub_policies_a_lower_throttle(tr
   assert accel[0.2] < accel[0.5] and above[0.2] < above[0.5] - 0.05, (accel, above)
 
 
+PHYSICAL_AGENT = agents.make_agent(dataclasses.replace(SHORT.agent, dropout="none"), ("physical",))
+
+
+def test_a_configuration_teacher_teaches_its_configuration_and_no_other(trained):
+  """With a physical-sensor policy as the teacher of configuration 0 (physical alone), the physical
+  sub-policy learns that policy's actions, not the all-sensor ones; laser alone still learns the
+  all-sensor policy's."""
+  agent, state, buffer = trained
+  obs, key = _test_states(buffer), jax.random.PRNGKey(1)
+  b = obs["physical"].shape[0]
+  own_state = PHYSICAL_AGENT.init(jax.random.PRNGKey(5))
+  own = PHYSICAL_AGENT.act_batch(own_state, obs, sensor_dropout.all_on(b, 1))
+  rows = jnp.asarray(sensor_dropout.dropping_configs(2))
+  error = lambda s, row, target: float(
+    jnp.mean(jnp.sum(jnp.square(agent.act_batch(s, obs, jnp.broadcast_to(row, (b, 2))) - target), -1))
+  )
+  teacher = agent.act_batch(state, obs, sensor_dropout.all_on(b, 2))
+  taught = {}
+  for name, teachers, states in (("all", (), ()), ("own", ((0, PHYSICAL_AGENT),), (own_state,))):
+    taught[name], _ = jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3, teachers=teachers))(
+      state, buffer, key, states
+    )
+  assert float(jnp.mean(jnp.sum(jnp.square(own - teacher), -1))) > 0.1  # the two teachers differ
+  assert error(taught["own"], rows[0], own) < 0.5 * error(taught["all"], rows[0], own)
+  assert error(taught["own"], rows[0], teacher) > 2 * error(taught["all"], rows[0], teacher)
+  laser = error(taught["own"], rows[1], teacher)
+  assert laser < 0.5 * error(state, rows[1], teacher) and laser < 0.1 * error(taught["own"], rows[1], own)
+  with pytest.raises(ValueError, match="does not keep"):  # laser alone cannot learn a physical policy
+    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=((1, PHYSICAL_AGENT),))
+  with pytest.raises(ValueError, match="not the all-sensor one"):
+    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=((2, PHYSICAL_AGENT),))
+  with pytest.raises(ValueError, match="as many train states"):
+    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=((0, PHYSICAL_AGENT),))(state, buffer, key)
+
+
 def test_distillation_changes_the_policy_network_only(trained):
   agent, state, buffer = trained
   after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 5, 32, 1e-3))(state, buffer, jax.random.PRNGKey(2))
@@ -274,6 +309,48 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
     distill_run.distill_run(str(tmp_path / "plain"), after, 20, 128, 3e-4)
   with pytest.raises(ValueError, match="not a training run"):
     distill_run.distill_run(str(tmp_path), str(tmp_path / "x"), 20, 128, 3e-4)
+  # --config-teacher physical=TEACHER:best: the physical sub-policy learns the teacher run's policy
+  teacher_dir = _physical_run(tmp_path / "teacher", SHORT.seeds)
+  own_dir = str(tmp_path / "own")
+  triple = distill_run.parse_config_teacher(f"physical={teacher_dir}:best")
+  assert triple == (("physical",), teacher_dir, "best")
+  distill_run.distill_run(str(tmp_path / "plain"), own_dir, 50, 128, 1e-3, config_teachers=[triple])
+  env = load_policy(str(tmp_path / "plain")).make_env()
+  obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(8), 64)).obs
+  own = PHYSICAL_AGENT.act_batch(load_policy(teacher_dir, which="best").train_state, obs, sensor_dropout.all_on(64, 1))
+  physical = jnp.broadcast_to(jnp.asarray(sensor_dropout.dropping_configs(2))[0], (64, 2))
+  gap = lambda run: float(
+    jnp.mean(jnp.square(SHORT_AGENT.act_batch(load_policy(run).train_state, obs, physical) - own))
+  )
+  assert gap(own_dir) < 0.5 * gap(str(tmp_path / "plain"))
+  for text, message in (
+    ("physical", "SUBSET=RUN"),
+    ("radar=runs/x", "unknown sensor"),
+    (f"laser={teacher_dir}", "does not keep"),
+    (f"physical+laser={_physical_run(tmp_path / 'two', 2)}", "it has 2"),
+  ):
+    with pytest.raises(ValueError, match=message):
+      distill_run.distill_run(
+        str(tmp_path / "plain"),
+        str(tmp_path / "bad"),
+        5,
+        16,
+        1e-3,
+        config_teachers=[distill_run.parse_config_teacher(text)],
+      )
+
+
+def _physical_run(path, seeds: int) -> str:
+  """A run folder of a physical-sensor policy with `seeds` seeds: its record and a best.npz of
+  freshly initialised train states (what a configuration teacher reads)."""
+  config = dataclasses.replace(SHORT, sensors=("physical",), seeds=seeds, agent=PHYSICAL_AGENT.config).validate()
+  os.makedirs(path)
+  run_folder.write_record(str(path), config_lib.run_record(config, TRACK, "smoke"))
+  states = [PHYSICAL_AGENT.init(jax.random.PRNGKey(20 + k)) for k in range(seeds)]
+  stacked = jax.tree_util.tree_map(lambda *x: np.stack(x), *states)
+  meta = dict(sensors=["physical"], algo=config.agent.algo, best=[{}] * seeds)
+  checkpoint.save(os.path.join(str(path), checkpoint.BEST_FILENAME), stacked, meta)
+  return str(path)
 
 
 def test_the_presets_distil_only_where_it_applies():

@@ -19,6 +19,12 @@ every configuration's episodes visited while acting (one configuration per episo
 students are also taught how the teacher recovers from where they drift. With
 TrainConfig.distill_rounds > 1 the students drive fresh episodes into the ring between rounds
 (training.step.make_collect), so that later rounds label the states they reach themselves.
+
+A configuration may have a teacher of its own instead (`teachers`): another policy that reads
+only sensors the configuration keeps, such as a policy trained on the physical sensor alone. The
+sub-policy of that configuration then learns to act as a policy of its own sensors does, where
+the all-sensor teacher's actions ask for what its sensors cannot see (the speed for a corner the
+physical sensor does not see coming).
 """
 
 from __future__ import annotations
@@ -48,14 +54,23 @@ def action_loss(error: jax.Array, throttle_expectile: float = 0.5) -> jax.Array:
 
 
 def make_distill(
-  agent: common.Agent, probs, updates: int, batch_size: int, lr: float, throttle_expectile: float = 0.5
+  agent: common.Agent,
+  probs,
+  updates: int,
+  batch_size: int,
+  lr: float,
+  throttle_expectile: float = 0.5,
+  teachers: tuple = (),
 ) -> Callable:
-  """distill(train_state, buffer, key) -> (train_state, loss (updates, N)): `updates` Adam steps
-  of `batch_size` replay states each at rate `lr`, one configuration per state drawn from `probs`
-  (N,), on action_loss with `throttle_expectile`. `loss[u, j]` is the mean squared action error
-  of configuration j in update u (NaN where none was drawn). The teacher is the all-sensor policy
-  of train_state as it comes in. Only the policy network's parameters change; targets,
-  batch-norm statistics, the critic and the optimiser state of training are left as they are."""
+  """distill(train_state, buffer, key, teacher_states=()) -> (train_state, loss (updates, N)):
+  `updates` Adam steps of `batch_size` replay states each at rate `lr`, one configuration per
+  state drawn from `probs` (N,), on action_loss with `throttle_expectile`. `loss[u, j]` is the
+  mean squared action error of configuration j in update u (NaN where none was drawn). The
+  teacher is the all-sensor policy of train_state as it comes in, except for the configurations
+  of `teachers`: pairs (j, teacher_agent), where teacher_agent's sensors are ones configuration j
+  keeps, and teacher_states[i] the train state of teachers[i]'s policy (all its sensors on). Only
+  the policy network's parameters change; targets, batch-norm statistics, the critic and the
+  optimiser state of training are left as they are."""
   if updates < 1 or batch_size < 1 or not lr > 0 or not 0 < throttle_expectile < 1:
     raise ValueError(
       "updates and batch_size must be >= 1, lr > 0 and throttle_expectile in (0, 1), got "
@@ -63,9 +78,22 @@ def make_distill(
     )
   name, num_sensors = agent.policy_net, len(agent.sensors)
   configs = sensor_dropout.dropping_configs(num_sensors)
+  for index, teacher in teachers:
+    check_teacher(agent, index, teacher)
   probs = jnp.asarray(probs)
 
-  def distill(train_state: common.TrainState, buffer: replay.ReplayBuffer, key: PRNGKey):
+  def targets(train_state, teacher_states, obs, index):
+    """(B, 2) teacher actions: each state's configuration's teacher."""
+    target = agent.act_batch(train_state, obs, sensor_dropout.all_on(batch_size, num_sensors))
+    for (j, teacher), state in zip(teachers, teacher_states):
+      own = teacher.act_batch(state, obs, sensor_dropout.all_on(batch_size, len(teacher.sensors)))
+      target = jnp.where((index == j)[:, None], own, target)
+    return jax.lax.stop_gradient(target)
+
+  def distill(train_state: common.TrainState, buffer: replay.ReplayBuffer, key: PRNGKey, teacher_states=()):
+    if len(teacher_states) != len(teachers):
+      raise ValueError(f"{len(teachers)} configuration teachers need as many train states, got {len(teacher_states)}")
+
     def act(params, obs, mask):
       return agent.act_batch(dataclasses.replace(train_state, params={**train_state.params, name: params}), obs, mask)
 
@@ -77,8 +105,8 @@ def make_distill(
       params, opt = carry
       key_sample, key_mask = jax.random.split(key)
       obs = replay.sample(buffer, key_sample, batch_size).obs
-      target = jax.lax.stop_gradient(agent.act_batch(train_state, obs, sensor_dropout.all_on(batch_size, num_sensors)))
       index = sensor_dropout.sample_config_indices(key_mask, probs, batch_size)
+      target = targets(train_state, teacher_states, obs, index)
       mask = jnp.asarray(configs)[index]
       (_, sq), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, obs, mask, target)
       params, opt, _ = common.adam_step(params, grads, opt, lr)
@@ -91,3 +119,20 @@ def make_distill(
     return dataclasses.replace(train_state, params={**train_state.params, name: params}), loss
 
   return distill
+
+
+def check_teacher(agent: common.Agent, index: int, teacher: common.Agent) -> None:
+  """ValueError unless configuration `index` of agent's sensors keeps every sensor of `teacher`
+  and is not the all-sensor one (whose teacher is the policy itself)."""
+  configs = sensor_dropout.dropping_configs(len(agent.sensors))
+  if not 0 <= index < configs.shape[0] - 1:
+    raise ValueError(
+      f"a configuration teacher needs one of configurations 0..{configs.shape[0] - 2} of {agent.sensors} "
+      f"(not the all-sensor one), got {index}"
+    )
+  kept = {s for s, on in zip(agent.sensors, configs[index]) if on}
+  if not set(teacher.sensors) <= kept:
+    raise ValueError(
+      f"the teacher of {sensor_dropout.subset_name(configs[index], agent.sensors)} reads {'+'.join(teacher.sensors)}, "
+      "which that configuration does not keep"
+    )

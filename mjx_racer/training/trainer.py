@@ -120,11 +120,14 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   )
 
 
-def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent, collect: Callable) -> Callable:
-  """carry -> (carry, loss (U, N)) of one seed: its train state distilled on its own replay ring
-  (distill.make_distill), in config.distill_rounds rounds of an equal share of the steps, each
-  round after the first preceded by `collect` (step.make_collect: the students drive and their
-  states join the ring); keys split from the carry's."""
+def distill_carry(
+  config: config_lib.TrainConfig, agent: agents.Agent, collect: Callable, teachers: tuple = ()
+) -> Callable:
+  """(carry, teacher_states=()) -> (carry, loss (U, N)) of one seed: its train state distilled on
+  its own replay ring (distill.make_distill, with the configuration `teachers` and their states),
+  in config.distill_rounds rounds of an equal share of the steps, each round after the first
+  preceded by `collect` (step.make_collect: the students drive and their states join the ring);
+  keys split from the carry's."""
   distill = distill_lib.make_distill(
     agent,
     config_lib.dropout_probs(config),
@@ -132,17 +135,18 @@ def distill_carry(config: config_lib.TrainConfig, agent: agents.Agent, collect: 
     config.distill_batch_size,
     config.distill_lr,
     config.distill_throttle_expectile,
+    teachers,
   )
 
-  def distill_round(carry: Carry):
-    key, key_distill = jax.random.split(carry.key)
-    train_state, loss = distill(carry.train_state, carry.buffer, key_distill)
-    return dataclasses.replace(carry, train_state=train_state, key=key), loss
+  def distill_seed(carry: Carry, teacher_states=()):
+    def distill_round(carry: Carry):
+      key, key_distill = jax.random.split(carry.key)
+      train_state, loss = distill(carry.train_state, carry.buffer, key_distill, teacher_states)
+      return dataclasses.replace(carry, train_state=train_state, key=key), loss
 
-  def collect_and_distill(carry: Carry, _):
-    return distill_round(collect(carry))
+    def collect_and_distill(carry: Carry, _):
+      return distill_round(collect(carry))
 
-  def distill_seed(carry: Carry):
     carry, loss = distill_round(carry)
     if config.distill_rounds == 1:
       return carry, loss
