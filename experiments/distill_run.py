@@ -131,7 +131,8 @@ def distill_run(
   else:
     carry, loss = trainer.distill(carry)
   loss = np.asarray(jax.device_get(loss))
-  lines = loop.distill_report(loss, config.sensors, time.time() - t)
+  named = {index: run for (index, _), (_, run, _) in zip(teachers, config_teachers)}
+  lines = loop.distill_report(loss, config.sensors, time.time() - t, named)
   os.makedirs(out_dir)
   run_folder.write_record(out_dir, config_lib.run_record(distilled, track_json, preset))
   for name in (checkpoint.BEST_FILENAME, "metrics.csv"):

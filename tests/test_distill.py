@@ -314,7 +314,8 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   own_dir = str(tmp_path / "own")
   triple = distill_run.parse_config_teacher(f"physical={teacher_dir}:best")
   assert triple == (("physical",), teacher_dir, "best")
-  distill_run.distill_run(str(tmp_path / "plain"), own_dir, 50, 128, 1e-3, config_teachers=[triple])
+  lines = distill_run.distill_run(str(tmp_path / "plain"), own_dir, 50, 128, 1e-3, config_teachers=[triple])
+  assert "its teacher" in lines[0] and lines[1].endswith(f"(teacher {teacher_dir})") and "teacher" not in lines[2]
   env = load_policy(str(tmp_path / "plain")).make_env()
   obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(8), 64)).obs
   own = PHYSICAL_AGENT.act_batch(load_policy(teacher_dir, which="best").train_state, obs, sensor_dropout.all_on(64, 1))

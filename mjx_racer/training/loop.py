@@ -358,15 +358,17 @@ class _HostSteps:
     self.saved = f"the last good checkpoint ({context.ckpt_path}, {after} env steps) is kept"
 
 
-def distill_report(loss: np.ndarray, sensors: tuple, seconds: float) -> list:
+def distill_report(loss: np.ndarray, sensors: tuple, seconds: float, own_teachers: dict | None = None) -> list:
   """Lines on a distillation's loss (K, U, N): each configuration's mean squared action error
-  over the seeds at the first and the last tenth of its steps."""
+  over the seeds at the first and the last tenth of its steps; own_teachers maps a configuration
+  index to the name of its own teacher, where it has one."""
   names = [sensor_dropout.subset_name(row, sensors) for row in sensor_dropout.dropping_configs(len(sensors))]
-  tenth = max(1, loss.shape[1] // 10)
-  lines = [
-    f"distilled in {seconds:.1f} s; mean squared action error against the all-sensor policy, first -> last tenth:"
-  ]
+  tenth, own_teachers = max(1, loss.shape[1] // 10), own_teachers or {}
+  teacher = "its teacher (the all-sensor policy unless named)" if own_teachers else "the all-sensor policy"
+  lines = [f"distilled in {seconds:.1f} s; mean squared action error against {teacher}, first -> last tenth:"]
   for j, name in enumerate(names):
     first, last = np.nanmean(loss[:, :tenth, j]), np.nanmean(loss[:, -tenth:, j])
-    lines.append(f"  {name:<24} {first:.4f} -> {last:.4f}")
+    lines.append(
+      f"  {name:<24} {first:.4f} -> {last:.4f}" + (f"  (teacher {own_teachers[j]})" if j in own_teachers else "")
+    )
   return lines
