@@ -14,7 +14,7 @@ recorded, the distilled checkpoint and the run's best.npz and metrics.csv. So th
 of an already trained run can be measured against the run itself:
 `mjx-racer eval OUT --checkpoint last --failures all-subsets` beside `mjx-racer eval RUN ...`.
 
-`--config-teacher physical=runs/phys` (beyond the paper) teaches the `physical` sub-policy the
+`--config-teacher physical=runs/phys` (`--distill-config-teachers`, beyond the paper) teaches the `physical` sub-policy the
 actions of another run's policy instead of the all-sensor one's: a run of the same number of
 seeds whose sensors the configuration keeps (seed k teaches seed k; its last checkpoint, or
 `:best`). Every other configuration keeps the all-sensor teacher.
@@ -35,51 +35,8 @@ import numpy as np
 
 if __package__ in (None, ""):
   sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from mjx_racer.evaluation.policy import load_policy  # noqa: E402
-from mjx_racer.learn import agents, sensor_dropout  # noqa: E402
-from mjx_racer.sim import spec  # noqa: E402
-from mjx_racer.training import checkpoint, config as config_lib, loop, run_folder, step  # noqa: E402
+from mjx_racer.training import checkpoint, config as config_lib, loop, run_folder, teachers  # noqa: E402
 from mjx_racer.training import trainer as trainer_lib  # noqa: E402
-from mjx_racer.training.sharding import over_seeds  # noqa: E402
-
-
-def parse_config_teacher(text: str) -> tuple:
-  """'SUBSET=RUN[:last|best]' -> (sensors tuple, RUN, which); ValueError for another form."""
-  subset, sep, source = text.partition("=")
-  run, _, which = source.rpartition(":") if source.endswith((":last", ":best")) else (source, "", "last")
-  if not sep or not subset or not run:
-    raise ValueError(f"a configuration teacher is SUBSET=RUN[:last|best], e.g. physical=runs/phys, got {text!r}")
-  try:
-    sensors = spec.canonical_sensors(subset.split("+"))
-  except spec.EnvConfigError as e:
-    raise ValueError(f"configuration teacher {text!r}: {e}") from None
-  return sensors, run, which
-
-
-def load_config_teachers(config: config_lib.TrainConfig, specs) -> tuple:
-  """(teachers, teacher_states) for distill.make_distill from parse_config_teacher's triples:
-  each configuration's index and the teacher run's agent, and its seeds' train states stacked on
-  a leading seed axis. ValueError for a subset the run does not drop to, a teacher run of another
-  seed count, or one that reads a sensor the subset lacks."""
-  configs, teachers, states = sensor_dropout.dropping_configs(len(config.sensors)), [], []
-  for sensors, run, which in specs:
-    mask = [s in sensors for s in config.sensors]
-    rows = [j for j, row in enumerate(configs) if list(row) == mask]
-    if not set(sensors) <= set(config.sensors) or not rows:
-      raise ValueError(f"{'+'.join(sensors)} is not a configuration of the run's sensors {'+'.join(config.sensors)}")
-    teacher_config, _, _ = run_folder.read_run(run)
-    if teacher_config.seeds != config.seeds:
-      raise ValueError(
-        f"{run}: a teacher run needs the run's seed count ({config.seeds}), it has {teacher_config.seeds}"
-      )
-    if not set(teacher_config.sensors) <= set(sensors):
-      raise ValueError(
-        f"{run} reads {'+'.join(teacher_config.sensors)}, which the configuration {'+'.join(sensors)} does not keep"
-      )
-    teachers.append((rows[0], agents.make_agent(teacher_config.agent, teacher_config.sensors)))
-    seeds = [load_policy(run, seed=k, which=which).train_state for k in range(config.seeds)]
-    states.append(jax.tree_util.tree_map(lambda *x: np.stack(x), *seeds))
-  return tuple(teachers), tuple(states)
 
 
 def distill_run(
@@ -92,11 +49,11 @@ def distill_run(
   rounds: int = 1,
   collect_steps: int = 1000,
   throttle_expectile: float = 0.5,
-  config_teachers=(),
+  config_teachers: tuple = (),
 ) -> list:
   """Writes out_dir (see the module docstring); returns the distillation's report lines.
-  config_teachers: parse_config_teacher's triples. ValueError for a folder that is not a finished
-  run, an existing out_dir or a bad setting."""
+  config_teachers: TrainConfig.distill_config_teachers's 'SUBSET=RUN[:last|best]' entries.
+  ValueError for a folder that is not a finished run, an existing out_dir or a bad setting."""
   config, track_json, preset = run_folder.read_run(run_dir)
   ckpt = os.path.join(run_dir, checkpoint.FILENAME)
   if not os.path.isfile(ckpt):
@@ -112,9 +69,10 @@ def distill_run(
     distill_rounds=rounds,
     distill_collect_steps=collect_steps,
     distill_throttle_expectile=throttle_expectile,
+    distill_config_teachers=tuple(config_teachers),
   ).validate()
   trainer = trainer_lib.make_trainer(distilled, json.dumps(track_json, sort_keys=True))
-  teachers, teacher_states = load_config_teachers(config, config_teachers)
+  teacher_states = teachers.teacher_states(distilled)
   carry, _, _ = run_folder.restore(trainer, config, ckpt, run_folder.checkpoint_meta(config, track_json))
   if teacher == "best":
     carry = run_folder.with_best_train_state(trainer, config, carry, os.path.join(run_dir, checkpoint.BEST_FILENAME))
@@ -124,15 +82,9 @@ def distill_run(
     flush=True,
   )
   t = time.time()
-  if teachers:
-    collect = step.make_collect(distilled, trainer.agent, trainer.env, trainer.layout, distilled.distill_collect_steps)
-    fn = trainer_lib.distill_carry(distilled, trainer.agent, collect, teachers)
-    carry, loss = jax.jit(over_seeds(fn, config.seeds, mapped_args=1))(carry, teacher_states)
-  else:
-    carry, loss = trainer.distill(carry)
+  carry, loss = trainer.distill(carry, teacher_states)
   loss = np.asarray(jax.device_get(loss))
-  named = {index: run for (index, _), (_, run, _) in zip(teachers, config_teachers)}
-  lines = loop.distill_report(loss, config.sensors, time.time() - t, named)
+  lines = loop.distill_report(loss, config.sensors, time.time() - t, teachers.describe(distilled))
   os.makedirs(out_dir)
   run_folder.write_record(out_dir, config_lib.run_record(distilled, track_json, preset))
   for name in (checkpoint.BEST_FILENAME, "metrics.csv"):
@@ -176,7 +128,6 @@ def main(argv=None) -> int:
   )
   args = parser.parse_args(argv)
   try:
-    config_teachers = [parse_config_teacher(t) for t in args.config_teacher]
     lines = distill_run(
       args.run,
       args.out,
@@ -187,7 +138,7 @@ def main(argv=None) -> int:
       args.rounds,
       args.collect_steps,
       args.throttle_expectile,
-      config_teachers,
+      args.config_teacher,
     )
   except ValueError as e:
     print(f"distill_run: error: {e}", file=sys.stderr)

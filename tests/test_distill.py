@@ -218,6 +218,20 @@ def test_bad_arguments_and_configs_raise():
   assert "distill_rounds" not in config_lib.to_dict(ok)
   two = dataclasses.replace(ok, distill_rounds=2, distill_collect_steps=7)
   assert config_lib.from_dict(config_lib.to_dict(two)) == two
+  assert "distill_config_teachers" not in config_lib.to_dict(ok)
+  own = dataclasses.replace(ok, distill_config_teachers=("physical=runs/p", "laser=runs/l:best"))
+  assert own.validate() is own and config_lib.from_dict(config_lib.to_dict(own)) == own
+  for teachers, message in (
+    (("physical=runs/p",), "distill_updates > 0"),
+    (["physical=runs/p"], "a tuple"),
+    (("physical",), "SUBSET=RUN"),
+    (("radar=runs/p",), "unknown sensor"),
+    (("physical+laser=runs/p",), "drop a sensor"),
+    (("physical=runs/p", "physical=runs/q"), "one teacher per configuration"),
+  ):
+    base = SHORT if message == "distill_updates > 0" else ok
+    with pytest.raises(ValueError, match=f"distill_config_teachers.*{message}|{message}"):
+      dataclasses.replace(base, distill_config_teachers=teachers).validate()
 
 
 def test_a_collection_stores_the_steps_the_sub_policies_drive():
@@ -310,12 +324,14 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   with pytest.raises(ValueError, match="not a training run"):
     distill_run.distill_run(str(tmp_path), str(tmp_path / "x"), 20, 128, 3e-4)
   # --config-teacher physical=TEACHER:best: the physical sub-policy learns the teacher run's policy
+  monkeypatch.undo()  # the real make_trainer again
   teacher_dir = _physical_run(tmp_path / "teacher", SHORT.seeds)
   own_dir = str(tmp_path / "own")
-  triple = distill_run.parse_config_teacher(f"physical={teacher_dir}:best")
-  assert triple == (("physical",), teacher_dir, "best")
-  lines = distill_run.distill_run(str(tmp_path / "plain"), own_dir, 50, 128, 1e-3, config_teachers=[triple])
-  assert "its teacher" in lines[0] and lines[1].endswith(f"(teacher {teacher_dir})") and "teacher" not in lines[2]
+  text = f"physical={teacher_dir}:best"
+  assert config_lib.parse_config_teacher(text) == (("physical",), teacher_dir, "best")
+  assert config_lib.parse_config_teacher("laser+physical=a:b")[:2] == (("physical", "laser"), "a:b")
+  lines = distill_run.distill_run(str(tmp_path / "plain"), own_dir, 50, 128, 1e-3, config_teachers=[text])
+  assert "its teacher" in lines[0] and lines[1].endswith(f"(teacher {teacher_dir}:best)") and "teacher" not in lines[2]
   env = load_policy(str(tmp_path / "plain")).make_env()
   obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(8), 64)).obs
   own = PHYSICAL_AGENT.act_batch(load_policy(teacher_dir, which="best").train_state, obs, sensor_dropout.all_on(64, 1))
@@ -325,10 +341,9 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   )
   assert gap(own_dir) < 0.5 * gap(str(tmp_path / "plain"))
   for text, message in (
-    ("physical", "SUBSET=RUN"),
-    ("radar=runs/x", "unknown sensor"),
     (f"laser={teacher_dir}", "does not keep"),
-    (f"physical+laser={_physical_run(tmp_path / 'two', 2)}", "it has 2"),
+    (f"physical={tmp_path / 'none'}", "config.json"),
+    (f"physical={_physical_run(tmp_path / 'two', 2)}", "it has 2"),
   ):
     with pytest.raises(ValueError, match=message):
       distill_run.distill_run(
@@ -337,7 +352,7 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
         5,
         16,
         1e-3,
-        config_teachers=[distill_run.parse_config_teacher(text)],
+        config_teachers=[text],
       )
 
 

@@ -208,7 +208,7 @@ def test_compile_ahead_leaves_the_evaluation_and_the_distillation_compiled():
   jax.monitoring.register_event_duration_secs_listener(listener)
   try:
     jax.block_until_ready(trainer.evaluate(carry.train_state))
-    jax.block_until_ready(trainer.distill(carry))
+    jax.block_until_ready(trainer.distill(carry, ()))
   finally:
     jax.monitoring.unregister_event_duration_listener(listener)
   assert compiled == []
@@ -510,6 +510,17 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
   argv = ["train", "--config", "smoke", "--sensors", "physical,laser,camera", "--camera-shift", "3"]
   config = train_cli.resolve_args(cli.build_parser().parse_args(argv + ["--out", str(tmp_path / "r")]))[0]
   assert config.camera_shift == 3 and "camera_shift" not in config_lib.to_dict(presets.SMOKE)
+  argv = [
+    "train",
+    "--config",
+    "smoke",
+    "--distill-updates",
+    "10",
+    "--distill-config-teachers",
+    "physical=a,laser=b:best",
+  ]
+  config = train_cli.resolve_args(cli.build_parser().parse_args(argv + ["--out", str(tmp_path / "r")]))[0]
+  assert config.distill_config_teachers == ("physical=a", "laser=b:best")
 
 
 @pytest.mark.parametrize(
@@ -522,6 +533,11 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
     (["--config", "smoke", "--camera-shift", "2"], "camera_shift"),  # smoke has no camera
     (["--config", "smoke", "--algo", "naf", "--twin-critic"], "DDPG options"),
     (["--resume", "/nonexistent/run"], "config.json"),
+    (["--config", "smoke", "--distill-config-teachers", "physical=runs/p"], "distill_updates > 0"),
+    (
+      ["--config", "smoke", "--distill-updates", "10", "--distill-config-teachers", "physical=/nonexistent/p"],
+      "nonexistent",
+    ),
   ],
 )
 def test_cli_errors_exit_2_with_one_line(tmp_path, capsys, argv, needle):

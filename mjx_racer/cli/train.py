@@ -40,6 +40,11 @@ _FLAG_EXTRA = {
     help="Sensor Dropout probabilities of the 2^M-1 non-empty configurations (or 2^M, empty first)",
   ),
   "critic_sensors": dict(type=str, metavar="SENSORS", help="the critic's sensors, e.g. physical,laser"),
+  "distill_config_teachers": dict(
+    type=str,
+    metavar="SUBSET=RUN[:best],...",
+    help="sub-policies with a teacher of their own: another run's policy of those sensors, e.g. physical=runs/physical",
+  ),
   "fusion": dict(choices=sensor_dropout.FUSIONS),
   "sd_objective": dict(choices=SD_OBJECTIVES),
   "lr_decay_updates": dict(metavar="N"),
@@ -54,6 +59,7 @@ _FLAG_EXTRA = {
 _PARSE = {
   "dropout_probs": _probs,
   "critic_sensors": lambda text: None if text is None else spec.canonical_sensors(text),
+  "distill_config_teachers": lambda text: None if text is None else tuple(t for t in text.split(",") if t),
 }
 """Fields whose flag's text resolve_args parses (sensors: presets.resolve splits the comma list)."""
 

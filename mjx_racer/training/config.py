@@ -108,6 +108,13 @@ class TrainConfig:
   """Below 0.5, the distillation weights a student's accelerator error asymmetrically (an
   expectile, learn.distill.action_loss), so that a sub-policy that cannot see what makes the
   teacher brake learns a lower throttle than the mean of the teacher's; 0.5 = the squared error."""
+  distill_config_teachers: tuple = ()
+  """Beyond the paper: configurations with a teacher of their own, each "SUBSET=RUN" or
+  "SUBSET=RUN:best": the distillation teaches that sub-policy the actions of RUN's policy (its last
+  checkpoint, or its best evaluation), a run of the same number of seeds on sensors the
+  configuration keeps, such as `physical=runs/physical`; seed k teaches seed k. So a sub-policy that
+  cannot see what the all-sensor teacher sees learns from a policy that drives with what it sees.
+  () = every configuration learns from the all-sensor policy."""
   distill_teacher: str = "last"
   """Which all-sensor policy the distillation teaches: "last" (the train state where training
   stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
@@ -212,6 +219,30 @@ class TrainConfig:
       self.distill_updates,
     )
 
+  def _check_config_teachers(self) -> None:
+    """distill_config_teachers: well-formed entries, one per configuration that drops a sensor,
+    and a distillation to teach in."""
+    _check(
+      isinstance(self.distill_config_teachers, tuple)
+      and (self.distill_updates > 0 or not self.distill_config_teachers),
+      "distill_config_teachers",
+      "a tuple of 'SUBSET=RUN[:last|best]', empty unless distill_updates > 0",
+      self.distill_config_teachers,
+    )
+    for text in self.distill_config_teachers:
+      try:
+        subset, _, _ = parse_config_teacher(text)
+      except ValueError as e:
+        raise ValueError(f"distill_config_teachers: {e}") from None
+      _check(
+        set(subset) < set(self.sensors),
+        "distill_config_teachers",
+        f"teachers of configurations that drop a sensor of {'+'.join(self.sensors)}",
+        text,
+      )
+    subsets = [parse_config_teacher(t)[0] for t in self.distill_config_teachers]
+    _check(len(set(subsets)) == len(subsets), "distill_config_teachers", "one teacher per configuration", subsets)
+
   def _check_critic_sensors(self, sensors: tuple) -> None:
     """agent.critic_sensors within the sensors; camera_free_updates', agent.free_critic's and
     agent.split_trunk's requirements."""
@@ -305,6 +336,7 @@ class TrainConfig:
       )
     if self.distill_updates:
       self._check_distill(usable)
+    self._check_config_teachers()
     _check(
       not self.keep_best or (self.eval_every > 0 and not self.asynchronous),
       "keep_best",
@@ -362,6 +394,21 @@ class TrainConfig:
     except ValueError as e:
       raise ValueError(f"env option {e}") from None
     return self
+
+
+def parse_config_teacher(text) -> tuple:
+  """'SUBSET=RUN[:last|best]' (TrainConfig.distill_config_teachers) -> (sensors in canonical
+  order, RUN, "last" or "best"); ValueError for another form or an unknown sensor."""
+  if not isinstance(text, str):
+    raise ValueError(f"a configuration teacher is a string SUBSET=RUN[:last|best], got {text!r}")
+  subset, sep, source = text.partition("=")
+  run, which = source.rsplit(":", 1) if source.endswith((":last", ":best")) else (source, "last")
+  if not sep or not subset or not run:
+    raise ValueError(f"a configuration teacher is SUBSET=RUN[:last|best], e.g. physical=runs/physical, got {text!r}")
+  try:
+    return spec.canonical_sensors(subset.split("+")), run, which
+  except spec.EnvConfigError as e:
+    raise ValueError(f"configuration teacher {text!r}: {e}") from None
 
 
 def distill_applies(config: TrainConfig) -> bool:
@@ -474,6 +521,7 @@ _OMITTED_AT_DEFAULT = (
   "distill_lr",
   "distill_throttle_expectile",
   "distill_teacher",
+  "distill_config_teachers",
   "distill_rounds",
   "distill_collect_steps",
   "keep_best",
@@ -530,6 +578,8 @@ def from_dict(data: dict) -> TrainConfig:
   fields = {k: v for k, v in data.items() if k in TRAIN_FIELDS and k != "agent"}
   fields.update({name: agent.pop(name) for name in RECORDED_IN_AGENT if name in agent})
   fields["sensors"] = tuple(fields["sensors"])
+  if "distill_config_teachers" in fields:
+    fields["distill_config_teachers"] = tuple(fields["distill_config_teachers"])
   unknown = sorted(set(agent) - AGENT_FIELDS)
   if unknown:
     raise ValueError(f"config.json: unknown agent field {unknown[0]!r}")

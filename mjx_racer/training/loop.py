@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from mjx_racer.learn import sensor_dropout
-from mjx_racer.training import asynchronous, checkpoint, config as config_lib, distributed, run_folder
+from mjx_racer.training import asynchronous, checkpoint, config as config_lib, distributed, run_folder, teachers
 from mjx_racer.training import trainer as trainer_lib
 from mjx_racer.training.carry import seed_keys
 from mjx_racer.training.logger import Logger
@@ -121,7 +121,8 @@ def run(
     if resume:
       print(f"{ckpt_path}: no checkpoint yet; starting the run from the beginning", file=sys.stderr)
     carry, start, log_state = trainer.init(np.asarray(seed_keys(config))), 0, None
-  ahead = trainer_lib.compile_ahead(trainer, config, carry)
+  own_teachers = teachers.teacher_states(config) if config.distill_updates else ()  # a missing one stops it here
+  ahead = trainer_lib.compile_ahead(trainer, config, carry, own_teachers)
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
   logger = distributed.NoLogger()
   if jax.process_index() == 0:
@@ -148,6 +149,7 @@ def run(
       writer=writer,
       on_chunk=on_chunk,
       ahead=ahead,
+      teacher_states=own_teachers,
     )
     code = _loop(context, carry, start, saved)
   finally:
@@ -190,6 +192,7 @@ class LoopContext:
     writer: what writes it (run_folder.CheckpointWriter, in a background thread).
     on_chunk: hook called with the finished chunk count after each chunk, or None.
     ahead: the thread that compiles the evaluation and the distillation (trainer.compile_ahead), or None.
+    teacher_states: the configuration teachers' train states (teachers.teacher_states), () without any.
   """
 
   config: config_lib.TrainConfig
@@ -201,6 +204,7 @@ class LoopContext:
   writer: run_folder.CheckpointWriter
   on_chunk: Callable | None = None
   ahead: threading.Thread | None = None
+  teacher_states: tuple = ()
 
   def compiled(self) -> None:
     """Waits until the evaluation and the distillation compiled ahead are ready."""
@@ -333,7 +337,9 @@ class _HostSteps:
       return carry
     if jax.process_index() == 0:
       print(
-        f"\ndistilling the {config.distill_teacher} all-sensor policy into every sub-policy: "
+        f"\ndistilling the {config.distill_teacher} all-sensor policy into every sub-policy"
+        + (f" ({', '.join(config.distill_config_teachers)} of their own)" if config.distill_config_teachers else "")
+        + ": "
         f"{config.distill_updates} steps of {config.distill_batch_size} replay states"
         + (
           f" in {config.distill_rounds} rounds, the students driving {config.distill_collect_steps} steps "
@@ -344,10 +350,10 @@ class _HostSteps:
         file=sys.stderr,
         flush=True,
       )
-    carry, loss = distill(carry)
+    carry, loss = distill(carry, self.context.teacher_states)
     loss = np.asarray(jax.device_get(loss))  # (K, U, N)
     if jax.process_index() == 0:
-      for line in distill_report(loss, config.sensors, time.time() - t):
+      for line in distill_report(loss, config.sensors, time.time() - t, teachers.describe(config)):
         print(line, file=sys.stderr, flush=True)
     return carry
 

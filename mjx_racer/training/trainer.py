@@ -16,7 +16,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from mjx_racer.learn import agents, distill as distill_lib
 from mjx_racer.sim.env import make_env
 from mjx_racer.sim.track import load_track
-from mjx_racer.training import asynchronous, config as config_lib
+from mjx_racer.training import asynchronous, config as config_lib, teachers
 from mjx_racer.training.carry import Carry, make_init
 from mjx_racer.training.evaluator import make_evaluate
 from mjx_racer.training.sharding import AXIS, Layout, leaf_spec, make_mesh, over_seeds
@@ -32,8 +32,10 @@ class Trainer:
     chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
     evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps,
       eval_lapped}: (K,) (make_evaluate).
-    distill: Carry (leading K) -> (Carry, loss (K, U, N)): the distillation of config.distill_updates
-      steps into the last train state (distill_carry), or None when the config has none.
+    distill: (Carry (leading K), teacher states) -> (Carry, loss (K, U, N)): the distillation of
+      config.distill_updates steps into the last train state (distill_carry), with the
+      configuration teachers' states of teachers.teacher_states(config) (() without any), or
+      None when the config has none.
     agent, env, eval_env: the built objects.
     layout: the device mesh and where each Carry leaf lies on it (asynchronous: the learner's device).
     pipeline: the asynchronous run's pieces (config.asynchronous), else None.
@@ -98,8 +100,14 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
   distill = (
     jax.jit(
       over_seeds(
-        distill_carry(config, agent, make_collect(config, agent, env, layout, config.distill_collect_steps)),
+        distill_carry(
+          config,
+          agent,
+          make_collect(config, agent, env, layout, config.distill_collect_steps),
+          teachers.teacher_agents(config),
+        ),
         config.seeds,
+        mapped_args=1,
       ),
       donate_argnums=0,
       out_shardings=(carry, replicated),
@@ -156,8 +164,11 @@ def distill_carry(
   return distill_seed
 
 
-def compile_ahead(trainer: Trainer, config: config_lib.TrainConfig, carry: Carry) -> threading.Thread | None:
-  """Starts compiling the evaluation and the distillation for `carry`'s shapes in a background thread.
+def compile_ahead(
+  trainer: Trainer, config: config_lib.TrainConfig, carry: Carry, teacher_states: tuple = ()
+) -> threading.Thread | None:
+  """Starts compiling the evaluation and the distillation for `carry`'s shapes (and the
+  configuration teachers' states) in a background thread.
 
   XLA compiles a program on one core. In the thread these two compile on another core while the
   first chunk compiles, instead of after it (their XLA compilation took 14 s of a fresh clone's
@@ -168,17 +179,17 @@ def compile_ahead(trainer: Trainer, config: config_lib.TrainConfig, carry: Carry
   """
   jobs = []
   if config.eval_every > 0:
-    jobs.append((trainer.evaluate, carry.train_state))
+    jobs.append((trainer.evaluate, (carry.train_state,)))
   if trainer.distill is not None:
-    jobs.append((trainer.distill, carry))
+    jobs.append((trainer.distill, (carry, teacher_states)))
   if not jobs or trainer.pipeline is not None or jax.process_count() > 1:
     return None
-  jobs = [(fn, jax.tree_util.tree_map(_abstract, arg)) for fn, arg in jobs]  # no buffer the chunk donates
+  jobs = [(fn, jax.tree_util.tree_map(_abstract, args)) for fn, args in jobs]  # no buffer the chunk donates
 
   def compile_all():
-    for fn, arg in jobs:
+    for fn, args in jobs:
       try:
-        fn.lower(arg).compile()
+        fn.lower(*args).compile()
       except Exception:  # noqa: BLE001 - the real call compiles again and raises it
         pass
 
@@ -187,5 +198,7 @@ def compile_ahead(trainer: Trainer, config: config_lib.TrainConfig, carry: Carry
   return thread
 
 
-def _abstract(x: jax.Array) -> jax.ShapeDtypeStruct:
+def _abstract(x) -> jax.ShapeDtypeStruct:
+  if not isinstance(x, jax.Array):  # a teacher's NumPy leaf
+    return jax.ShapeDtypeStruct(x.shape, x.dtype)
   return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=x.aval.weak_type)
