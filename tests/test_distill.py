@@ -340,6 +340,15 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
     jnp.mean(jnp.square(SHORT_AGENT.act_batch(load_policy(run).train_state, obs, physical) - own))
   )
   assert gap(own_dir) < 0.5 * gap(str(tmp_path / "plain"))
+  # a run with --distill-config-teachers ends with the same policy as distill_run gave its plain twin
+  taught_config = dataclasses.replace(
+    SHORT, distill_updates=50, distill_batch_size=128, distill_lr=1e-3, distill_config_teachers=(text,)
+  )
+  capsys.readouterr()
+  assert loop.run(taught_config, TRACK, str(tmp_path / "taught")) == 0
+  err = capsys.readouterr().err
+  assert f"({text} of their own)" in err and f"(teacher {teacher_dir}:best)" in err
+  assert same(load_policy(str(tmp_path / "taught")).train_state, load_policy(own_dir).train_state)
   for text, message in (
     (f"laser={teacher_dir}", "does not keep"),
     (f"physical={tmp_path / 'none'}", "config.json"),
