@@ -58,6 +58,27 @@ def run_env(config: config_lib.TrainConfig, run_track, track=None, **options):
   return make_racer_env(run_track if track is None else track, config.sensors, **options)
 
 
+def load_train_states(run_dir: str, which: str = "last", config: config_lib.TrainConfig | None = None) -> tuple:
+  """(agent, every seed's train state stacked on a leading seed axis (NumPy), the checkpoint's
+  meta) of `run_dir`'s last checkpoint or best evaluations; `config` = the run's, when read
+  already. ValueError for a missing or damaged checkpoint."""
+  if which not in WHICH:
+    raise ValueError(f"which must be 'last' or 'best', got {which!r}")
+  config = run_folder.read_run(run_dir)[0] if config is None else config
+  agent = agents.make_agent(config.agent, config.sensors)
+  shapes = jax.eval_shape(agent.init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  template = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((config.seeds,) + s.shape, s.dtype), shapes)
+  expect = dict(sensors=list(config.sensors), algo=config.agent.algo)
+  if which == "last":
+    stacked, meta = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), template, expect, prefix=".train_state")
+    return agent, stacked, meta
+  path = os.path.join(run_dir, checkpoint.BEST_FILENAME)
+  if not os.path.isfile(path):
+    raise ValueError(f"{path}: no best checkpoint (the run has not evaluated yet; it needs eval_every > 0)")
+  stacked, meta = checkpoint.load(path, template, expect)
+  return agent, stacked, meta
+
+
 def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
   """Loads seed `seed` of `run_dir`, from its last checkpoint or its best evaluation.
 
@@ -74,19 +95,8 @@ def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:
   config, track_json, _ = run_folder.read_run(run_dir)
   if not 0 <= int(seed) < config.seeds:
     raise ValueError(f"seed must be in [0, {config.seeds}) for this run, got {seed}")
-  agent = agents.make_agent(config.agent, config.sensors)
-  shapes = jax.eval_shape(agent.init, jax.ShapeDtypeStruct((2,), jnp.uint32))
-  template = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((config.seeds,) + s.shape, s.dtype), shapes)
-  expect = dict(sensors=list(config.sensors), algo=config.agent.algo)
-  if which == "last":
-    stacked, _ = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), template, expect, prefix=".train_state")
-    evaluation = None
-  else:
-    path = os.path.join(run_dir, checkpoint.BEST_FILENAME)
-    if not os.path.isfile(path):
-      raise ValueError(f"{path}: no best checkpoint (the run has not evaluated yet; it needs eval_every > 0)")
-    stacked, meta = checkpoint.load(path, template, expect)
-    evaluation = meta["best"][int(seed)]
+  agent, stacked, meta = load_train_states(run_dir, which, config)
+  evaluation = None if which == "last" else meta["best"][int(seed)]
   train_state = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[int(seed)]), stacked)
   track = load_track(track_json)
 

@@ -229,18 +229,18 @@ class TrainConfig:
       "a tuple of 'SUBSET=RUN[:last|best]', empty unless distill_updates > 0",
       self.distill_config_teachers,
     )
+    subsets = []
     for text in self.distill_config_teachers:
       try:
-        subset, _, _ = parse_config_teacher(text)
+        subsets.append(parse_config_teacher(text)[0])
       except ValueError as e:
         raise ValueError(f"distill_config_teachers: {e}") from None
       _check(
-        set(subset) < set(self.sensors),
+        set(subsets[-1]) < set(self.sensors),
         "distill_config_teachers",
         f"teachers of configurations that drop a sensor of {'+'.join(self.sensors)}",
         text,
       )
-    subsets = [parse_config_teacher(t)[0] for t in self.distill_config_teachers]
     _check(len(set(subsets)) == len(subsets), "distill_config_teachers", "one teacher per configuration", subsets)
 
   def _check_critic_sensors(self, sensors: tuple) -> None:

@@ -121,7 +121,7 @@ def run(
     if resume:
       print(f"{ckpt_path}: no checkpoint yet; starting the run from the beginning", file=sys.stderr)
     carry, start, log_state = trainer.init(np.asarray(seed_keys(config))), 0, None
-  own_teachers = teachers.teacher_states(config) if config.distill_updates else ()  # a missing one stops it here
+  own_teachers = teachers.teacher_states(config)  # () without any; a missing one stops the run here
   ahead = trainer_lib.compile_ahead(trainer, config, carry, own_teachers)
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
   logger = distributed.NoLogger()

@@ -8,48 +8,45 @@ seeds' train states it runs on, stacked on a leading seed axis as the carry's ar
 
 from __future__ import annotations
 
-import jax
-import numpy as np
-
 from mjx_racer.learn import agents, sensor_dropout
 from mjx_racer.training import config as config_lib, run_folder
 
 
+def config_index(subset: tuple, sensors: tuple) -> int:
+  """Row of sensor_dropout.dropping_configs(len(sensors)) that keeps exactly `subset`."""
+  mask = [s in subset for s in sensors]
+  return next(j for j, row in enumerate(sensor_dropout.dropping_configs(len(sensors))) if list(row) == mask)
+
+
 def teacher_agents(config: config_lib.TrainConfig) -> tuple:
   """((configuration index, teacher Agent), ...) of config.distill_config_teachers; ValueError
-  for a teacher folder that is not a run, has another number of seeds than config, or reads a
-  sensor its configuration drops."""
-  configs, out = sensor_dropout.dropping_configs(len(config.sensors)), []
+  for a teacher folder that is not a run or has another number of seeds than config (make_distill
+  refuses a teacher that reads a sensor its configuration drops)."""
+  out = []
   for text in config.distill_config_teachers:
     subset, run, _ = config_lib.parse_config_teacher(text)
     teacher, _, _ = run_folder.read_run(run)
     if teacher.seeds != config.seeds:
       raise ValueError(f"{run}: a teacher run needs the run's seed count ({config.seeds}), it has {teacher.seeds}")
-    if not set(teacher.sensors) <= set(subset):
-      raise ValueError(
-        f"{run} reads {'+'.join(teacher.sensors)}, which the configuration {'+'.join(subset)} does not keep"
-      )
-    mask = [s in subset for s in config.sensors]
-    index = next(j for j, row in enumerate(configs) if list(row) == mask)
-    out.append((index, agents.make_agent(teacher.agent, teacher.sensors)))
+    out.append((config_index(subset, config.sensors), agents.make_agent(teacher.agent, teacher.sensors)))
   return tuple(out)
 
 
 def teacher_states(config: config_lib.TrainConfig) -> tuple:
   """The train states of config.distill_config_teachers (each its seeds' stacked, NumPy), in
   teacher_agents' order; ValueError for a missing or damaged checkpoint."""
-  from mjx_racer.evaluation.policy import load_policy  # evaluation builds on training
+  from mjx_racer.evaluation.policy import load_train_states  # evaluation builds on training
 
-  states = []
-  for text in config.distill_config_teachers:
-    _, run, which = config_lib.parse_config_teacher(text)
-    seeds = [load_policy(run, seed=k, which=which).train_state for k in range(config.seeds)]
-    states.append(jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(a) for a in x]), *seeds))
-  return tuple(states)
+  return tuple(
+    load_train_states(run, which)[1]
+    for _, run, which in map(config_lib.parse_config_teacher, config.distill_config_teachers)
+  )
 
 
 def describe(config: config_lib.TrainConfig) -> dict:
   """{configuration index: its teacher, RUN[:best]} for the distillation's report."""
-  return {
-    index: text.partition("=")[2] for (index, _), text in zip(teacher_agents(config), config.distill_config_teachers)
-  }
+  out = {}
+  for text in config.distill_config_teachers:
+    subset, _, _ = config_lib.parse_config_teacher(text)
+    out[config_index(subset, config.sensors)] = text.partition("=")[2]
+  return out
