@@ -2,7 +2,7 @@
 
     python -m experiments.distill_run runs/NAME runs/NAME-distilled [--updates 2000] [--batch-size 128] [--lr 3e-4]
         [--teacher last|best] [--rounds R] [--collect-steps S] [--throttle-expectile TAU]
-        [--config-teacher SUBSET=TEACHER_RUN[:last|best] ...]
+        [--config-teacher SUBSET=TEACHER_RUN[:last|best] ...] [--teacher-rings] [--ring-steps N]
 
 Loads RUN/checkpoint.npz (every seed's train state and replay ring; with `--teacher best`, each
 seed's train state from RUN/best.npz instead), runs the distillation of `mjx_racer.learn.distill`
@@ -17,7 +17,9 @@ of an already trained run can be measured against the run itself:
 `--config-teacher physical=runs/phys` (`--distill-config-teachers`, beyond the paper) teaches the `physical` sub-policy the
 actions of another run's policy instead of the all-sensor one's: a run of the same number of
 seeds whose sensors the configuration keeps (seed k teaches seed k; its last checkpoint, or
-`:best`). Every other configuration keeps the all-sensor teacher.
+`:best`). Every other configuration keeps the all-sensor teacher. `--teacher-rings`
+(`--distill-teacher-rings`) teaches those configurations on their teacher runs' replay rings, and
+`--ring-steps N` (`--distill-ring-steps`) adds N steps on those rings alone after each step.
 """
 
 from __future__ import annotations
@@ -50,9 +52,12 @@ def distill_run(
   collect_steps: int = 1000,
   throttle_expectile: float = 0.5,
   config_teachers: tuple = (),
+  teacher_rings: bool = False,
+  ring_steps: int = 0,
 ) -> list:
   """Writes out_dir (see the module docstring); returns the distillation's report lines.
-  config_teachers: TrainConfig.distill_config_teachers's 'SUBSET=RUN[:last|best]' entries.
+  config_teachers: TrainConfig.distill_config_teachers's 'SUBSET=RUN[:last|best]' entries;
+  teacher_rings, ring_steps: TrainConfig.distill_teacher_rings, distill_ring_steps.
   ValueError for a folder that is not a finished run, an existing out_dir or a bad setting."""
   config, track_json, preset = run_folder.read_run(run_dir)
   ckpt = os.path.join(run_dir, checkpoint.FILENAME)
@@ -70,9 +75,11 @@ def distill_run(
     distill_collect_steps=collect_steps,
     distill_throttle_expectile=throttle_expectile,
     distill_config_teachers=tuple(config_teachers),
+    distill_teacher_rings=teacher_rings,
+    distill_ring_steps=ring_steps,
   ).validate()
   trainer = trainer_lib.make_trainer(distilled, json.dumps(track_json, sort_keys=True))
-  teacher_states = teachers.teacher_states(distilled)
+  teacher_states, rings = teachers.teacher_states(distilled), teachers.teacher_rings(distilled)
   carry, _, _ = run_folder.restore(trainer, config, ckpt, run_folder.checkpoint_meta(config, track_json))
   if teacher == "best":
     carry = run_folder.with_best_train_state(trainer, config, carry, os.path.join(run_dir, checkpoint.BEST_FILENAME))
@@ -82,7 +89,7 @@ def distill_run(
     flush=True,
   )
   t = time.time()
-  carry, loss = trainer.distill(carry, teacher_states)
+  carry, loss = trainer.distill(carry, teacher_states, rings)
   loss = np.asarray(jax.device_get(loss))
   lines = loop.distill_report(loss, config.sensors, time.time() - t, teachers.describe(distilled))
   os.makedirs(out_dir)
@@ -126,6 +133,17 @@ def main(argv=None) -> int:
     metavar="SUBSET=RUN[:last|best]",
     help="a sub-policy's own teacher: another run's policy of those sensors (repeatable)",
   )
+  parser.add_argument(
+    "--teacher-rings",
+    action="store_true",
+    help="teach those sub-policies on their teacher runs' replay rings (--distill-teacher-rings)",
+  )
+  parser.add_argument(
+    "--ring-steps",
+    type=int,
+    default=0,
+    help="steps on those rings alone after each step, their teachers' sensors only (--distill-ring-steps)",
+  )
   args = parser.parse_args(argv)
   try:
     lines = distill_run(
@@ -139,6 +157,8 @@ def main(argv=None) -> int:
       args.collect_steps,
       args.throttle_expectile,
       args.config_teacher,
+      args.teacher_rings,
+      args.ring_steps,
     )
   except ValueError as e:
     print(f"distill_run: error: {e}", file=sys.stderr)

@@ -17,6 +17,7 @@ from mjx_racer.learn import agents, distill, replay, sensor_dropout
 from mjx_racer.sim.track import load_track
 from mjx_racer.evaluation.policy import load_policy
 from mjx_racer.training import checkpoint, config as config_lib, loop, presets, run_folder, step
+from mjx_racer.training import teachers as teachers_lib
 from mjx_racer.training.sharding import over_seeds
 from mjx_racer.training import trainer as trainer_lib
 
@@ -147,6 +148,61 @@ def test_a_configuration_teacher_teaches_its_configuration_and_no_other(trained)
     distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=((0, PHYSICAL_AGENT),))(state, buffer, key)
 
 
+def _physical_ring(buffer, shift: float):
+  """`buffer` as the ring of a physical-sensor run whose physical readings are shifted by `shift`."""
+  return dataclasses.replace(
+    buffer,
+    frames={"physical": buffer.frames["physical"] + shift},
+    history={k: v for k, v in buffer.history.items() if k == "physical"},
+    stack_depths=tuple((k, d) for k, d in buffer.stack_depths if k == "physical"),
+  )
+
+
+def test_a_teacher_ring_teaches_its_configuration_on_the_teacher_runs_states(trained):
+  """With teacher_rings, the physical sub-policy learns its teacher's actions on states of the
+  teacher's ring (here: physical readings the run's own ring never holds), so its error there
+  falls below the one it has when it learns on the run's ring; laser alone still learns on the
+  run's ring, as before."""
+  agent, state, buffer = trained
+  ring, key = _physical_ring(buffer, 2.0), jax.random.PRNGKey(1)
+  theirs = replay.sample(ring, jax.random.PRNGKey(98), 256).obs
+  theirs = {"physical": theirs["physical"], "laser": jnp.zeros_like(_test_states(buffer)["laser"])}
+  own_state = PHYSICAL_AGENT.init(jax.random.PRNGKey(5))
+  teachers = ((0, PHYSICAL_AGENT),)
+  make = lambda: jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3, teachers=teachers))
+  taught = {"own ring": make()(state, buffer, key, (own_state,))[0]}
+  taught["teacher ring"] = make()(state, buffer, key, (own_state,), (ring,))[0]
+  b, rows = 256, jnp.asarray(sensor_dropout.dropping_configs(2))
+  target = PHYSICAL_AGENT.act_batch(own_state, theirs, sensor_dropout.all_on(b, 1))
+  error = lambda s, obs, row, goal: float(
+    jnp.mean(jnp.sum(jnp.square(agent.act_batch(s, obs, jnp.broadcast_to(row, (b, 2))) - goal), -1))
+  )
+  assert error(taught["teacher ring"], theirs, rows[0], target) < 0.5 * error(
+    taught["own ring"], theirs, rows[0], target
+  )
+  obs = _test_states(buffer)
+  teacher = agent.act_batch(state, obs, sensor_dropout.all_on(b, 2))
+  laser = [error(taught[k], obs, rows[1], teacher) for k in ("own ring", "teacher ring")]
+  assert laser[1] < 0.5 * error(state, obs, rows[1], teacher) and laser[1] < 2 * laser[0]
+  # ring_steps: 4 steps on the ring alone after each step, so 60 steps teach the physical
+  # sub-policy more than 60 steps of its share of the batch alone
+  short = {
+    n: jax.jit(distill.make_distill(agent, UNIFORM, 60, 64, 1e-3, teachers=teachers, ring_steps=n))(
+      state, buffer, key, (own_state,), (ring,)
+    )[0]
+    for n in (0, 4)
+  }
+  assert error(short[4], theirs, rows[0], target) < 0.5 * error(short[0], theirs, rows[0], target)
+  with pytest.raises(ValueError, match="ring_steps needs them"):
+    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=teachers, ring_steps=8)(state, buffer, key, (own_state,))
+  step = distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=teachers)
+  with pytest.raises(ValueError, match="and rings"):
+    step(state, buffer, key, (own_state,), (ring, ring))
+  wide = dataclasses.replace(ring, frames={"physical": jnp.concatenate([ring.frames["physical"]] * 2, -1)})
+  with pytest.raises(ValueError, match="physical observations"):
+    step(state, buffer, key, (own_state,), (wide,))
+
+
 def test_distillation_changes_the_policy_network_only(trained):
   agent, state, buffer = trained
   after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 5, 32, 1e-3))(state, buffer, jax.random.PRNGKey(2))
@@ -221,6 +277,19 @@ def test_bad_arguments_and_configs_raise():
   assert "distill_config_teachers" not in config_lib.to_dict(ok)
   own = dataclasses.replace(ok, distill_config_teachers=("physical=runs/p", "laser=runs/l:best"))
   assert own.validate() is own and config_lib.from_dict(config_lib.to_dict(own)) == own
+  ringed = dataclasses.replace(own, distill_teacher_rings=True)
+  assert "distill_teacher_rings" not in config_lib.to_dict(own)
+  assert config_lib.from_dict(config_lib.to_dict(ringed)) == ringed
+  with pytest.raises(ValueError, match="distill_teacher_rings"):
+    dataclasses.replace(ok, distill_teacher_rings=True).validate()  # no teacher to read a ring of
+  more = dataclasses.replace(ringed, distill_ring_steps=4)
+  assert config_lib.from_dict(config_lib.to_dict(more)) == more
+  for bad in (
+    dataclasses.replace(own, distill_ring_steps=4),
+    dataclasses.replace(ringed, distill_ring_steps=-1),
+  ):
+    with pytest.raises(ValueError, match="distill_ring_steps"):
+      bad.validate()
   for teachers, message in (
     (("physical=runs/p",), "distill_updates > 0"),
     (["physical=runs/p"], "a tuple"),
@@ -349,6 +418,28 @@ def test_a_run_with_distillation_checkpoints_the_distilled_policy(tmp_path, caps
   err = capsys.readouterr().err
   assert f"({text} of their own)" in err and f"(teacher {teacher_dir}:best)" in err
   assert same(load_policy(str(tmp_path / "taught")).train_state, load_policy(own_dir).train_state)
+  # --teacher-rings: the teacher run's own ring (here the plain run's physical readings, shifted)
+  with pytest.raises(ValueError, match="no checkpoint"):
+    distill_run.distill_run(
+      str(tmp_path / "plain"), str(tmp_path / "bad"), 5, 16, 1e-3, config_teachers=[text], teacher_rings=True
+    )
+  ring = _write_teacher_ring(teacher_dir, str(tmp_path / "plain"))
+  ringed = str(tmp_path / "ringed")
+  distill_run.distill_run(str(tmp_path / "plain"), ringed, 50, 128, 1e-3, config_teachers=[text], teacher_rings=True)
+  config = run_folder.read_run(ringed)[0]
+  assert config.distill_teacher_rings and same(teachers_lib.teacher_rings(config)[0], ring)
+  assert not same(load_policy(ringed).train_state.params["actor"], load_policy(own_dir).train_state.params["actor"])
+  # a run with the rings and ring steps ends with the policy distill_run gives its plain twin
+  stepped = str(tmp_path / "stepped")
+  distill_run.distill_run(
+    str(tmp_path / "plain"), stepped, 50, 128, 1e-3, config_teachers=[text], teacher_rings=True, ring_steps=2
+  )
+  capsys.readouterr()
+  ringed_config = dataclasses.replace(taught_config, distill_teacher_rings=True, distill_ring_steps=2)
+  assert loop.run(ringed_config, TRACK, str(tmp_path / "ringed-run")) == 0
+  assert "on their runs' replay rings" in capsys.readouterr().err
+  assert same(load_policy(str(tmp_path / "ringed-run")).train_state, load_policy(stepped).train_state)
+  assert not same(load_policy(stepped).train_state.params["actor"], load_policy(ringed).train_state.params["actor"])
   for text, message in (
     (f"laser={teacher_dir}", "does not keep"),
     (f"physical={tmp_path / 'none'}", "config.json"),
@@ -376,6 +467,19 @@ def _physical_run(path, seeds: int) -> str:
   meta = dict(sensors=["physical"], algo=config.agent.algo, best=[{}] * seeds)
   checkpoint.save(os.path.join(str(path), checkpoint.BEST_FILENAME), stacked, meta)
   return str(path)
+
+
+def _write_teacher_ring(teacher_dir: str, run_dir: str):
+  """Writes teacher_dir/checkpoint.npz: a carry of the teacher's config whose replay ring is
+  run_dir's, its physical readings shifted by 1; returns that ring."""
+  teacher = run_folder.read_run(teacher_dir)[0]
+  keys = jax.ShapeDtypeStruct((teacher.seeds, 2), jnp.uint32)
+  shapes = lambda c: jax.eval_shape(trainer_lib.make_trainer(c, json.dumps(TRACK, sort_keys=True)).init, keys)
+  own, _ = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), shapes(SHORT).buffer, prefix=".buffer")
+  ring = _physical_ring(own, 1.0)
+  carry = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes(teacher))
+  checkpoint.save(os.path.join(teacher_dir, checkpoint.FILENAME), dataclasses.replace(carry, buffer=ring), {})
+  return ring
 
 
 def test_the_presets_distil_only_where_it_applies():

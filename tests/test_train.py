@@ -208,7 +208,7 @@ def test_compile_ahead_leaves_the_evaluation_and_the_distillation_compiled():
   jax.monitoring.register_event_duration_secs_listener(listener)
   try:
     jax.block_until_ready(trainer.evaluate(carry.train_state))
-    jax.block_until_ready(trainer.distill(carry, ()))
+    jax.block_until_ready(trainer.distill(carry, (), ()))
   finally:
     jax.monitoring.unregister_event_duration_listener(listener)
   assert compiled == []
@@ -518,9 +518,10 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
     "10",
     "--distill-config-teachers",
     "physical=a,laser=b:best",
+    "--distill-teacher-rings",
   ]
   config = train_cli.resolve_args(cli.build_parser().parse_args(argv + ["--out", str(tmp_path / "r")]))[0]
-  assert config.distill_config_teachers == ("physical=a", "laser=b:best")
+  assert config.distill_config_teachers == ("physical=a", "laser=b:best") and config.distill_teacher_rings
 
 
 @pytest.mark.parametrize(

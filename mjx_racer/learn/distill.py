@@ -24,7 +24,10 @@ A configuration may have a teacher of its own instead (`teachers`): another poli
 only sensors the configuration keeps, such as a policy trained on the physical sensor alone. The
 sub-policy of that configuration then learns to act as a policy of its own sensors does, where
 the all-sensor teacher's actions ask for what its sensors cannot see (the speed for a corner the
-physical sensor does not see coming).
+physical sensor does not see coming). With `teacher_rings` it also learns on that teacher run's
+own replay ring, the states a policy of those sensors reaches, instead of the states the run's
+faster policies reached; the sensors the configuration drops read zeros there, which its masked
+sub-policy never sees.
 """
 
 from __future__ import annotations
@@ -61,20 +64,26 @@ def make_distill(
   lr: float,
   throttle_expectile: float = 0.5,
   teachers: tuple = (),
+  ring_steps: int = 0,
 ) -> Callable:
-  """distill(train_state, buffer, key, teacher_states=()) -> (train_state, loss (updates, N)):
+  """distill(train_state, buffer, key, teacher_states=(), teacher_rings=()) -> (train_state, loss (updates, N)):
   `updates` Adam steps of `batch_size` replay states each at rate `lr`, one configuration per
   state drawn from `probs` (N,), on action_loss with `throttle_expectile`. `loss[u, j]` is the
   mean squared action error of configuration j in update u (NaN where none was drawn). The
   teacher is the all-sensor policy of train_state as it comes in, except for the configurations
   of `teachers`: pairs (j, teacher_agent), where teacher_agent's sensors are ones configuration j
-  keeps, and teacher_states[i] the train state of teachers[i]'s policy (all its sensors on). Only
+  keeps, and teacher_states[i] the train state of teachers[i]'s policy (all its sensors on).
+  teacher_rings, when given, holds one replay ring per teacher (its own run's): configuration
+  teachers[i][0]'s samples are then drawn from teacher_rings[i], every other one's from `buffer`;
+  with ring_steps > 0 each step is followed by that many Adam steps on `batch_size` states of each
+  ring alone, read with its teacher's sensors only (without a camera to encode they cost little),
+  so that those configurations learn in more steps than the others at little more cost. Only
   the policy network's parameters change; targets, batch-norm statistics, the critic and the
   optimiser state of training are left as they are."""
-  if updates < 1 or batch_size < 1 or not lr > 0 or not 0 < throttle_expectile < 1:
+  if updates < 1 or batch_size < 1 or not lr > 0 or not 0 < throttle_expectile < 1 or ring_steps < 0:
     raise ValueError(
-      "updates and batch_size must be >= 1, lr > 0 and throttle_expectile in (0, 1), got "
-      f"{updates}, {batch_size}, {lr}, {throttle_expectile}"
+      "updates and batch_size must be >= 1, lr > 0, throttle_expectile in (0, 1) and ring_steps >= 0, "
+      f"got {updates}, {batch_size}, {lr}, {throttle_expectile}, {ring_steps}"
     )
   name, num_sensors = agent.policy_net, len(agent.sensors)
   configs = sensor_dropout.dropping_configs(num_sensors)
@@ -90,9 +99,30 @@ def make_distill(
       target = jnp.where((index == j)[:, None], own, target)
     return jax.lax.stop_gradient(target)
 
-  def distill(train_state: common.TrainState, buffer: replay.ReplayBuffer, key: PRNGKey, teacher_states=()):
-    if len(teacher_states) != len(teachers):
-      raise ValueError(f"{len(teachers)} configuration teachers need as many train states, got {len(teacher_states)}")
+  def states(buffer, teacher_rings, key, index):
+    """(B, ...) observations: `buffer`'s, those of each configuration with a ring of its own from it."""
+    if not teacher_rings:  # one draw, as without configuration teachers
+      return replay.sample(buffer, key, batch_size).obs
+    keys = jax.random.split(key, 1 + len(teacher_rings))
+    obs = replay.sample(buffer, keys[0], batch_size).obs
+    for (j, _), ring, k in zip(teachers, teacher_rings, keys[1:]):
+      theirs = replay.sample(ring, k, batch_size).obs
+      for name, x in obs.items():
+        own = theirs[name] if name in theirs else jnp.zeros_like(x)
+        if own.shape != x.shape:
+          raise ValueError(f"the teacher ring's {name} observations are {own.shape[1:]}, this run's {x.shape[1:]}")
+        obs = {**obs, name: jnp.where((index == j).reshape((-1,) + (1,) * (x.ndim - 1)), own, x)}
+    return obs
+
+  def distill(
+    train_state: common.TrainState, buffer: replay.ReplayBuffer, key: PRNGKey, teacher_states=(), teacher_rings=()
+  ):
+    rings_ok = len(teacher_rings) == len(teachers) or not (teacher_rings or ring_steps)
+    if len(teacher_states) != len(teachers) or not rings_ok:
+      raise ValueError(
+        f"{len(teachers)} configuration teachers need as many train states (and rings, if any; "
+        f"ring_steps needs them), got {len(teacher_states)} (and {len(teacher_rings)})"
+      )
 
     def act(params, obs, mask):
       return agent.act_batch(dataclasses.replace(train_state, params={**train_state.params, name: params}), obs, mask)
@@ -101,15 +131,37 @@ def make_distill(
       error = act(params, obs, mask) - target  # (B, 2)
       return jnp.mean(action_loss(error, throttle_expectile)), jnp.sum(jnp.square(error), axis=-1)
 
+    def ring_loss(params, key):
+      """The summed loss over the ring teachers of `batch_size` states of each one's ring (its
+      sensors only), each under its configuration's mask."""
+      total = 0.0
+      for ((j, teacher), state, ring), k in zip(
+        zip(teachers, teacher_states, teacher_rings), jax.random.split(key, len(teachers))
+      ):
+        obs = replay.sample(ring, k, batch_size).obs
+        target = teacher.act_batch(state, obs, sensor_dropout.all_on(batch_size, len(teacher.sensors)))
+        mask = jnp.broadcast_to(jnp.asarray(configs)[j], (batch_size, num_sensors))
+        total += jnp.mean(action_loss(act(params, obs, mask) - jax.lax.stop_gradient(target), throttle_expectile))
+      return total
+
+    def ring_step(carry, key):
+      params, opt = carry
+      params, opt, _ = common.adam_step(params, jax.grad(ring_loss)(params, key), opt, lr)
+      return (params, opt), None
+
     def distill_step(carry, key):
       params, opt = carry
+      if ring_steps:  # static: without them the keys are split as they always were
+        key, key_ring = jax.random.split(key)
       key_sample, key_mask = jax.random.split(key)
-      obs = replay.sample(buffer, key_sample, batch_size).obs
       index = sensor_dropout.sample_config_indices(key_mask, probs, batch_size)
+      obs = states(buffer, teacher_rings, key_sample, index)
       target = targets(train_state, teacher_states, obs, index)
       mask = jnp.asarray(configs)[index]
       (_, sq), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, obs, mask, target)
       params, opt, _ = common.adam_step(params, grads, opt, lr)
+      if ring_steps:
+        (params, opt), _ = jax.lax.scan(ring_step, (params, opt), jax.random.split(key_ring, ring_steps))
       onehot = jax.nn.one_hot(index, configs.shape[0])  # (B, N)
       per_config = (sq @ onehot) / jnp.sum(onehot, axis=0)
       return (params, opt), per_config

@@ -115,6 +115,15 @@ class TrainConfig:
   configuration keeps, such as `physical=runs/physical`; seed k teaches seed k. So a sub-policy that
   cannot see what the all-sensor teacher sees learns from a policy that drives with what it sees.
   () = every configuration learns from the all-sensor policy."""
+  distill_teacher_rings: bool = False
+  """Beyond the paper, with distill_config_teachers: those configurations learn on states of the
+  teacher run's own replay ring (RUN/checkpoint.npz), the states a policy of their sensors reaches,
+  instead of this run's, which its policies reached with every sensor they had."""
+  distill_ring_steps: int = 0
+  """With distill_teacher_rings: after each distillation step, this many Adam steps on
+  distill_batch_size states of each teacher's ring alone, read with the teacher's sensors only (no
+  camera to encode, so they cost little beside the step), so that those configurations learn in
+  more steps than the others; 0 = only their share of each step's batch."""
   distill_teacher: str = "last"
   """Which all-sensor policy the distillation teaches: "last" (the train state where training
   stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
@@ -242,6 +251,20 @@ class TrainConfig:
         text,
       )
     _check(len(set(subsets)) == len(subsets), "distill_config_teachers", "one teacher per configuration", subsets)
+    _check(
+      isinstance(self.distill_ring_steps, int)
+      and self.distill_ring_steps >= 0
+      and (self.distill_teacher_rings or not self.distill_ring_steps),
+      "distill_ring_steps",
+      "an int >= 0, 0 unless distill_teacher_rings",
+      self.distill_ring_steps,
+    )
+    _check(
+      not self.distill_teacher_rings or bool(self.distill_config_teachers),
+      "distill_teacher_rings",
+      "False unless distill_config_teachers names a teacher (whose ring it reads)",
+      self.distill_teacher_rings,
+    )
 
   def _check_critic_sensors(self, sensors: tuple) -> None:
     """agent.critic_sensors within the sensors; camera_free_updates', agent.free_critic's and
@@ -522,6 +545,8 @@ _OMITTED_AT_DEFAULT = (
   "distill_throttle_expectile",
   "distill_teacher",
   "distill_config_teachers",
+  "distill_teacher_rings",
+  "distill_ring_steps",
   "distill_rounds",
   "distill_collect_steps",
   "keep_best",

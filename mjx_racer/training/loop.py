@@ -122,7 +122,8 @@ def run(
       print(f"{ckpt_path}: no checkpoint yet; starting the run from the beginning", file=sys.stderr)
     carry, start, log_state = trainer.init(np.asarray(seed_keys(config))), 0, None
   own_teachers = teachers.teacher_states(config)  # () without any; a missing one stops the run here
-  ahead = trainer_lib.compile_ahead(trainer, config, carry, own_teachers)
+  own_rings = teachers.teacher_rings(config)
+  ahead = trainer_lib.compile_ahead(trainer, config, carry, own_teachers, own_rings)
   total, per_chunk = config_lib.num_chunks(config), config_lib.chunk_env_steps(config)
   logger = distributed.NoLogger()
   if jax.process_index() == 0:
@@ -150,6 +151,7 @@ def run(
       on_chunk=on_chunk,
       ahead=ahead,
       teacher_states=own_teachers,
+      teacher_rings=own_rings,
     )
     code = _loop(context, carry, start, saved)
   finally:
@@ -193,6 +195,7 @@ class LoopContext:
     on_chunk: hook called with the finished chunk count after each chunk, or None.
     ahead: the thread that compiles the evaluation and the distillation (trainer.compile_ahead), or None.
     teacher_states: the configuration teachers' train states (teachers.teacher_states), () without any.
+    teacher_rings: their runs' replay rings (teachers.teacher_rings), () without distill_teacher_rings.
   """
 
   config: config_lib.TrainConfig
@@ -205,6 +208,7 @@ class LoopContext:
   on_chunk: Callable | None = None
   ahead: threading.Thread | None = None
   teacher_states: tuple = ()
+  teacher_rings: tuple = ()
 
   def compiled(self) -> None:
     """Waits until the evaluation and the distillation compiled ahead are ready."""
@@ -339,6 +343,7 @@ class _HostSteps:
       print(
         f"\ndistilling the {config.distill_teacher} all-sensor policy into every sub-policy"
         + (f" ({', '.join(config.distill_config_teachers)} of their own)" if config.distill_config_teachers else "")
+        + (" on their runs' replay rings" if config.distill_teacher_rings else "")
         + ": "
         f"{config.distill_updates} steps of {config.distill_batch_size} replay states"
         + (
@@ -350,7 +355,7 @@ class _HostSteps:
         file=sys.stderr,
         flush=True,
       )
-    carry, loss = distill(carry, self.context.teacher_states)
+    carry, loss = distill(carry, self.context.teacher_states, self.context.teacher_rings)
     loss = np.asarray(jax.device_get(loss))  # (K, U, N)
     if jax.process_index() == 0:
       for line in distill_report(loss, config.sensors, time.time() - t, teachers.describe(config)):

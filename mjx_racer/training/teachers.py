@@ -3,13 +3,20 @@ the distillation (TrainConfig.distill_config_teachers, learn.distill.make_distil
 
 Host code: it reads the teacher runs' records and checkpoints. teacher_agents gives what the
 distillation compiles (each configuration's index and the teacher's agent), teacher_states the
-seeds' train states it runs on, stacked on a leading seed axis as the carry's are.
+seeds' train states it runs on, stacked on a leading seed axis as the carry's are, and
+teacher_rings (with TrainConfig.distill_teacher_rings) the teacher runs' own replay rings.
 """
 
 from __future__ import annotations
 
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+
 from mjx_racer.learn import agents, sensor_dropout
-from mjx_racer.training import config as config_lib, run_folder
+from mjx_racer.training import checkpoint, config as config_lib, run_folder
 
 
 def config_index(subset: tuple, sensors: tuple) -> int:
@@ -41,6 +48,25 @@ def teacher_states(config: config_lib.TrainConfig) -> tuple:
     load_train_states(run, which)[1]
     for _, run, which in map(config_lib.parse_config_teacher, config.distill_config_teachers)
   )
+
+
+def teacher_rings(config: config_lib.TrainConfig) -> tuple:
+  """The replay rings of config.distill_config_teachers' runs (each its seeds' stacked, NumPy, from
+  RUN/checkpoint.npz), in teacher_agents' order, with config.distill_teacher_rings; () without it.
+  ValueError for a missing or damaged checkpoint."""
+  if not config.distill_teacher_rings:
+    return ()
+  from mjx_racer.training import trainer as trainer_lib  # the trainer builds on the teachers
+
+  out = []
+  for _, run, _ in map(config_lib.parse_config_teacher, config.distill_config_teachers):
+    teacher, track_json, _ = run_folder.read_run(run)
+    trainer = trainer_lib.make_trainer(teacher, json.dumps(track_json, sort_keys=True))
+    keys = jax.ShapeDtypeStruct((teacher.seeds, 2), jnp.uint32)
+    template = jax.eval_shape(trainer.init, keys).buffer
+    ring, _ = checkpoint.load(os.path.join(run, checkpoint.FILENAME), template, prefix=".buffer")
+    out.append(ring)
+  return tuple(out)
 
 
 def describe(config: config_lib.TrainConfig) -> dict:

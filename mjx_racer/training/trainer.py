@@ -32,9 +32,10 @@ class Trainer:
     chunk: (Carry, chunk index) -> (Carry, summary {name: (K,)} replicated).
     evaluate: TrainState (leading K) -> {eval_return, eval_laps, eval_lap_time, eval_progress, eval_steps,
       eval_lapped}: (K,) (make_evaluate).
-    distill: (Carry (leading K), teacher states) -> (Carry, loss (K, U, N)): the distillation of
-      config.distill_updates steps into the last train state (distill_carry), with the
-      configuration teachers' states of teachers.teacher_states(config) (() without any), or
+    distill: (Carry (leading K), teacher states, teacher rings) -> (Carry, loss (K, U, N)): the
+      distillation of config.distill_updates steps into the last train state (distill_carry), with
+      the configuration teachers' states of teachers.teacher_states(config) and their rings of
+      teachers.teacher_rings(config) (each () without any), or
       None when the config has none.
     agent, env, eval_env: the built objects.
     layout: the device mesh and where each Carry leaf lies on it (asynchronous: the learner's device).
@@ -107,7 +108,7 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
           teachers.teacher_agents(config),
         ),
         config.seeds,
-        mapped_args=1,
+        mapped_args=2,
       ),
       donate_argnums=0,
       out_shardings=(carry, replicated),
@@ -131,8 +132,9 @@ def _make_trainer(config: config_lib.TrainConfig, track_json: str, mesh: Mesh) -
 def distill_carry(
   config: config_lib.TrainConfig, agent: agents.Agent, collect: Callable, teachers: tuple = ()
 ) -> Callable:
-  """(carry, teacher_states=()) -> (carry, loss (U, N)) of one seed: its train state distilled on
-  its own replay ring (distill.make_distill, with the configuration `teachers` and their states),
+  """(carry, teacher_states=(), teacher_rings=()) -> (carry, loss (U, N)) of one seed: its train
+  state distilled on its own replay ring (distill.make_distill, with the configuration `teachers`,
+  their states and, if given, their rings),
   in config.distill_rounds rounds of an equal share of the steps, each round after the first
   preceded by `collect` (step.make_collect: the students drive and their states join the ring);
   keys split from the carry's."""
@@ -144,12 +146,13 @@ def distill_carry(
     config.distill_lr,
     config.distill_throttle_expectile,
     teachers,
+    config.distill_ring_steps,
   )
 
-  def distill_seed(carry: Carry, teacher_states=()):
+  def distill_seed(carry: Carry, teacher_states=(), teacher_rings=()):
     def distill_round(carry: Carry):
       key, key_distill = jax.random.split(carry.key)
-      train_state, loss = distill(carry.train_state, carry.buffer, key_distill, teacher_states)
+      train_state, loss = distill(carry.train_state, carry.buffer, key_distill, teacher_states, teacher_rings)
       return dataclasses.replace(carry, train_state=train_state, key=key), loss
 
     def collect_and_distill(carry: Carry, _):
@@ -165,10 +168,10 @@ def distill_carry(
 
 
 def compile_ahead(
-  trainer: Trainer, config: config_lib.TrainConfig, carry: Carry, teacher_states: tuple = ()
+  trainer: Trainer, config: config_lib.TrainConfig, carry: Carry, teacher_states: tuple = (), teacher_rings: tuple = ()
 ) -> threading.Thread | None:
   """Starts compiling the evaluation and the distillation for `carry`'s shapes (and the
-  configuration teachers' states) in a background thread.
+  configuration teachers' states and rings) in a background thread.
 
   XLA compiles a program on one core. In the thread these two compile on another core while the
   first chunk compiles, instead of after it (their XLA compilation took 14 s of a fresh clone's
@@ -181,7 +184,7 @@ def compile_ahead(
   if config.eval_every > 0:
     jobs.append((trainer.evaluate, (carry.train_state,)))
   if trainer.distill is not None:
-    jobs.append((trainer.distill, (carry, teacher_states)))
+    jobs.append((trainer.distill, (carry, teacher_states, teacher_rings)))
   if not jobs or trainer.pipeline is not None or jax.process_count() > 1:
     return None
   jobs = [(fn, jax.tree_util.tree_map(_abstract, args)) for fn, args in jobs]  # no buffer the chunk donates
