@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu clean
+.PHONY: setup train train-robust test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu clean
 
 # uv installs the dependencies (the same versions pip resolves from pyproject.toml) in a quarter of
 # pip's time (22 s against 92 s for a fresh `make setup` on an idle 2-core machine); where uv cannot be
@@ -26,6 +26,17 @@ setup: $(STAMP)
 # starts without the camera as cpu-default's DDPG, and no subset does worse (docs/presets.md).
 train: $(STAMP)
 	$(BIN)/mjx-racer train --config cpu-naf --out runs/default
+
+# `make train` with a teacher of its own for the physical sub-policy: a policy of the physical
+# sensor alone, trained first (runs/physical, kept for later runs), teaches it on its own replay
+# ring (docs/sensor-dropout.md#the-teacher-runs-own-states---distill-teacher-rings---distill-ring-steps).
+train-robust: $(STAMP) runs/physical/checkpoint.npz
+	$(BIN)/mjx-racer train --config cpu-naf --distill-config-teachers physical=runs/physical \
+	  --distill-teacher-rings --distill-ring-steps 3 --out runs/robust
+
+runs/physical/checkpoint.npz: | $(STAMP)
+	$(BIN)/mjx-racer train --config cpu-default --sensors physical --gamma 0.999 --batch-size 128 \
+	  --updates-per-step 4 --out runs/physical
 
 # Two pytest-xdist workers, one test file at a time each: the suite is mostly XLA compilation,
 # which runs on one core per program. --no-loadscope-reorder hands out the files in the order

@@ -509,3 +509,27 @@ def test_make_train_runs_a_preset_that_trains_and_distils_sensor_dropout():
   config = presets.resolve(recipe[recipe.index("--config") + 1])
   assert config.sensors == ("physical", "laser", "camera") and config.agent.dropout == "sensor"
   assert config.distill_updates > 0 and config.distill_teacher == "best" and config.stop_when_lapped
+
+
+def test_make_train_robust_trains_a_physical_teacher_and_distils_on_its_ring(monkeypatch, tmp_path):
+  """`make train-robust`: a physical-sensor run first, then make train's preset with that run as
+  the physical sub-policy's teacher, on its ring, with ring steps."""
+  from mjx_racer import cli
+  from mjx_racer.cli import train as train_cli
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  with open(os.path.join(root, "Makefile")) as f:
+    text = f.read().replace("\\\n", " ")
+  lines = text.splitlines()
+  recipe = lambda target: lines[next(i for i, line in enumerate(lines) if line.startswith(target + ":")) + 1].split()
+  robust, teacher = recipe("train-robust"), recipe("runs/physical/checkpoint.npz")
+  assert "runs/physical/checkpoint.npz" in lines[next(i for i, x in enumerate(lines) if x.startswith("train-robust:"))]
+  monkeypatch.chdir(tmp_path)
+  resolve = lambda argv: train_cli.resolve_args(cli.build_parser().parse_args(argv[1:]))
+  teacher_config, _, teacher_dir, _, _ = resolve(teacher)
+  assert teacher_config.sensors == ("physical",) and teacher_config.gamma == 0.999
+  assert teacher_dir == "runs/physical" and teacher_config.stop_when_lapped
+  config = resolve(robust)[0]
+  assert robust[robust.index("--config") + 1] == recipe("train")[recipe("train").index("--config") + 1]
+  assert config.distill_config_teachers == (f"physical={teacher_dir}",) and config.distill_teacher_rings
+  assert config.distill_ring_steps > 0 and config.seeds == teacher_config.seeds
