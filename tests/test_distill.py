@@ -473,8 +473,7 @@ def _write_teacher_ring(teacher_dir: str, run_dir: str):
   """Writes teacher_dir/checkpoint.npz: a carry of the teacher's config whose replay ring is
   run_dir's, its physical readings shifted by 1; returns that ring."""
   teacher = run_folder.read_run(teacher_dir)[0]
-  keys = jax.ShapeDtypeStruct((teacher.seeds, 2), jnp.uint32)
-  shapes = lambda c: jax.eval_shape(trainer_lib.make_trainer(c, json.dumps(TRACK, sort_keys=True)).init, keys)
+  shapes = lambda c: run_folder.carry_shapes(trainer_lib.make_trainer(c, json.dumps(TRACK, sort_keys=True)), c)
   own, _ = checkpoint.load(os.path.join(run_dir, checkpoint.FILENAME), shapes(SHORT).buffer, prefix=".buffer")
   ring = _physical_ring(own, 1.0)
   carry = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes(teacher))

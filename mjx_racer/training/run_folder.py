@@ -112,7 +112,7 @@ def _check_compatible(path: str, saved: dict, meta: dict) -> None:
     )
 
 
-def _template(trainer: Trainer, config) -> Carry:
+def carry_shapes(trainer: Trainer, config) -> Carry:
   """The run's whole Carry as shapes (nothing allocated)."""
   return jax.eval_shape(trainer.init, jax.ShapeDtypeStruct((config.seeds, 2), jnp.uint32))
 
@@ -126,7 +126,7 @@ def restore(trainer: Trainer, config, ckpt_path: str, meta: dict) -> tuple:
     raise ValueError(f"{ckpt_path}: corrupted checkpoint manifest (chunks_done={done!r})")
   if done > total:
     raise ValueError(f"steps must be >= the {saved.get('env_steps')} env steps this run has done, got {config.steps}")
-  tree, saved = checkpoint.load(ckpt_path, _template(trainer, config))
+  tree, saved = checkpoint.load(ckpt_path, carry_shapes(trainer, config))
   return jax.device_put(tree, trainer.layout.shardings()), done, saved.get("logger")
 
 
@@ -136,7 +136,7 @@ def with_best_train_state(trainer: Trainer, config, carry: Carry, best_path: str
   ValueError when there is none yet."""
   if not os.path.isfile(best_path):
     raise ValueError(f"{best_path}: no best evaluation to distil from (the run has not evaluated yet)")
-  template = _template(trainer, config).train_state
+  template = carry_shapes(trainer, config).train_state
   tree, _ = checkpoint.load(best_path, template)
   return dataclasses.replace(carry, train_state=jax.device_put(tree, trainer.layout.shardings().train_state))
 

@@ -12,9 +12,6 @@ from __future__ import annotations
 import json
 import os
 
-import jax
-import jax.numpy as jnp
-
 from mjx_racer.learn import agents, sensor_dropout
 from mjx_racer.training import checkpoint, config as config_lib, run_folder
 
@@ -62,8 +59,7 @@ def teacher_rings(config: config_lib.TrainConfig) -> tuple:
   for _, run, _ in map(config_lib.parse_config_teacher, config.distill_config_teachers):
     teacher, track_json, _ = run_folder.read_run(run)
     trainer = trainer_lib.make_trainer(teacher, json.dumps(track_json, sort_keys=True))
-    keys = jax.ShapeDtypeStruct((teacher.seeds, 2), jnp.uint32)
-    template = jax.eval_shape(trainer.init, keys).buffer
+    template = run_folder.carry_shapes(trainer, teacher).buffer
     ring, _ = checkpoint.load(os.path.join(run, checkpoint.FILENAME), template, prefix=".buffer")
     out.append(ring)
   return tuple(out)
