@@ -193,6 +193,8 @@ def test_a_teacher_ring_teaches_its_configuration_on_the_teacher_runs_states(tra
     for n in (0, 4)
   }
   assert error(short[4], theirs, rows[0], target) < 0.5 * error(short[0], theirs, rows[0], target)
+  with pytest.raises(ValueError, match="needs configuration teachers"):
+    distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, ring_steps=2)
   with pytest.raises(ValueError, match="ring_steps needs them"):
     distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=teachers, ring_steps=8)(state, buffer, key, (own_state,))
   step = distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, teachers=teachers)

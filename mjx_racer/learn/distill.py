@@ -85,6 +85,8 @@ def make_distill(
       "updates and batch_size must be >= 1, lr > 0, throttle_expectile in (0, 1) and ring_steps >= 0, "
       f"got {updates}, {batch_size}, {lr}, {throttle_expectile}, {ring_steps}"
     )
+  if ring_steps and not teachers:
+    raise ValueError(f"ring_steps ({ring_steps}) needs configuration teachers, whose rings they step on")
   name, num_sensors = agent.policy_net, len(agent.sensors)
   configs = sensor_dropout.dropping_configs(num_sensors)
   for index, teacher in teachers:
@@ -108,10 +110,10 @@ def make_distill(
     for (j, _), ring, k in zip(teachers, teacher_rings, keys[1:]):
       theirs = replay.sample(ring, k, batch_size).obs
       for name, x in obs.items():
-        own = theirs[name] if name in theirs else jnp.zeros_like(x)
-        if own.shape != x.shape:
+        own = theirs.get(name, 0)  # a sensor the teacher does not read: zeros, which the mask drops
+        if name in theirs and own.shape != x.shape:
           raise ValueError(f"the teacher ring's {name} observations are {own.shape[1:]}, this run's {x.shape[1:]}")
-        obs = {**obs, name: jnp.where((index == j).reshape((-1,) + (1,) * (x.ndim - 1)), own, x)}
+        obs = {**obs, name: jnp.where((index == j).reshape((-1,) + (1,) * (x.ndim - 1)), own, x).astype(x.dtype)}
     return obs
 
   def distill(
