@@ -12,10 +12,9 @@ The sweep of one track is one compiled program per group of episodes (row_groups
       vmap over configurations x noise levels x episodes (rollout's episode_step)
         act -> env.step -> add_noise -> fail_sensors
 
-A large sweep groups its episodes by what they need: those whose camera failed step an env
-without the camera (no frame rendered, no convolution run), and the clean ones draw no noise.
-On 2 cores this made a 20-seed, 7-subset, clean-and-noisy sweep 2.5 times as fast, with the
-same outcomes (docs/performance.md).
+A large sweep groups its episodes by what they need (row_groups): those whose camera failed
+step an env without the camera (no frame rendered, no convolution run), and the clean ones draw
+no noise; the outcomes are the same, at a fraction of the cost (docs/performance.md).
 
 Episodes are deterministic (no exploration noise): they differ by their start
 point on the centerline (random_start, seeded), their noise draws and, with
