@@ -32,7 +32,7 @@ train: $(STAMP)
 # ring (docs/sensor-dropout.md#the-teacher-runs-own-states---distill-teacher-rings---distill-ring-steps).
 train-robust: $(STAMP) runs/physical/checkpoint.npz
 	$(BIN)/mjx-racer train --config cpu-naf --distill-config-teachers physical=runs/physical \
-	  --distill-teacher-rings --distill-ring-steps 3 --out runs/robust
+	  --distill-teacher-rings --distill-ring-steps 1 --out runs/robust
 
 runs/physical/checkpoint.npz: | $(STAMP)
 	$(BIN)/mjx-racer train --config cpu-default --sensors physical --gamma 0.999 --batch-size 128 \

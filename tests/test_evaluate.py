@@ -224,6 +224,9 @@ def test_cli_eval_writes_the_same_json(run_dir, swept, tmp_path, capsys):
     written = json.load(f)
   assert written["tracks"] == json.loads(json.dumps(swept["tracks"]))
   assert written["run"] == run_dir and written["failures"] == "all-subsets"
+  assert cli.main(args + ["--split", "on"]) == 0  # clean and noisy episodes as two programs: the same numbers
+  with open(out) as f:
+    assert json.load(f)["tracks"] == written["tracks"]
 
 
 # --- render ---------------------------------------------------------------------------

@@ -12,6 +12,9 @@ from mjx_racer.evaluation.policy import WHICH, load_policy
 from mjx_racer.evaluation.sweep import FAILURE_MODES, STARTS, evaluate, format_table
 
 
+SPLITS = {"auto": None, "on": True, "off": False}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """Options of `mjx-racer eval`."""
   parser.add_argument("run", help="run folder written by `mjx-racer train`")
@@ -31,6 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     default="last",
     help="the run's last checkpoint or each seed's best training evaluation",
   )
+  parser.add_argument(
+    "--split",
+    choices=SPLITS,
+    default="auto",
+    help="one compiled program per group of episodes that need the same env and noise draws (the "
+    "camera-free ones render nothing, the clean ones draw no noise); auto = for sweeps of 200k env "
+    "steps or more (docs/performance.md)",
+  )
   parser.add_argument("--json", help="write the full result here")
 
 
@@ -48,6 +59,7 @@ def main(args) -> int:
     jax.random.PRNGKey(args.seed),
     args.max_steps,
     args.start,
+    split=SPLITS[args.split],
   )
   result = dict(run=args.run, checkpoint=args.checkpoint, key_seed=args.seed, **result)
   print(format_table(result))

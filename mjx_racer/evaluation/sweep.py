@@ -14,7 +14,8 @@ The sweep of one track is one compiled program per group of episodes (row_groups
 
 A large sweep groups its episodes by what they need (row_groups): those whose camera failed
 step an env without the camera (no frame rendered, no convolution run), and the clean ones draw
-no noise; the outcomes are the same, at a fraction of the cost (docs/performance.md).
+no noise, at a fraction of the cost. The camera-free episodes come out the same to the bit; the
+camera episodes to the float rounding of a smaller batch (docs/performance.md).
 
 Episodes are deterministic (no exploration noise): they differ by their start
 point on the centerline (random_start, seeded), their noise draws and, with
@@ -233,7 +234,9 @@ def row_groups(
   failed camera's block is zeroed by the mask either way; networks' extract gives a sensor
   missing from the obs zero features), and each row draws noise only for the sensors its own
   noise level perturbs (a clean row draws none). Rendering, the camera's layers and the
-  camera's noise draws are most of a step's cost; the outcomes are the same either way.
+  camera's noise draws are most of a step's cost. The camera-free rows come out the same to the
+  bit; the camera rows to the float rounding of their smaller batch, which a long closed loop can
+  grow (as any other change of the batch, such as pooling more seeds)
 
   Args:
     masks: (B, M) bool working-sensor masks of the rows; sigmas: (B, M) their noise.
@@ -359,7 +362,7 @@ def evaluate(
       miss JAX's persistent compilation cache); None = when a sweep has >= 200k env steps.
     split: one compiled program per group of episodes that need the same env and noise draws
       (row_groups: the camera-free ones render nothing, the clean ones draw no noise); None =
-      when the sweep has SPLIT_STEPS env steps. The outcomes are the same either way.
+      when the sweep has SPLIT_STEPS env steps.
   Returns:
     {"sensors", "seeds", "episodes", "failures", "max_steps", "start", "noise": {label: {sensor: sigma}},
      "tracks": {track: {noise label: {subset name: cell}}}, "timing": {track: {...}}}; a cell holds
