@@ -334,3 +334,18 @@ def test_a_sensor_the_env_leaves_out_stays_out_of_what_the_policy_sees():
   out = ev.policy_obs(jax.random.PRNGKey(0), obs, sensors, np.array([True, False, False]), sigma)
   assert set(out) == {"physical", "laser"} and not np.any(out["laser"])
   np.testing.assert_array_equal(out["physical"], obs["physical"])
+
+
+@pytest.mark.slow
+def test_the_bench_times_a_runs_sweep_whole_and_split(run_dir):
+  from mjx_racer.bench import suite
+
+  rows = {key: value for key, value, _, _, _ in suite.eval_sweep_rows(run_dir, "tiny", steps=5, episodes=1)}
+  assert set(rows) == {
+    "eval_sweep_whole_env_steps_per_s",
+    "eval_sweep_split_env_steps_per_s",
+    "eval_sweep_split_speedup",
+  }
+  assert rows["eval_sweep_whole_env_steps_per_s"] > 0 and rows["eval_sweep_split_env_steps_per_s"] > 0
+  ratio = rows["eval_sweep_split_env_steps_per_s"] / rows["eval_sweep_whole_env_steps_per_s"]
+  assert rows["eval_sweep_split_speedup"] == pytest.approx(ratio)

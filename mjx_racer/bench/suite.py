@@ -234,8 +234,8 @@ def _sweep_sizes(text: str) -> list:
   return sizes
 
 
-EVAL_NOISE = "physical=0.1,laser=1,camera=20"
-"""The timed sweeps' noisy level (the full experiment profile's)."""
+EVAL_NOISE = {"physical": 0.1, "laser": 1.0, "camera": 20.0}
+"""The timed sweeps' noisy level (the full experiment profile's), for the run's sensors."""
 
 
 def eval_sweep_rows(run: str, track: str, steps: int, episodes: int = 8) -> list:
@@ -250,7 +250,8 @@ def eval_sweep_rows(run: str, track: str, steps: int, episodes: int = 8) -> list
   policies = [load_policy(run, seed) for seed in range(config.seeds)]
   rates = {}
   for split in (False, True):
-    kwargs = dict(tracks=[track], episodes=episodes, noise=(0.0, EVAL_NOISE), max_steps=steps, split=split)
+    noisy = {s: EVAL_NOISE[s] for s in config.sensors}
+    kwargs = dict(tracks=[track], episodes=episodes, noise=(0.0, noisy), max_steps=steps, split=split)
     ev.evaluate(policies, log=lambda msg: None, show_steps=False, **kwargs)  # compiles
     timing = ev.evaluate(policies, log=lambda msg: None, show_steps=False, **kwargs)["timing"]
     rates[split] = next(iter(timing.values()))["env_steps_per_s"]
