@@ -83,7 +83,7 @@ def test_a_failed_camera_left_out_of_the_obs_gives_the_same_actions(camera_run):
     np.testing.assert_allclose(act(free.obs, np.array(mask)), act(zeroed, np.array(mask)), rtol=1e-6, atol=1e-7)
 
 
-def test_a_split_chunked_sweep_scores_every_episode_as_the_whole_sweep_does(camera_run):
+def test_a_split_sweep_scores_every_episode_as_the_whole_sweep_does(camera_run):
   policies = [load_policy(camera_run)]
   kwargs = dict(
     episodes=2, noise=(0.0, "laser=0.5,camera=20"), failures="all-subsets", max_steps=12, log=lambda m: None
