@@ -590,7 +590,8 @@ def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> di
   levels = noise_levels(profile, pooled[0].sensors)
   log(f"sweep {', '.join(names)} on {profile.track(role)} ({role})")
   out = split_pooled(_evaluate(profile, role, pooled, levels["clean"]), owners, "clean")
-  noisy = [i for i, (name, _) in enumerate(owners) if role == ROLES[0] and variant_of_run(name) == NOISY_VARIANT]
+  noisy_runs = {multi_name(algo, NOISY_VARIANT) for algo in algos(profile)} if role == ROLES[0] else set()
+  noisy = [i for i, (name, _) in enumerate(owners) if name in noisy_runs]
   if noisy:
     log(f"sweep {owners[noisy[0]][0]} noisy on {profile.track(role)}")
     table = _evaluate(profile, role, [pooled[i] for i in noisy], levels["noisy"])
@@ -615,11 +616,6 @@ def _evaluate(profile: Profile, role: str, policies: list, level) -> dict:
     log=log,
   )
   return next(iter(next(iter(result["tracks"].values())).values()))
-
-
-def variant_of_run(name: str) -> str:
-  """The variant of a multimodal run's name, '' for any other run."""
-  return variant_of(name) if "-multi-" in name else ""
 
 
 def split_pooled(cells: dict, owners: list, level: str) -> dict:
