@@ -218,9 +218,13 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "",
     f"Profile {common.profile_label(profile)}, commit `{common.code_version()}`, "
     f"written {time.strftime('%Y-%m-%d %H:%M')}, "
-    f"{wall_s / 60:.1f} min for this pass (a pass trains only the runs it does not find, and "
-    "reuses cached sweeps); "
-    f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
+    + (
+      f"{wall_s / 60:.1f} min for this invocation (a pass trains only the runs it does not find, and "
+      "reuses cached sweeps); "
+      if status
+      else "rewritten from the results' JSON files (`--report-only`); "
+    )
+    + f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
     "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
     "side with `--jobs` overlap in time)." + _experiments_time(results, status),
     "",
