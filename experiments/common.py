@@ -507,10 +507,12 @@ def _number(text: str) -> float:
 
 # --- pooled evaluation sweeps ----------------------------------------------------------
 def act_config(config: config_lib.TrainConfig) -> config_lib.TrainConfig:
-  """The config with the training-only agent settings cleared: runs of the same algorithm,
-  sensors and sizes then share one deterministic `act` (dropout and aux only change updates)."""
+  """The config with the training-only settings cleared: runs of the same algorithm, sensors and
+  sizes then share one deterministic `act` (dropout, aux and the distillation at the end only
+  change the parameters)."""
   agent = dataclasses.replace(config.agent, dropout="none", dropout_probs=None, aux_weight=0.0)
-  return dataclasses.replace(config, agent=agent)
+  distill = {f.name: f.default for f in dataclasses.fields(config) if f.name.startswith("distill_")}
+  return dataclasses.replace(config, agent=agent, **distill)
 
 
 def pool_policies(runs: Dict[str, List[Policy]]) -> tuple:

@@ -23,6 +23,7 @@ if ROOT not in sys.path:
   sys.path.insert(0, ROOT)
 
 from experiments import common, competence, plots, previous, run_all, stats  # noqa: E402
+from mjx_racer.training import presets  # noqa: E402
 
 PROFILE = common.TEST
 
@@ -192,6 +193,16 @@ def test_pooling_needs_one_architecture(results):
   same = ("ddpg-multi-none", "ddpg-multi-sd")
   pooled, owners = common.pool_policies({n: common.load_run(results, n) for n in same})
   assert [p.seed for p in pooled] == [0, 1, 2, 3] and owners[2] == ("ddpg-multi-sd", 0)
+
+
+def test_runs_that_differ_in_dropout_and_distillation_pool_as_one_architecture():
+  """A Sensor Dropout run distils at its end and a run without it does not; both act alike."""
+  sd = presets.resolve("cpu-default")
+  assert sd.distill_updates > 0 and sd.agent.dropout == "sensor"
+  none = dataclasses.replace(sd, distill_updates=0, agent=dataclasses.replace(sd.agent, dropout="none"))
+  assert common.act_config(sd) == common.act_config(none)
+  wider = dataclasses.replace(none, agent=dataclasses.replace(none.agent, hidden=none.agent.hidden * 2))
+  assert common.act_config(wider) != common.act_config(none)
 
 
 def test_pillow_figures_without_matplotlib(tmp_path, monkeypatch):
