@@ -556,19 +556,26 @@ def _sweep_key(profile: Profile, results: str, names: Sequence[str], role: str) 
   return hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:16]
 
 
-SWEEP_FORMAT = 2
-"""Version of the cached sweeps' cells (2: with the per-episode score matrices); part of the
-cache key, so that an older cache is evaluated again rather than read."""
+SWEEP_FORMAT = 3
+"""Version of the cached sweeps' cells (2: with the per-episode score matrices; 3: the noisy
+level only where experiment 2 reads it); part of the cache key, so that an older cache is
+evaluated again rather than read."""
+
+NOISY_VARIANT = "sd"
+"""The multimodal variant whose noisy cells experiment 2 reads; sweep() evaluates the noisy
+level for it alone, on the training circuit (every other cell it would make is unread)."""
 
 
 def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> dict:
-  """All sensor subsets x {clean, noisy} of several runs of one architecture on a circuit.
+  """All sensor subsets of several runs of one architecture on a circuit, clean, and noisy for
+  the NOISY_VARIANT run on the training circuit (experiment 2's).
 
-  One evaluate() call (one compiled, vmapped sweep) pools the seeds of all runs;
-  the result is cached in results/runs/_sweeps/ and reused by experiments 2, 3 and 7.
+  One evaluate() call (one compiled, vmapped sweep) pools the seeds of all runs for the clean
+  level, a second one the noisy run's; the result is cached in results/runs/_sweeps/ and
+  reused by experiments 2, 3 and 7. Episode e has the same start in both.
 
   Returns:
-    {run name: {'clean'|'noisy': {subset name: cell}}}; a cell holds score / laps /
+    {run name: {'clean' (, 'noisy'): {subset name: cell}}}; a cell holds score / laps /
     progress {'mean', 'std'} over seeds x episodes, 'off_track' (fraction), 'scores' (the
     (seeds, episodes) score matrix) and 'lapped' (per seed, the episodes that drove at least one
     lap).
@@ -582,34 +589,48 @@ def sweep(profile: Profile, results: str, names: Sequence[str], role: str) -> di
   pooled, owners = pool_policies({name: load_run(results, name) for name in names})
   levels = noise_levels(profile, pooled[0].sensors)
   log(f"sweep {', '.join(names)} on {profile.track(role)} ({role})")
-  result = ev.evaluate(
-    pooled,
-    tracks=[profile.track(role)],
-    episodes=profile.eval_episodes,
-    noise=list(levels.values()),
-    failures="all-subsets",
-    key=profile.eval_seed,
-    max_steps=profile.eval_max_steps,
-    log=log,
-  )
-  table = next(iter(result["tracks"].values()))
-  out = split_pooled(table, owners, dict(zip(levels, table)))
+  out = split_pooled(_evaluate(profile, role, pooled, levels["clean"]), owners, "clean")
+  noisy = [i for i, (name, _) in enumerate(owners) if role == ROLES[0] and variant_of_run(name) == NOISY_VARIANT]
+  if noisy:
+    log(f"sweep {owners[noisy[0]][0]} noisy on {profile.track(role)}")
+    table = _evaluate(profile, role, [pooled[i] for i in noisy], levels["noisy"])
+    for name, cells in split_pooled(table, [owners[i] for i in noisy], "noisy").items():
+      out[name].update(cells)
   os.makedirs(os.path.dirname(path), exist_ok=True)
   with open(path, "w") as f:
     json.dump(out, f)
   return out
 
 
-def split_pooled(table: dict, owners: list, labels: dict) -> dict:
-  """Per-run cells from a pooled evaluate() table ({noise label: {subset: cell}})."""
+def _evaluate(profile: Profile, role: str, policies: list, level) -> dict:
+  """{subset: cell}: an all-subsets sweep of `policies` at one noise level."""
+  result = ev.evaluate(
+    policies,
+    tracks=[profile.track(role)],
+    episodes=profile.eval_episodes,
+    noise=[level],
+    failures="all-subsets",
+    key=profile.eval_seed,
+    max_steps=profile.eval_max_steps,
+    log=log,
+  )
+  return next(iter(next(iter(result["tracks"].values())).values()))
+
+
+def variant_of_run(name: str) -> str:
+  """The variant of a multimodal run's name, '' for any other run."""
+  return variant_of(name) if "-multi-" in name else ""
+
+
+def split_pooled(cells: dict, owners: list, level: str) -> dict:
+  """{run: {level: {subset: cell}}}: per-run cells from a pooled evaluate() table of one noise
+  level ({subset: cell}) whose seeds `owners` (run name, seed) are."""
   out = {}
-  for level, label in labels.items():
-    for subset, cell in table[label].items():
-      raw = {k: np.asarray(cell["raw"][k], np.float64) for k in ("score", "laps", "progress", "off_track")}
-      for name in dict.fromkeys(n for n, _ in owners):
-        rows = [i for i, (n, _) in enumerate(owners) if n == name]
-        part = {k: v[rows] for k, v in raw.items()}
-        out.setdefault(name, {}).setdefault(level, {})[subset] = summarize(part)
+  for subset, cell in cells.items():
+    raw = {k: np.asarray(cell["raw"][k], np.float64) for k in ("score", "laps", "progress", "off_track")}
+    for name in dict.fromkeys(n for n, _ in owners):
+      rows = [i for i, (n, _) in enumerate(owners) if n == name]
+      out.setdefault(name, {}).setdefault(level, {})[subset] = summarize({k: v[rows] for k, v in raw.items()})
   return out
 
 

@@ -19,6 +19,7 @@ from mjx_racer import cli
 from mjx_racer.training import config as config_lib, presets
 from mjx_racer.evaluation import sweep as ev, render
 from mjx_racer.evaluation.policy import load_policy, run_env
+from mjx_racer.learn import sensor_dropout
 from mjx_racer.sim.track import load_track
 
 TRACK = load_track("tiny").to_json()
@@ -301,3 +302,32 @@ def test_discounted_returns_mask_the_episode_end_and_print_a_row_per_checkpoint(
     with pytest.raises(SystemExit) as exit_info:
       dr.main([run_dir] + bad)
     assert exit_info.value.code == 2
+
+
+def test_row_groups_leave_the_camera_out_where_it_failed_and_the_noise_where_it_is_zero():
+  sensors = ("physical", "laser", "camera")
+  masks = np.repeat(np.asarray(sensor_dropout.dropping_configs(3)), 2, axis=0)  # (14, 3): 7 subsets x 2 levels
+  sigmas = np.tile(np.array([[0.0, 0.0, 0.0], [0.1, 0.5, 20.0]], np.float32), (7, 1))
+  groups = ev.row_groups(masks, sigmas, sensors, seeds=1, max_steps=10, split=True)
+  assert sorted(np.concatenate([rows for rows, _, _ in groups]).tolist()) == list(range(14))
+  for rows, env, noisy in groups:
+    assert np.all(masks[rows, 2] == ("camera" in env))
+    assert np.all((sigmas[rows] > 0).any(axis=1) == bool(noisy))
+    assert set(noisy) <= set(env)
+  assert {(env, noisy) for _, env, noisy in groups} == {
+    (sensors, ()),
+    (sensors, sensors),
+    (("physical", "laser"), ()),
+    (("physical", "laser"), ("physical", "laser")),
+  }
+  assert len(ev.row_groups(masks, sigmas, sensors, seeds=1, max_steps=10)) == 1  # small: one program
+  assert len(ev.row_groups(masks, sigmas, sensors, seeds=20, max_steps=2500)) == 4
+  assert ev.row_groups(masks[:, 2:], sigmas[:, 2:], ("camera",), 20, 2500, split=True)[0][1] == ("camera",)
+
+
+def test_a_sensor_the_env_leaves_out_stays_out_of_what_the_policy_sees():
+  obs = {"physical": np.ones(10, np.float32), "laser": np.full((4, 19), 7.0, np.float32)}
+  sensors, sigma = ("physical", "laser", "camera"), np.array([0.0, 0.5, 20.0], np.float32)
+  out = ev.policy_obs(jax.random.PRNGKey(0), obs, sensors, np.array([True, False, False]), sigma)
+  assert set(out) == {"physical", "laser"} and not np.any(out["laser"])
+  np.testing.assert_array_equal(out["physical"], obs["physical"])

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 import pytest
@@ -203,6 +204,35 @@ def test_runs_that_differ_in_dropout_and_distillation_pool_as_one_architecture()
   assert common.act_config(sd) == common.act_config(none)
   wider = dataclasses.replace(none, agent=dataclasses.replace(none.agent, hidden=none.agent.hidden * 2))
   assert common.act_config(wider) != common.act_config(none)
+
+
+def test_a_sweep_evaluates_the_noisy_level_only_for_the_sd_run_on_the_training_circuit(tmp_path, monkeypatch):
+  names = common.group_runs(PROFILE, "ddpg")
+  calls = []
+
+  def fake_evaluate(policies, noise, **kwargs):
+    calls.append(([p.run for p in policies], noise, kwargs["tracks"]))
+    raw = lambda v: {k: [[v, v]] * len(policies) for k in ("score", "laps", "progress", "off_track")}
+    return {"tracks": {"t": {"0": {s: {"raw": raw(float(len(calls)))} for s in common.CONFIGS}}}}
+
+  monkeypatch.setattr(common, "_sweep_key", lambda profile, results, names, role: role)
+  seeds = lambda name: [types.SimpleNamespace(run=name, seed=k, sensors=common.SENSORS) for k in range(2)]
+  monkeypatch.setattr(common, "load_run", lambda results, name: seeds(name))
+  pool = lambda runs: ([p for ps in runs.values() for p in ps], [(p.run, p.seed) for ps in runs.values() for p in ps])
+  monkeypatch.setattr(common, "pool_policies", pool)
+  monkeypatch.setattr(common, "noise_levels", lambda profile, sensors=(): {"clean": 0.0, "noisy": {"laser": 1.0}})
+  monkeypatch.setattr(common.ev, "evaluate", fake_evaluate)
+  training = common.sweep(PROFILE, str(tmp_path), names, "training")
+  assert [c[:2] for c in calls] == [
+    ([n for n in names for _ in range(2)], [0.0]),
+    (["ddpg-multi-sd"] * 2, [{"laser": 1.0}]),
+  ]
+  assert set(training["ddpg-multi-sd"]) == {"clean", "noisy"}
+  assert all(set(training[n]) == {"clean"} for n in names if n != "ddpg-multi-sd")
+  assert training["ddpg-multi-sd"]["noisy"]["laser"]["scores"] == [[2.0, 2.0]] * 2  # the second call's cells
+  assert common.sweep(PROFILE, str(tmp_path), names, "training") == training and len(calls) == 2  # cached
+  testing = common.sweep(PROFILE, str(tmp_path), names, "testing")
+  assert len(calls) == 3 and calls[-1][1] == [0.0] and all(set(testing[n]) == {"clean"} for n in names)
 
 
 def test_pillow_figures_without_matplotlib(tmp_path, monkeypatch):

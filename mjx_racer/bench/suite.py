@@ -37,6 +37,12 @@ def add_arguments(p) -> None:
     default="",
     help="comma list of extra batch sizes for env steps/s (e.g. 1024,4096,8192 on a GPU); all sensors, one device",
   )
+  p.add_argument(
+    "--eval-run",
+    help="a multimodal run folder: also time `mjx-racer eval`'s sweep of its seeds (all subsets, "
+    "clean and noisy), whole and split by what each episode needs, side by side",
+  )
+  p.add_argument("--eval-steps", type=int, default=50, help="episode length of the timed sweeps (default 50)")
   p.add_argument("--json", help="write the results here as JSON")
 
 
@@ -228,6 +234,34 @@ def _sweep_sizes(text: str) -> list:
   return sizes
 
 
+EVAL_NOISE = "physical=0.1,laser=1,camera=20"
+"""The timed sweeps' noisy level (the full experiment profile's)."""
+
+
+def eval_sweep_rows(run: str, track: str, steps: int, episodes: int = 8) -> list:
+  """(key, value, goal, fmt, note) rows: env steps/s of the evaluation sweep of `run`'s seeds on
+  `track`, every sensor subset x clean and EVAL_NOISE x `episodes`, as one program and split
+  into sweep.row_groups' programs (each timed after its compile, the same work)."""
+  from mjx_racer.evaluation import sweep as ev
+  from mjx_racer.evaluation.policy import load_policy
+  from mjx_racer.training import run_folder
+
+  config = run_folder.read_run(run)[0]
+  policies = [load_policy(run, seed) for seed in range(config.seeds)]
+  rates = {}
+  for split in (False, True):
+    kwargs = dict(tracks=[track], episodes=episodes, noise=(0.0, EVAL_NOISE), max_steps=steps, split=split)
+    ev.evaluate(policies, log=lambda msg: None, show_steps=False, **kwargs)  # compiles
+    timing = ev.evaluate(policies, log=lambda msg: None, show_steps=False, **kwargs)["timing"]
+    rates[split] = next(iter(timing.values()))["env_steps_per_s"]
+  what = f"{config.seeds} seeds x {2 ** len(config.sensors) - 1} subsets x 2 noise x {episodes} episodes"
+  return [
+    ("eval_sweep_whole_env_steps_per_s", rates[False], None, "{:,.0f}", f"{what}, one program"),
+    ("eval_sweep_split_env_steps_per_s", rates[True], None, "{:,.0f}", f"{what}, row_groups' programs"),
+    ("eval_sweep_split_speedup", rates[True] / rates[False], None, "{:.2f}x", "split / whole"),
+  ]
+
+
 def run_bench(args) -> int:
   import jax
 
@@ -310,6 +344,9 @@ def run_bench(args) -> int:
     if learn_rows is not None:
       for key, value, goal, fmt, note in learn_rows(args):
         report(key, value, goal, fmt, note)
+  if args.eval_run:
+    for key, value, goal, fmt, note in eval_sweep_rows(args.eval_run, args.track, args.eval_steps):
+      report(key, value, goal, fmt, note)
   if args.json:
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"results": results, "rows": rows}, indent=2))

@@ -52,10 +52,13 @@ class Policy:
 WHICH = ("last", "best")
 
 
-def run_env(config: config_lib.TrainConfig, run_track, track=None, **options):
-  """The env of a run (its training episode options, then `options`) on `track`, None = the run's."""
+def run_env(config: config_lib.TrainConfig, run_track, track=None, sensors=None, **options):
+  """The env of a run (its training episode options, then `options`) on `track`, None = the run's,
+  with `sensors` (None = the run's; a subset leaves the others out of the obs)."""
   options = {**config_lib.env_options(config), **options}
-  return make_racer_env(run_track if track is None else track, config.sensors, **options)
+  return make_racer_env(
+    run_track if track is None else track, config.sensors if sensors is None else sensors, **options
+  )
 
 
 def load_policy(run_dir: str, seed: int = 0, which: str = "last") -> Policy:

@@ -5,12 +5,17 @@
                       failures="all-subsets", key=jax.random.PRNGKey(0))
     result["tracks"]["testing"]["0.5"]["physical+laser"]["score"]["mean"]
 
-The sweep of one track is a single compiled program:
+The sweep of one track is one compiled program per group of episodes (row_groups):
 
   lax.scan over control steps (rollout.run)         # the episode, max_steps long, done-masked
     vmap over the run's seeds (their train states)
       vmap over configurations x noise levels x episodes (rollout's episode_step)
         act -> env.step -> add_noise -> fail_sensors
+
+A large sweep groups its episodes by what they need: those whose camera failed step an env
+without the camera (no frame rendered, no convolution run), and the clean ones draw no noise.
+On 2 cores this made a 20-seed, 7-subset, clean-and-noisy sweep 2.5 times as fast, with the
+same outcomes (docs/performance.md).
 
 Episodes are deterministic (no exploration noise): they differ by their start
 point on the centerline (random_start, seeded), their noise draws and, with
@@ -48,6 +53,9 @@ FAILURE_MODES = ("none", "random", "all-subsets")
 STARTS = ("random", "fixed")
 _OUTCOMES = ("score", "laps", "progress", "off_track", "steps")
 LONG_SWEEP_STEPS = 200_000  # env steps from which a sweep reports its progress along the scan
+SPLIT_STEPS = 200_000
+"""Env steps (seeds x episodes x max_steps) from which a sweep splits its episodes into compiled
+programs by the env and the noise draws they need (row_groups)."""
 
 
 def print_stderr(msg: str) -> None:
@@ -141,7 +149,7 @@ def policy_obs(
     The corrupted obs dict (same shapes and dtypes).
   """
   for i, name in enumerate(sensors):  # sensor i's draws depend on (key, i) only, not on which others are noisy
-    if noisy is None or name in noisy:
+    if (noisy is None or name in noisy) and name in obs:  # a sensor the env leaves out reads zeros anyway
       obs = wrappers.add_noise(jax.random.fold_in(key, i), obs, {name: sigma[i]})
   return wrappers.fail_sensors(obs, sensors, mask)
 
@@ -207,20 +215,79 @@ _COMPILED: dict = {}  # (track JSON, sensors, agent config, max_steps, start, sh
 _LOG: list = [print]  # where the compiled sweeps' progress goes (the latest evaluate call's log)
 
 
-def eval_env(policy: Policy, track, max_steps: int, start: str = "random"):
+def eval_env(policy: Policy, track, max_steps: int, start: str = "random", sensors=None):
   """The env a sweep drives `policy` in: its run's env on `track` (None = the run's), standing starts
-  at seeded random centerline points ('random') or the track's start ('fixed')."""
-  return policy.make_env(track, **config_lib.eval_env_options(policy.config, start == "random", max_steps))
+  at seeded random centerline points ('random') or the track's start ('fixed'); `sensors` = the
+  ones the env observes (None = the run's)."""
+  options = config_lib.eval_env_options(policy.config, start == "random", max_steps)
+  return policy.make_env(track, sensors=sensors, **options)
+
+
+def row_groups(
+  masks: np.ndarray, sigmas: np.ndarray, sensors: Sequence[str], seeds: int, max_steps: int, split=None
+) -> list:
+  """[(rows, env sensors, noisy sensors)]: a sweep's rows (B,) grouped by what they need.
+
+  Unsplit, every row steps the run's env and draws noise for each sensor that any row has
+  noisy. Split, each group is one compiled program: the rows whose camera failed step an env
+  without the camera, which renders no frame and leaves the policy's convolutions out (a
+  failed camera's block is zeroed by the mask either way; networks' extract gives a sensor
+  missing from the obs zero features), and each row draws noise only for the sensors its own
+  noise level perturbs (a clean row draws none). Rendering, the camera's layers and the
+  camera's noise draws are most of a step's cost; the outcomes are the same either way.
+
+  Args:
+    masks: (B, M) bool working-sensor masks of the rows; sigmas: (B, M) their noise.
+    sensors: the M sensors, mask order.
+    seeds, max_steps: the sweep's seeds and episode length.
+    split: True / False forces either way; None = split when the sweep has at least
+      SPLIT_STEPS env steps (seeds x B x max_steps); each group costs a compile.
+  """
+  masks, sigmas, sensors = np.asarray(masks, bool), np.asarray(sigmas), tuple(sensors)
+  if split is None:
+    split = seeds * masks.shape[0] * max_steps >= SPLIT_STEPS
+  if not split:
+    noisy = tuple(k for i, k in enumerate(sensors) if np.any(sigmas[:, i] > 0))
+    return [(np.arange(masks.shape[0]), sensors, noisy)]
+  groups: dict = {}
+  for row, (mask, sigma) in enumerate(zip(masks, sigmas)):
+    env = tuple(k for i, k in enumerate(sensors) if k != "camera" or mask[i] or len(sensors) == 1)
+    noisy = tuple(k for i, k in enumerate(sensors) if sigma[i] > 0 and k in env)
+    groups.setdefault((env, noisy), []).append(row)
+  return [(np.asarray(rows), env, noisy) for (env, noisy), rows in groups.items()]
+
+
+def _grouped(programs: Sequence[Callable], groups: list, rows: int) -> Callable:
+  """One sweep over all `rows` rows, in row order, from the compiled programs of row_groups' groups."""
+
+  def sweep(train_states, keys, masks, sigmas):
+    out = {}
+    for (group, _, _), program in zip(groups, programs):
+      part = jax.device_get(program(train_states, keys[group], masks[group], sigmas[group]))
+      for k, v in part.items():
+        out.setdefault(k, np.zeros(v.shape[:1] + (rows,), v.dtype))[:, group] = v
+    return out
+
+  return sweep
 
 
 def _compiled_sweep(
-  policy: Policy, track, max_steps: int, start: str, args, show_steps: bool, noisy: tuple, log: Callable
+  policy: Policy,
+  track,
+  max_steps: int,
+  start: str,
+  args,
+  show_steps: bool,
+  noisy: tuple,
+  log: Callable,
+  env_sensors: Optional[tuple] = None,
 ):
-  env = eval_env(policy, track, max_steps, start)
+  env = eval_env(policy, track, max_steps, start, env_sensors)
   shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(args))
   cache_key = (
     json.dumps(env.track.to_json(), sort_keys=True),
     policy.sensors,
+    env.sensors,
     policy.config.agent,
     max_steps,
     start,
@@ -230,12 +297,12 @@ def _compiled_sweep(
   )
   if cache_key not in _COMPILED:
     agent = agents.make_agent(policy.config.agent, policy.sensors)
-    name = env.track.name
+    name = env.track.name + ("" if env.sensors == policy.sensors else f" ({'+'.join(env.sensors)} env)")
     progress = (lambda t: _LOG[0](f"  {name}: step {int(t)}/{max_steps}")) if show_steps else None
     t0 = time.perf_counter()
     sweep = make_sweep(env, agent, policy.sensors, max_steps, progress, noisy)
     _COMPILED[cache_key] = jax.jit(sweep).lower(*args).compile()
-    log(f"  {env.track.name}: compiled in {time.perf_counter() - t0:.1f} s")
+    log(f"  {name}: compiled in {time.perf_counter() - t0:.1f} s")
   return env, _COMPILED[cache_key]
 
 
@@ -274,6 +341,7 @@ def evaluate(
   start: str = "random",
   log: Callable = print_stderr,
   show_steps: Optional[bool] = None,
+  split: Optional[bool] = None,
 ) -> dict:
   """Evaluates policies (seeds of one run) over sensor configurations, noise levels and episodes.
 
@@ -290,6 +358,9 @@ def evaluate(
     log: host progress printer (one line per track, its compile time and speed).
     show_steps: also report the steps inside each sweep (jax.debug.callback; such programs
       miss JAX's persistent compilation cache); None = when a sweep has >= 200k env steps.
+    split: one compiled program per group of episodes that need the same env and noise draws
+      (row_groups: the camera-free ones render nothing, the clean ones draw no noise); None =
+      when the sweep has SPLIT_STEPS env steps. The outcomes are the same either way.
   Returns:
     {"sensors", "seeds", "episodes", "failures", "max_steps", "start", "noise": {label: {sensor: sigma}},
      "tracks": {track: {noise label: {subset name: cell}}}, "timing": {track: {...}}}; a cell holds
@@ -309,11 +380,24 @@ def evaluate(
   args = (train_states,) + _grid_args(masks, levels, sensors, key_episodes)
   total = len(policies) * masks.shape[0] * len(levels) * episodes
   steps_shown = total * max_steps >= LONG_SWEEP_STEPS if show_steps is None else bool(show_steps)
-  noisy = tuple(k for k in sensors if any(level[k] > 0 for level in levels))
-  compiled = lambda track: _compiled_sweep(policies[0], track, max_steps, start, args, steps_shown, noisy, log)
+  groups = row_groups(np.asarray(args[2]), np.asarray(args[3]), sensors, len(policies), max_steps, split)
+
+  def compiled(track):
+    built = [
+      _compiled_sweep(policies[0], track, max_steps, start, _rows(args, rows), steps_shown, noisy, log, env_sensors)
+      for rows, env_sensors, noisy in groups
+    ]
+    return built[0][0], _grouped([program for _, program in built], groups, args[1].shape[0])
+
   header = dict(sensors=list(sensors), seeds=[p.seed for p in policies], episodes=episodes, failures=failures)
   header.update(max_steps=max_steps, start=start, noise=dict(zip(labels, levels)))
   return _sweep_tracks(header, tracks, compiled, args, masks, labels, log)
+
+
+def _rows(args: tuple, rows: np.ndarray) -> tuple:
+  """A sweep's (train_states, keys, masks, sigmas) for some of its rows."""
+  train_states, *per_row = args
+  return (train_states,) + tuple(x[rows] for x in per_row)
 
 
 def _noise_levels(noise, sensors) -> tuple:

@@ -131,6 +131,6 @@ def fail_sensors(obs: Mapping[str, jax.Array], sensors: Sequence[str], ok: jax.A
     sensors: the M sensor names in mask order.
     ok: (M,) bool, True = the sensor works; may be traced.
   Returns:
-    The obs dict with obs[sensors[i]] zeroed where ok[i] is False.
+    The obs dict with obs[sensors[i]] zeroed where ok[i] is False; a sensor the obs lacks stays out.
   """
-  return {k: jnp.where(ok[i], obs[k], jnp.zeros_like(obs[k])) for i, k in enumerate(sensors)}
+  return {k: jnp.where(ok[i], obs[k], jnp.zeros_like(obs[k])) for i, k in enumerate(sensors) if k in obs}
