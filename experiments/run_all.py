@@ -109,10 +109,59 @@ def training_code(profile: common.Profile, results: str) -> str:
   return text.strip()
 
 
-def _experiments_time(status: dict) -> str:
-  """' The N experiments run in this pass took M min.' (empty when none ran: --report-only)."""
-  ran = [st["wall_s"] for number, st in status.items() if number != 0]
-  return f" The {len(ran)} experiment(s) run in this pass took {sum(ran) / 60:.1f} min." if ran else ""
+TIMES = "experiment_times.json"
+"""results/experiment_times.json: each experiment's wall time in its last successful run, so that a
+report written later (`--report-only`, or a pass resumed with `--only`) still states it."""
+
+
+def read_times(results: str) -> dict:
+  """{stem: {'wall_s', 'finished', 'commit'}} of the experiments that have finished ({} if none)."""
+  path = os.path.join(results, TIMES)
+  if not os.path.isfile(path):
+    return {}
+  with open(path) as f:
+    return json.load(f)
+
+
+def record_time(results: str, stem: str, wall_s: float) -> None:
+  """Keeps the experiment's wall time in results/experiment_times.json."""
+  times = read_times(results)
+  times[stem] = {
+    "wall_s": round(wall_s, 1),
+    "finished": time.strftime("%Y-%m-%d %H:%M"),
+    "commit": common.code_version(),
+  }
+  tmp = os.path.join(results, TIMES + ".tmp")
+  with open(tmp, "w") as f:
+    json.dump(times, f, indent=1, sort_keys=True)
+  os.replace(tmp, os.path.join(results, TIMES))
+
+
+def experiment_seconds(results: str, status: dict) -> dict:
+  """{number: wall seconds} of every experiment that has finished: from this invocation where it
+  ran, else from results/experiment_times.json."""
+  times, out = read_times(results), {}
+  for number, stem, _ in EXPERIMENTS:
+    st = status.get(number)
+    if st is not None:
+      if st["ok"]:
+        out[number] = st["wall_s"]
+    elif stem in times:
+      out[number] = times[stem]["wall_s"]
+  return out
+
+
+def _experiments_time(results: str, status: dict) -> str:
+  """' The N experiments took M min, each its last run (K of them, J min, in this invocation).'
+  (empty when none has finished; no parenthesis when this invocation ran all or none of them)."""
+  seconds = experiment_seconds(results, status)
+  if not seconds:
+    return ""
+  ran = [st["wall_s"] for number, st in status.items() if number != 0 and st["ok"]]
+  text = f" The {len(seconds)} experiment(s) took {sum(seconds.values()) / 60:.1f} min, each its last run"
+  if len(ran) in (0, len(seconds)):
+    return text + "."
+  return text + f" ({len(ran)} of them, {sum(ran) / 60:.1f} min, in this invocation)."
 
 
 NOT_COUNTED = "not counted"
@@ -171,7 +220,7 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "reuses cached sweeps); "
     f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
     "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
-    "side with `--jobs` overlap in time)." + _experiments_time(status),
+    "side with `--jobs` overlap in time)." + _experiments_time(results, status),
     "",
     training_code(profile, results),
     "",
@@ -204,7 +253,7 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "## Claims",
     "",
   ]
-  rows, sections = [], []
+  rows, sections, seconds = [], [], experiment_seconds(results, status)
   earlier = previous.load()
   before = (lambda c: earlier["verdicts"].get(c["claim"], "new claim")) if earlier else (lambda c: "")
   if status.get(0):
@@ -225,7 +274,7 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
       rows.append([f"{number}", "no claim measurable with this profile's runs", "", "", "not measured", ""])
     with open(os.path.join(results, f"{stem}.md")) as f:
       page = _demote(f.read())
-    took = f" ({st['wall_s']:.0f} s)" if st else ""
+    took = f" ({seconds[number]:.0f} s)" if number in seconds else ""
     written = f" Written by the code of `{data['commit']}`." if data.get("commit") else ""
     sections.append(
       f"## {data['title']}{took}\n\nFiles: `{stem}.json`, `{stem}.md`, "
@@ -296,6 +345,8 @@ def main(argv=None) -> int:
         continue
       common.log(f"experiment {number}: {stem}")
       status[number] = run_experiment(stem, profile, results)
+      if status[number]["ok"]:
+        record_time(results, stem, status[number]["wall_s"])
       common.log(
         f"experiment {number} {'done' if status[number]['ok'] else 'FAILED'} in {status[number]['wall_s']:.0f} s"
       )

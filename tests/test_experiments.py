@@ -105,7 +105,11 @@ def test_report_puts_every_experiment_and_claim_beside_the_paper(results):
       last_rows.append(list(csv.DictReader(f))[-1])
   assert runs == len(last_rows) == 9 and seconds == pytest.approx(sum(float(r["wall_time_s"]) for r in last_rows))
   assert f"The 9 run(s) trained for {seconds / 60:.1f} min in all" in report
-  assert "The 8 experiment(s) run in this pass took" in report
+  assert "The 8 experiment(s) took" in report and "in this invocation" not in report
+  times = run_all.read_times(results)
+  assert set(times) == {stem for _, stem, _ in run_all.EXPERIMENTS}
+  for number, stem, _ in run_all.EXPERIMENTS:
+    assert f"Experiment {number} (" in report and f" ({times[stem]['wall_s']:.0f} s)" in report
   assert "FAILED" not in report and "not run" not in report
   assert report.index("## Competence check") < report.index("## Claims")
   assert f"Runs trained (started or resumed) by the code of `{common.code_version()}` (9 run(s))." in report
@@ -183,6 +187,9 @@ def test_cached_runs_are_reused_not_retrained(results, capsys):
   output = capsys.readouterr().out
   assert status == 0, output[-3000:]
   assert "experiment 1 done" in output
+  with open(os.path.join(results, "REPORT.md")) as f:
+    report = f.read()
+  assert "The 8 experiment(s) took" in report and "(1 of them," in report and "in this invocation)" in report
   assert "run(s):" not in output and "training ddpg" not in output and os.path.getmtime(ckpt) == before
 
 
@@ -499,3 +506,22 @@ def test_kept_previous_verdicts_are_the_committed_passes():
   if all(os.path.isdir(f) for f in folders):
     assert previous.extract({f: p["commit"] for f, p in zip(folders, kept["passes"])})["verdicts"] == kept["verdicts"]
   assert set(kept["verdicts"].values()) <= set(previous.WORDS.values()) | set(stats.VERDICTS)
+
+
+def test_experiment_times_outlive_the_invocation_that_measured_them(tmp_path):
+  """A report written by --report-only, or after a resumed --only pass, still gives each
+  experiment's time, from results/experiment_times.json."""
+  results, stems = str(tmp_path), [stem for _, stem, _ in run_all.EXPERIMENTS]
+  assert run_all.read_times(results) == {} and run_all._experiments_time(results, {}) == ""
+  run_all.record_time(results, stems[0], 100.0)
+  run_all.record_time(results, stems[1], 50.0)
+  run_all.record_time(results, stems[0], 120.0)
+  assert run_all.read_times(results)[stems[0]]["wall_s"] == 120.0
+  assert run_all.experiment_seconds(results, {}) == {1: 120.0, 2: 50.0}
+  assert run_all._experiments_time(results, {}) == " The 2 experiment(s) took 2.8 min, each its last run."
+  status = {2: {"ok": True, "wall_s": 60.0}, 3: {"ok": False, "wall_s": 5.0}}
+  assert run_all.experiment_seconds(results, status) == {1: 120.0, 2: 60.0}
+  assert run_all._experiments_time(results, status).endswith("(1 of them, 1.0 min, in this invocation).")
+  assert run_all._experiments_time(results, {1: {"ok": True, "wall_s": 60.0}, 2: {"ok": True, "wall_s": 60.0}}) == (
+    " The 2 experiment(s) took 2.0 min, each its last run."
+  )
