@@ -193,8 +193,10 @@ def moved(claims: Sequence[dict], before: Callable) -> list:
 def since_previous(results: str, stem: str, claims: Sequence[dict], before: Optional[Callable]) -> str:
   """The experiment's 'Since the previous pass' paragraph: the person's note, and the claims
   whose verdict moved (a reminder to write the note where there is none)."""
-  path = os.path.join(results, NOTES_DIR, f"{stem}.md")
-  note = open(path).read().strip() if os.path.isfile(path) else ""
+  path, note = os.path.join(results, NOTES_DIR, f"{stem}.md"), ""
+  if os.path.isfile(path):
+    with open(path) as f:
+      note = f.read().strip()
   shifted = moved(claims, before) if before else []
   if not note and not shifted:
     return ""
@@ -216,9 +218,13 @@ def report(profile: common.Profile, results: str, status: dict, wall_s: float) -
     "",
     f"Profile {common.profile_label(profile)}, commit `{common.code_version()}`, "
     f"written {time.strftime('%Y-%m-%d %H:%M')}, "
-    f"{wall_s / 60:.1f} min for this pass (a pass trains only the runs it does not find, and "
-    "reuses cached sweeps); "
-    f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
+    + (
+      f"{wall_s / 60:.1f} min for this invocation (a pass trains only the runs it does not find, and "
+      "reuses cached sweeps); "
+      if status
+      else "rewritten from the results' JSON files (`--report-only`); "
+    )
+    + f"figures drawn with {plots.backend()}. The {runs} run(s) trained for {trained_s / 60:.1f} min "
     "in all (the sum of each run's own wall time in its metrics.csv, over resumes; runs trained side by "
     "side with `--jobs` overlap in time)." + _experiments_time(results, status),
     "",

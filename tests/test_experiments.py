@@ -190,6 +190,11 @@ def test_cached_runs_are_reused_not_retrained(results, capsys):
   with open(os.path.join(results, "REPORT.md")) as f:
     report = f.read()
   assert "The 8 experiment(s) took" in report and "(1 of them," in report and "in this invocation)" in report
+  assert run_all.main(["--profile", PROFILE.name, "--results", results, "--report-only"]) == 0
+  with open(os.path.join(results, "REPORT.md")) as f:
+    report = f.read()
+  assert "rewritten from the results' JSON files" in report and "min for this invocation" not in report
+  assert "The 8 experiment(s) took" in report and "in this invocation)" not in report
   assert "run(s):" not in output and "training ddpg" not in output and os.path.getmtime(ckpt) == before
 
 
