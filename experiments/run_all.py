@@ -46,10 +46,11 @@ DIFFERENCES = """\
   are comparable in kind but not in scale (the paper's are x1e4 over long episodes).
 - Budgets: the paper trains for millions of steps per policy; the `full` profile uses the
   cpu-default preset (160k env steps per seed; NAF runs cpu-naf), the whole budget (without
-  `stop_when_lapped`). At that budget the policies do not reliably complete a lap (Experiment 1's
-  second table lists, per run and seed, the best and the last evaluation during training and how
-  many of them lapped; the other experiments use the last checkpoints), so claims about trained
-  behaviour are tested on policies far less trained than the paper's.
+  `stop_when_lapped`). At that budget not every run's last checkpoints lap: the competence check
+  above says which drive, and Experiment 1's second table lists, per run and seed, the best and the
+  last evaluation during training and how many of them lapped; the other experiments use the last
+  checkpoints, so claims about trained behaviour are tested on policies far less trained than the
+  paper's.
 - Sensors: our multimodal policy stacks 4 frames of every sensor (the paper's multimodal state uses
   the current frame only).
 - Definitions we had to choose (each experiment's page says how): the meta-controller's objective
