@@ -248,9 +248,8 @@ def eval_sweep_rows(run: str, track: str, steps: int, episodes: int = 8) -> list
 
   config = run_folder.read_run(run)[0]
   policies = [load_policy(run, seed) for seed in range(config.seeds)]
-  rates = {}
+  rates, noisy = {}, {s: EVAL_NOISE[s] for s in config.sensors}
   for split in (False, True):
-    noisy = {s: EVAL_NOISE[s] for s in config.sensors}
     kwargs = dict(tracks=[track], episodes=episodes, noise=(0.0, noisy), max_steps=steps, split=split)
     ev.evaluate(policies, log=lambda msg: None, show_steps=False, **kwargs)  # compiles
     timing = ev.evaluate(policies, log=lambda msg: None, show_steps=False, **kwargs)["timing"]

@@ -236,7 +236,7 @@ def row_groups(
   noise level perturbs (a clean row draws none). Rendering, the camera's layers and the
   camera's noise draws are most of a step's cost. The camera-free rows come out the same to the
   bit; the camera rows to the float rounding of their smaller batch, which a long closed loop can
-  grow (as any other change of the batch, such as pooling more seeds)
+  grow (as any other change of the batch, such as pooling more seeds).
 
   Args:
     masks: (B, M) bool working-sensor masks of the rows; sigmas: (B, M) their noise.
