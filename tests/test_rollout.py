@@ -50,3 +50,27 @@ def test_scanned_rollout_matches_a_python_loop_masked_after_done(freeze):
   expected = done_state if freeze else state
   np.testing.assert_allclose(np.asarray(final.state.obs["physical"]), np.asarray(expected.obs["physical"]), rtol=1e-5)
   assert float(final.first_lap_time) == 0.0
+
+
+def test_a_batch_run_until_done_reports_the_scanned_frozen_batch_and_stops_after_its_last_episode():
+  env = make_env("tiny", ("physical",), max_steps=STEPS, random_start=False)
+  episode = rollout.make_rollout(env, _act, freeze=True)
+  steering = jnp.array([0.8, 0.4, -0.6])  # three cars that leave the track at different steps
+  starts = jax.vmap(lambda _: episode.start(env.reset(jax.random.PRNGKey(0))))(steering)
+  step = jax.vmap(episode.step)
+
+  scanned = jax.jit(lambda p: rollout.run(step, p, starts, STEPS)[0])(steering)
+  final, loops = jax.jit(lambda p: rollout.run_until_done(step, p, starts, STEPS))(steering)
+  steps = np.asarray(scanned.steps)
+  assert not np.any(np.asarray(scanned.alive)) and len(set(steps)) == 3 and steps.max() < STEPS - 10, steps
+  assert int(loops) == steps.max()  # the loop ended with its longest episode, not at STEPS
+  for name, a, b in (("steps", final.steps, scanned.steps), ("ret", final.ret, scanned.ret)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, err_msg=name)
+  for name in rollout.EPISODE_METRICS:
+    np.testing.assert_allclose(np.asarray(final.last[name]), np.asarray(scanned.last[name]), rtol=1e-6, err_msg=name)
+  np.testing.assert_allclose(
+    np.asarray(final.state.obs["physical"]), np.asarray(scanned.state.obs["physical"]), rtol=1e-5
+  )
+
+  short, loops = jax.jit(lambda p: rollout.run_until_done(step, p, starts, 5))(steering)  # none has ended by 5
+  assert int(loops) == 5 and np.all(np.asarray(short.alive)) and np.all(np.asarray(short.steps) == 5)

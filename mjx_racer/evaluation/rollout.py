@@ -4,6 +4,7 @@
     episode = rollout.start(env.reset(key))
     episode, records = run(rollout.step, train_state, episode, length=max_steps)
     episode.ret, episode.last["laps"], episode.steps   # return, laps at the done step, steps until done
+    episode, loops = run_until_done(rollout.step, train_state, episode, length=max_steps)  # no records
 
 Every episode of the project runs through this step: training's evaluation
 (training/evaluator.py), the `mjx-racer eval` sweep (evaluation/sweep.py, batched
@@ -141,3 +142,33 @@ def run(step: Callable, params: Any, episode: Episode, length: int, progress: Op
     return step(params, episode)
 
   return jax.lax.scan(rollout_step, episode, jnp.arange(length))
+
+
+def run_until_done(step: Callable, params: Any, episode: Episode, length: int) -> tuple:
+  """At most `length` steps of an episode (or a vmapped batch of them) under lax.while_loop, ending
+  at the step after which no episode is alive.
+
+  What it reports equals `run`'s final episode for a rollout made with freeze=True (a done episode's
+  step changes nothing), without stepping episodes that have all ended: an evaluation whose cars
+  leave the track after 100 steps costs 100 steps, not the episode limit. It records nothing.
+
+  Args:
+    step: Rollout.step, or a vmap of it (then params and episode are batched to match).
+    params: what act / observe read.
+    episode: from Rollout.start.
+    length: control steps at most (Python int).
+  Returns:
+    (final episode, the loop's step count: the longest episode's steps, or `length`).
+  """
+
+  def any_alive(carry) -> jax.Array:
+    t, episode = carry
+    return (t < length) & jnp.any(episode.alive)
+
+  def rollout_step(carry) -> tuple:
+    t, episode = carry
+    episode, _ = step(params, episode)
+    return t + 1, episode
+
+  loops, final = jax.lax.while_loop(any_alive, rollout_step, (jnp.zeros((), jnp.int32), episode))
+  return final, loops

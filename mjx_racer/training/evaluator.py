@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
-from mjx_racer.evaluation.rollout import make_rollout, run
+from mjx_racer.evaluation.rollout import make_rollout, run_until_done
 from mjx_racer.learn.agents import TrainState
 
 
@@ -25,7 +25,9 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
   """TrainState -> eval metrics of config.eval_episodes deterministic episodes (no noise, all sensors):
   the first from the fixed start of eval_env, the others from random starts of random_env (PRNGKey(1)).
   Besides the logged eval_* means, `eval_lapped` (1 for an episode that drove a lap, else 0; its
-  mean over the episodes is the fraction that lapped) is what stop_when_lapped reads; it is not logged."""
+  mean over the episodes is the fraction that lapped) is what stop_when_lapped reads; it is not logged.
+  The episodes run until the last of them has ended (rollout.run_until_done), eval_max_steps at
+  most: an evaluation whose cars all leave the track early costs their steps only."""
   full = jnp.ones((len(config.sensors),), bool)
   extra = config.eval_episodes - 1
   if extra and random_env is None:
@@ -33,8 +35,7 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
 
   rollout = make_rollout(eval_env, lambda train_state, state: agent.act(train_state, state.obs, full), freeze=True)
 
-  def episode(train_state: TrainState, start: State) -> dict:
-    final, _ = run(rollout.step, train_state, rollout.start(start), config.eval_max_steps)
+  def outcomes(final) -> dict:
     return dict(
       eval_return=final.ret,
       eval_laps=final.last["laps"],
@@ -44,6 +45,10 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
       eval_lapped=(final.first_lap_time > 0).astype(jnp.float32),
     )
 
+  def drive(step, train_state: TrainState, start) -> dict:
+    final, _ = run_until_done(step, train_state, start, config.eval_max_steps)
+    return outcomes(final)
+
   def starts() -> State:
     fixed = jax.tree_util.tree_map(lambda x: x[None], eval_env.reset(jax.random.PRNGKey(0)))
     if not extra:
@@ -52,11 +57,12 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), fixed, random)
 
   def episodes(train_state: TrainState) -> dict:
-    return jax.vmap(episode, in_axes=(None, 0))(train_state, starts())
+    step = jax.vmap(rollout.step, in_axes=(None, 0))
+    return drive(step, train_state, jax.vmap(rollout.start)(starts()))
 
   def evaluate(train_state: TrainState) -> dict:
     if not extra:
-      return episode(train_state, eval_env.reset(jax.random.PRNGKey(0)))
+      return drive(rollout.step, train_state, rollout.start(eval_env.reset(jax.random.PRNGKey(0))))
     return episode_means(episodes(train_state))
 
   evaluate.starts, evaluate.episodes = starts, episodes  # leading axis eval_episodes (tests)
