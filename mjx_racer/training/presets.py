@@ -5,7 +5,7 @@
 Resolution order: the preset's TrainConfig, then overrides through `dataclasses.replace`
 (agent fields such as `algo`, `dropout`, `aux_weight` go into the nested AgentConfig), then the
 settings that follow from the result where the overrides do not set them: the laser-only learner
-(LASER_ONLY), and no distillation, patience, best-policy teacher or kept best where they cannot
+(LASER_ONLY, per preset), and no distillation, patience, best-policy teacher or kept best where they cannot
 apply.
 """
 
@@ -143,13 +143,18 @@ PAPER = TrainConfig(
 
 PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
 
-LASER_ONLY = {name: dict(batch_size=128, updates_per_step=4) for name in ("cpu-default", "cpu-naf")}
+LASER_ONLY = {
+  "cpu-default": dict(batch_size=128, updates_per_step=4, gamma=0.99),
+  "cpu-naf": dict(batch_size=128, updates_per_step=4),
+}
 """The learner of these presets for a run of the laser alone: 4 updates of 128 per vectorized step of
 16 envs, 32 minibatch samples per transition collected instead of 1. Without the camera an update
 costs little, and with these samples the laser policies' last checkpoints lap from many more
 held-out starts. Measured as no better elsewhere, so not applied there: NAF's physical+laser Sensor
-Dropout runs lapped from fewer starts, and DDPG's physical ones no more (docs/presets.md, "The laser
-alone")."""
+Dropout runs lapped from fewer starts, and DDPG's physical ones no more. DDPG's laser policy also
+discounts by 0.99 instead of 0.97: at 0.97 it drives into the corners too fast and leaves the
+track, at 0.99 it stays on and laps from more held-out starts; NAF's laps from fewer at 0.99
+(docs/presets.md, "The laser alone")."""
 
 
 def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
