@@ -4,7 +4,8 @@
     episode = rollout.start(env.reset(key))
     episode, records = run(rollout.step, train_state, episode, length=max_steps)
     episode.ret, episode.last["laps"], episode.steps   # return, laps at the done step, steps until done
-    episode, loops = run_until_done(rollout.step, train_state, episode, length=max_steps)  # no records
+    # without records, ending once no episode is alive (training's evaluation):
+    episode, loops = run_until_done(rollout.step, train_state, rollout.start(env.reset(key)), max_steps)
 
 Every episode of the project runs through this step: training's evaluation
 (training/evaluator.py), the `mjx-racer eval` sweep (evaluation/sweep.py, batched

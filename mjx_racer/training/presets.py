@@ -5,8 +5,8 @@
 Resolution order: the preset's TrainConfig, then overrides through `dataclasses.replace`
 (agent fields such as `algo`, `dropout`, `aux_weight` go into the nested AgentConfig), then the
 settings that follow from the result where the overrides do not set them: the laser-only learner
-(LASER_ONLY, per preset), and no distillation, patience, best-policy teacher or kept best where they cannot
-apply.
+(LASER_ONLY, per preset), and no distillation, patience, best-policy teacher or kept best where
+they cannot apply.
 """
 
 from __future__ import annotations
