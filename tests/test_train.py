@@ -453,7 +453,7 @@ def test_presets_validate_and_record_round_trips():
 
 
 def test_laser_only_runs_of_the_cpu_presets_take_four_updates_of_128_per_step():
-  for name, gamma in (("cpu-default", 0.99), ("cpu-naf", 0.97)):  # DDPG's laser policy looks further ahead
+  for name, gamma in (("cpu-default", 0.995), ("cpu-naf", 0.97)):  # DDPG's laser policy looks further ahead
     config = presets.resolve(name, sensors="laser")
     assert (config.batch_size, config.updates_per_step, config.gamma) == (128, 4, gamma), name
     for sensors in ("physical", "physical,laser", "physical,laser,camera", "laser,camera", "camera"):

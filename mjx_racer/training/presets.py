@@ -144,7 +144,7 @@ PAPER = TrainConfig(
 PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
 
 LASER_ONLY = {
-  "cpu-default": dict(batch_size=128, updates_per_step=4, gamma=0.99),
+  "cpu-default": dict(batch_size=128, updates_per_step=4, gamma=0.995),
   "cpu-naf": dict(batch_size=128, updates_per_step=4),
 }
 """The learner of these presets for a run of the laser alone: 4 updates of 128 per vectorized step of
@@ -152,9 +152,9 @@ LASER_ONLY = {
 costs little, and with these samples the laser policies' last checkpoints lap from many more
 held-out starts. Measured as no better elsewhere, so not applied there: NAF's physical+laser Sensor
 Dropout runs lapped from fewer starts, and DDPG's physical ones no more. DDPG's laser policy also
-discounts by 0.99 instead of 0.97: at 0.97 it drives into the corners too fast and leaves the
-track, at 0.99 it stays on and laps from more held-out starts; NAF's laps from fewer at 0.99
-(docs/presets.md, "The laser alone")."""
+discounts by 0.995 instead of 0.97: at 0.97 it drives into the corners too fast and leaves the
+track, with the longer horizon it slows for them and laps from more held-out starts; NAF's laps
+from fewer at 0.99 (docs/presets.md, "The laser alone")."""
 
 
 def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
