@@ -153,8 +153,8 @@ costs little, and with these samples the laser policies' last checkpoints lap fr
 held-out starts. Measured as no better elsewhere, so not applied there: NAF's physical+laser Sensor
 Dropout runs lapped from fewer starts, and DDPG's physical ones no more. DDPG's laser policy also
 discounts by 0.995 instead of 0.97: at 0.97 it drives into the corners too fast and leaves the
-track, with the longer horizon it slows for them and laps from more held-out starts; NAF's laps
-from fewer at 0.99 (docs/presets.md, "The laser alone")."""
+track, with the longer horizon it leaves the track less often and laps from more held-out
+starts; NAF's laps from fewer at 0.99 (docs/presets.md, "The laser alone")."""
 
 
 def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
