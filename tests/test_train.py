@@ -459,12 +459,8 @@ def test_laser_only_runs_of_the_cpu_presets_take_four_updates_of_128_per_step():
     for sensors in ("physical", "physical,laser", "physical,laser,camera", "laser,camera", "camera"):
       config = presets.resolve(name, sensors=sensors)
       assert (config.batch_size, config.updates_per_step, config.gamma) == (16, 1, 0.97), (name, sensors)
-    config = presets.resolve(name, sensors="laser", batch_size=32, gamma=0.9)
-    assert (config.batch_size, config.updates_per_step, config.gamma) == (
-      32,
-      4,
-      0.9,
-    )  # an override wins, field by field
+    config = presets.resolve(name, sensors="laser", batch_size=32, gamma=0.9)  # an override wins, field by field
+    assert (config.batch_size, config.updates_per_step, config.gamma) == (32, 4, 0.9)
   assert (presets.resolve("smoke").batch_size, presets.resolve("smoke").updates_per_step) == (64, 2)  # its own
 
 
