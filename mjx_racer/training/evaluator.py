@@ -35,7 +35,8 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
 
   rollout = make_rollout(eval_env, lambda train_state, state: agent.act(train_state, state.obs, full), freeze=True)
 
-  def outcomes(final) -> dict:
+  def drive(step, train_state: TrainState, start) -> dict:
+    final, _ = run_until_done(step, train_state, start, config.eval_max_steps)
     return dict(
       eval_return=final.ret,
       eval_laps=final.last["laps"],
@@ -44,10 +45,6 @@ def make_evaluate(config, agent, eval_env, random_env=None) -> Callable:
       eval_steps=final.steps.astype(jnp.float32),
       eval_lapped=(final.first_lap_time > 0).astype(jnp.float32),
     )
-
-  def drive(step, train_state: TrainState, start) -> dict:
-    final, _ = run_until_done(step, train_state, start, config.eval_max_steps)
-    return outcomes(final)
 
   def starts() -> State:
     fixed = jax.tree_util.tree_map(lambda x: x[None], eval_env.reset(jax.random.PRNGKey(0)))
