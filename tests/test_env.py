@@ -10,6 +10,7 @@ import pytest
 
 from conftest import BATCH, OVAL_EPISODE, TINY_OPTIONS, Poses, keys, place, unbatch, zeros_action
 from mjx_racer import EnvConfigError, make_env, shipped_tracks
+from mjx_racer.sim.track import load_track
 
 REQUIRED_METRICS = (
   "reward/progress",
@@ -331,6 +332,26 @@ def test_bad_options_and_sensor_sets_raise():
   ):
     with pytest.raises(EnvConfigError):
       make_env("tiny", **kwargs)
+
+
+def test_envs_of_one_track_and_sensor_geometry_share_their_static_parts():
+  """A run builds its training and evaluation envs of one track: they share the culling tables,
+  the scene and the MJX model, which take seconds to build; another track, lidar range or
+  image size builds its own."""
+  train = make_env("tiny", **TINY_OPTIONS)
+  evaluation = make_env("tiny", max_steps=100, random_start=True, start_speed_max=10.0)
+  for part in ("scene", "_model", "_lidar", "_camera", "_physics_step", "_project"):
+    assert getattr(train, part) is getattr(evaluation, part), part
+  short = make_env("tiny", lidar_range=5.0)
+  small = make_env("tiny", image_size=16)
+  assert short._lidar is not train._lidar and small._camera is not train._camera
+  ranges = np.asarray(jax.jit(short.reset)(jax.random.PRNGKey(0)).obs["laser"])
+  assert ranges.max() <= 5.0 < np.asarray(jax.jit(train.reset)(jax.random.PRNGKey(0)).obs["laser"]).max()
+  assert small.observation_size["camera"][-3:-1] == (16, 16)
+  track = load_track("tiny")
+  wider = dataclasses.replace(track, width=track.width + 1.0)  # the same name, another track
+  assert make_env(wider).scene is not train.scene and make_env(track).scene is train.scene
+  assert make_env("tiny", ("physical",))._lidar is None
 
 
 def test_nonfinite_physics_leaves_no_nan_in_obs_or_metrics(tiny, tiny_reset_state):

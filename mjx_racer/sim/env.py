@@ -13,8 +13,10 @@ RacerState), so brax's AutoResetWrapper resets it whole.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
-from typing import Dict, Optional, Sequence, Tuple
+import hashlib
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -64,27 +66,11 @@ class RacerEnv(Env):
     self.config = config
     self.sensors = spec.canonical_sensors(sensors)
     self.track: Track = load_track(track)
-    self.scene = scene_lib.build_scene(self.track, config.timestep)
-    # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
-    self._model = mjx.put_model(self.scene.physics, device=jax.local_devices()[0], impl="jax")
-    self._physics_step = physics.make_step(self.scene.physics, self._model)
-    self._project = make_projector(self.track)
-    self._ids = _model_ids(self.scene.physics)
-    self._tire_forces = tires.make_tire_forces(self.scene.physics)
-    self._lidar = (
-      raycast.make_lidar(self.scene, spec.LASER_BEAMS, config.lidar_range) if "laser" in self.sensors else None
-    )
-    self._camera = (
-      raycast.make_camera(
-        self.scene,
-        np.asarray(self._ids["cam_pos"]),
-        np.asarray(self._ids["cam_rot"]),
-        config.image_size,
-        config.image_size,
-      )
-      if "camera" in self.sensors
-      else None
-    )
+    parts = _static_parts(self.track, self.sensors, config)
+    self.scene = parts.scene
+    self._model, self._physics_step, self._project = parts.model, parts.physics_step, parts.project
+    self._ids, self._tire_forces = parts.ids, parts.tire_forces
+    self._lidar, self._camera = parts.lidar, parts.camera
 
   # --- brax Env interface -------------------------------------------------
   @property
@@ -353,6 +339,81 @@ _METRIC_NAMES = (
   "backwards",
   "stalled",
 )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _StaticParts:
+  """What an env builds once from its track and sensor geometry (NumPy tables, the MuJoCo models,
+  the jitted pieces' closures); nothing in it changes after it is built."""
+
+  scene: scene_lib.Scene
+  model: mjx.Model
+  physics_step: Callable
+  project: Callable
+  ids: dict
+  tire_forces: Callable
+  lidar: Optional[Callable]
+  camera: Optional[Callable]
+
+
+_STATIC_CACHE: collections.OrderedDict = collections.OrderedDict()  # key -> _StaticParts, oldest first
+_STATIC_CACHE_SIZE = 8
+
+
+def _static_parts(track: Track, sensors: tuple, config: EnvConfig) -> _StaticParts:
+  """The static parts of an env of `track`, `sensors` and config's geometry, shared by every env
+  built with the same ones in this process (a run builds its training and evaluation envs of one
+  track, which differ only in per-episode options: the culling tables, the baked ground and the
+  MJX model take seconds to build)."""
+  # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
+  device = jax.local_devices()[0]
+  key = (
+    _track_digest(track),
+    config.timestep,
+    "laser" in sensors and config.lidar_range,
+    "camera" in sensors and config.image_size,
+    device,
+  )
+  parts = _STATIC_CACHE.get(key)
+  if parts is None:
+    parts = _build_static_parts(track, sensors, config, device)
+    _STATIC_CACHE[key] = parts
+    while len(_STATIC_CACHE) > _STATIC_CACHE_SIZE:
+      _STATIC_CACHE.popitem(last=False)
+  _STATIC_CACHE.move_to_end(key)
+  return parts
+
+
+def _build_static_parts(track: Track, sensors: tuple, config: EnvConfig, device) -> _StaticParts:
+  scene = scene_lib.build_scene(track, config.timestep)
+  model = mjx.put_model(scene.physics, device=device, impl="jax")
+  ids = _model_ids(scene.physics)
+  lidar = raycast.make_lidar(scene, spec.LASER_BEAMS, config.lidar_range) if "laser" in sensors else None
+  camera = (
+    raycast.make_camera(
+      scene, np.asarray(ids["cam_pos"]), np.asarray(ids["cam_rot"]), config.image_size, config.image_size
+    )
+    if "camera" in sensors
+    else None
+  )
+  return _StaticParts(
+    scene=scene,
+    model=model,
+    physics_step=physics.make_step(scene.physics, model),
+    project=make_projector(track),
+    ids=ids,
+    tire_forces=tires.make_tire_forces(scene.physics),
+    lidar=lidar,
+    camera=camera,
+  )
+
+
+def _track_digest(track: Track) -> str:
+  """A digest of everything a Track's static parts are built from."""
+  h = hashlib.sha1(f"{track.name}|{track.width!r}|{track.length!r}".encode())
+  for a in (track.points, track.xy, track.s, track.heading, track.curvature):
+    h.update(np.ascontiguousarray(a).tobytes())
+  return h.hexdigest()
 
 
 def _push(ring, new):

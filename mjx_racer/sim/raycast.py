@@ -72,12 +72,13 @@ def build_culling(
   for c in centers:
     v = pts - c
     dist = np.hypot(v[:, 0], v[:, 1])
-    near = dist <= max_range + rho
+    near = np.flatnonzero(dist <= max_range + rho)  # the only points a sensor here can see
+    v, dist = v[near], dist[near]
     slack = np.arcsin(np.clip((rho + 0.5) / np.maximum(dist, 1e-9), 0.0, 1.0))
     ang = np.arctan2(v[:, 1], v[:, 0])
     diff = np.abs(wrap_angle(ang[None, :] - sectors[:, None]))
-    seen = near[None, :] & ((diff <= delta + slack[None, :]) | (dist[None, :] <= rho + 0.5))
-    table.append([np.unique(ids[row]) for row in seen])
+    seen = (diff <= delta + slack[None, :]) | (dist[None, :] <= rho + 0.5)
+    table.append([np.unique(ids[near[row]]) for row in seen])
   k = max(1, max(len(x) for row in table for x in row))
   out = np.full((n_bins, N_SECTORS, k), len(walls), np.int32)
   for b, row in enumerate(table):
