@@ -2,7 +2,7 @@
 
     python -m experiments.distill_run runs/NAME runs/NAME-distilled [--updates 2000] [--batch-size 128] [--lr 3e-4]
         [--teacher last|best] [--rounds R] [--collect-steps S] [--throttle-expectile TAU]
-        [--config-teacher SUBSET=TEACHER_RUN[:last|best] ...] [--teacher-rings] [--ring-steps N]
+        [--config-teacher SUBSET=TEACHER_RUN[:last|best] ...] [--teacher-rings] [--ring-steps N] [--frozen camera]
 
 Loads RUN/checkpoint.npz (every seed's train state and replay ring; with `--teacher best`, each
 seed's train state from RUN/best.npz instead), runs the distillation of `mjx_racer.learn.distill`
@@ -54,6 +54,7 @@ def distill_run(
   config_teachers: tuple = (),
   teacher_rings: bool = False,
   ring_steps: int = 0,
+  frozen: tuple = (),
 ) -> list:
   """Writes out_dir (see the module docstring); returns the distillation's report lines.
   config_teachers: TrainConfig.distill_config_teachers's 'SUBSET=RUN[:last|best]' entries;
@@ -77,6 +78,7 @@ def distill_run(
     distill_config_teachers=tuple(config_teachers),
     distill_teacher_rings=teacher_rings,
     distill_ring_steps=ring_steps,
+    distill_frozen=tuple(frozen),
   ).validate()
   trainer = trainer_lib.make_trainer(distilled, json.dumps(track_json, sort_keys=True))
   teacher_states, rings = teachers.teacher_states(distilled), teachers.teacher_rings(distilled)
@@ -144,6 +146,11 @@ def main(argv=None) -> int:
     default=0,
     help="steps on those rings alone after each step, their teachers' sensors only (--distill-ring-steps)",
   )
+  parser.add_argument(
+    "--frozen",
+    default="",
+    help="comma-separated sensors whose feature extractors stay as they are, e.g. camera (--distill-frozen)",
+  )
   args = parser.parse_args(argv)
   try:
     lines = distill_run(
@@ -159,6 +166,7 @@ def main(argv=None) -> int:
       args.config_teacher,
       args.teacher_rings,
       args.ring_steps,
+      tuple(s for s in args.frozen.split(",") if s),
     )
   except ValueError as e:
     print(f"distill_run: error: {e}", file=sys.stderr)

@@ -205,6 +205,25 @@ def test_a_teacher_ring_teaches_its_configuration_on_the_teacher_runs_states(tra
     step(state, buffer, key, (own_state,), (wide,))
 
 
+def test_a_frozen_extractor_stays_as_it_is_and_the_layers_after_it_still_learn(trained):
+  """distill_frozen: no gradient reaches the frozen sensor's convolutions and batch-norm affine
+  parameters, while the sub-policies still learn the teacher's actions in the layers after them."""
+  agent, state, buffer = trained
+  obs = _test_states(buffer)
+  after, loss = jax.jit(distill.make_distill(agent, UNIFORM, 300, 64, 1e-3, frozen=("laser",)))(
+    state, buffer, jax.random.PRNGKey(1)
+  )
+  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(*map(jax.tree_util.tree_leaves, (a, b))))
+  assert same(after.params["actor"]["laser"], state.params["actor"]["laser"])
+  assert not same(after.params["actor"]["fc0"], state.params["actor"]["fc0"])
+  before_err, after_err = _errors(agent, state, obs, state), _errors(agent, after, obs, state)
+  assert after_err[0] < 0.75 * before_err[0] and after_err[1] < 0.5 * before_err[1], (before_err, after_err)
+  assert np.all(np.nanmean(loss[-30:], 0) < np.nanmean(loss[:30], 0))
+  for frozen in (("physical",), ("camera",)):  # no extractor / not a sensor of the agent
+    with pytest.raises(ValueError, match="frozen"):
+      distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, frozen=frozen)
+
+
 def test_distillation_changes_the_policy_network_only(trained):
   agent, state, buffer = trained
   after, _ = jax.jit(distill.make_distill(agent, UNIFORM, 5, 32, 1e-3))(state, buffer, jax.random.PRNGKey(2))
@@ -286,6 +305,11 @@ def test_bad_arguments_and_configs_raise():
     dataclasses.replace(ok, distill_teacher_rings=True).validate()  # no teacher to read a ring of
   more = dataclasses.replace(ringed, distill_ring_steps=4)
   assert config_lib.from_dict(config_lib.to_dict(more)) == more
+  frozen = dataclasses.replace(ok, distill_frozen=("laser",))
+  assert "distill_frozen" not in config_lib.to_dict(ok) and config_lib.from_dict(config_lib.to_dict(frozen)) == frozen
+  for bad in (("physical",), ("camera",), ["laser"]):
+    with pytest.raises(ValueError, match="distill_frozen"):
+      dataclasses.replace(ok, distill_frozen=bad).validate()
   for bad in (
     dataclasses.replace(own, distill_ring_steps=4),
     dataclasses.replace(ringed, distill_ring_steps=-1),

@@ -519,9 +519,12 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
     "--distill-config-teachers",
     "physical=a,laser=b:best",
     "--distill-teacher-rings",
+    "--distill-frozen",
+    "laser",
   ]
   config = train_cli.resolve_args(cli.build_parser().parse_args(argv + ["--out", str(tmp_path / "r")]))[0]
   assert config.distill_config_teachers == ("physical=a", "laser=b:best") and config.distill_teacher_rings
+  assert config.distill_frozen == ("laser",)
 
 
 @pytest.mark.parametrize(
@@ -535,6 +538,7 @@ def test_cli_beyond_the_paper_flags_reach_the_config(tmp_path):
     (["--config", "smoke", "--algo", "naf", "--twin-critic"], "DDPG options"),
     (["--resume", "/nonexistent/run"], "config.json"),
     (["--config", "smoke", "--distill-config-teachers", "physical=runs/p"], "distill_updates > 0"),
+    (["--config", "smoke", "--distill-updates", "10", "--distill-frozen", "camera"], "distill_frozen"),
     (
       ["--config", "smoke", "--distill-updates", "10", "--distill-config-teachers", "physical=/nonexistent/p"],
       "nonexistent",

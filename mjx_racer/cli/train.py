@@ -45,6 +45,11 @@ _FLAG_EXTRA = {
     metavar="SUBSET=RUN[:best],...",
     help="sub-policies with a teacher of their own: another run's policy of those sensors, e.g. physical=runs/physical",
   ),
+  "distill_frozen": dict(
+    type=str,
+    metavar="SENSORS",
+    help="sensors whose feature extractors the distillation leaves as they are, e.g. camera",
+  ),
   "fusion": dict(choices=sensor_dropout.FUSIONS),
   "sd_objective": dict(choices=SD_OBJECTIVES),
   "lr_decay_updates": dict(metavar="N"),
@@ -60,6 +65,7 @@ _PARSE = {
   "dropout_probs": _probs,
   "critic_sensors": lambda text: None if text is None else spec.canonical_sensors(text),
   "distill_config_teachers": lambda text: None if text is None else tuple(t for t in text.split(",") if t),
+  "distill_frozen": lambda text: None if text is None else tuple(t.strip() for t in text.split(",") if t.strip()),
 }
 """Fields whose flag's text resolve_args parses (sensors: presets.resolve splits the comma list)."""
 

@@ -65,6 +65,7 @@ def make_distill(
   throttle_expectile: float = 0.5,
   teachers: tuple = (),
   ring_steps: int = 0,
+  frozen: tuple = (),
 ) -> Callable:
   """distill(train_state, buffer, key, teacher_states=(), teacher_rings=()) -> (train_state, loss (updates, N)):
   `updates` Adam steps of `batch_size` replay states each at rate `lr`, one configuration per
@@ -78,8 +79,10 @@ def make_distill(
   with ring_steps > 0 each step is followed by that many Adam steps on `batch_size` states of each
   ring alone, read with its teacher's sensors only (without a camera to encode they cost little),
   so that those configurations learn in more steps than the others at little more cost. Only
-  the policy network's parameters change; targets, batch-norm statistics, the critic and the
-  optimiser state of training are left as they are."""
+  the policy network's parameters change, less the feature extractors of the sensors in `frozen`
+  (with "camera" no gradient runs back through the camera's convolutions, most of a step's cost);
+  targets, batch-norm statistics, the critic and the optimiser state of training are left as they
+  are."""
   if updates < 1 or batch_size < 1 or not lr > 0 or not 0 < throttle_expectile < 1 or ring_steps < 0:
     raise ValueError(
       "updates and batch_size must be >= 1, lr > 0, throttle_expectile in (0, 1) and ring_steps >= 0, "
@@ -87,6 +90,8 @@ def make_distill(
     )
   if ring_steps and not teachers:
     raise ValueError(f"ring_steps ({ring_steps}) needs configuration teachers, whose rings they step on")
+  if not set(frozen) <= set(agent.sensors) - {"physical"}:
+    raise ValueError(f"frozen names sensors with a feature extractor of {agent.sensors}, got {frozen}")
   name, num_sensors = agent.policy_net, len(agent.sensors)
   configs = sensor_dropout.dropping_configs(num_sensors)
   for index, teacher in teachers:
@@ -126,8 +131,11 @@ def make_distill(
         f"ring_steps needs them), got {len(teacher_states)} (and {len(teacher_rings)})"
       )
 
+    fixed = {s: train_state.params[name][s] for s in frozen}  # left as they are: no gradient reaches them
+
     def act(params, obs, mask):
-      return agent.act_batch(dataclasses.replace(train_state, params={**train_state.params, name: params}), obs, mask)
+      policy = {**params, **fixed}
+      return agent.act_batch(dataclasses.replace(train_state, params={**train_state.params, name: policy}), obs, mask)
 
     def loss_fn(params, obs, mask, target):
       error = act(params, obs, mask) - target  # (B, 2)
@@ -168,9 +176,10 @@ def make_distill(
       per_config = (sq @ onehot) / jnp.sum(onehot, axis=0)
       return (params, opt), per_config
 
-    start = (train_state.params[name], optim.adam(lr).init(train_state.params[name]))
+    learned = {k: v for k, v in train_state.params[name].items() if k not in frozen}
+    start = (learned, optim.adam(lr).init(learned))
     (params, _), loss = jax.lax.scan(distill_step, start, jax.random.split(key, updates))
-    return dataclasses.replace(train_state, params={**train_state.params, name: params}), loss
+    return dataclasses.replace(train_state, params={**train_state.params, name: {**params, **fixed}}), loss
 
   return distill
 

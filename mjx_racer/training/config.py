@@ -124,6 +124,10 @@ class TrainConfig:
   distill_batch_size states of each teacher's ring alone, read with the teacher's sensors only (no
   camera to encode, so they cost little beside the step), so that those configurations learn in
   more steps than the others; 0 = only their share of each step's batch."""
+  distill_frozen: tuple = ()
+  """Beyond the paper: sensors whose feature extractors the distillation leaves as they are, such
+  as ("camera",): every sub-policy then learns in the layers after them, and no gradient runs back
+  through those convolutions. () = the whole policy network learns."""
   distill_teacher: str = "last"
   """Which all-sensor policy the distillation teaches: "last" (the train state where training
   stopped) or "best" (each seed's best training evaluation, RUN/best.npz, which the last
@@ -258,6 +262,12 @@ class TrainConfig:
       "distill_ring_steps",
       "an int >= 0, 0 unless distill_teacher_rings",
       self.distill_ring_steps,
+    )
+    _check(
+      isinstance(self.distill_frozen, tuple) and set(self.distill_frozen) <= set(self.sensors) - {"physical"},
+      "distill_frozen",
+      f"a tuple of the sensors with a feature extractor of {'+'.join(self.sensors)}",
+      self.distill_frozen,
     )
     _check(
       not self.distill_teacher_rings or bool(self.distill_config_teachers),
@@ -547,6 +557,7 @@ _OMITTED_AT_DEFAULT = (
   "distill_config_teachers",
   "distill_teacher_rings",
   "distill_ring_steps",
+  "distill_frozen",
   "distill_rounds",
   "distill_collect_steps",
   "keep_best",
@@ -603,8 +614,9 @@ def from_dict(data: dict) -> TrainConfig:
   fields = {k: v for k, v in data.items() if k in TRAIN_FIELDS and k != "agent"}
   fields.update({name: agent.pop(name) for name in RECORDED_IN_AGENT if name in agent})
   fields["sensors"] = tuple(fields["sensors"])
-  if "distill_config_teachers" in fields:
-    fields["distill_config_teachers"] = tuple(fields["distill_config_teachers"])
+  for name in ("distill_config_teachers", "distill_frozen"):
+    if name in fields:
+      fields[name] = tuple(fields[name])
   unknown = sorted(set(agent) - AGENT_FIELDS)
   if unknown:
     raise ValueError(f"config.json: unknown agent field {unknown[0]!r}")

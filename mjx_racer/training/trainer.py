@@ -147,6 +147,7 @@ def distill_carry(
     config.distill_throttle_expectile,
     teachers,
     config.distill_ring_steps,
+    config.distill_frozen,
   )
 
   def distill_seed(carry: Carry, teacher_states=(), teacher_rings=()):
