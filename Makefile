@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(abspath $(VENV))/jax-cache
 export MUJOCO_GL ?= egl
 
-.PHONY: setup train train-robust test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu clean
+.PHONY: setup train test test-all test-sb3 wheel-test lint format bench experiments experiments-quick bench-gpu clean
 
 # uv installs the dependencies (the same versions pip resolves from pyproject.toml) in a quarter of
 # pip's time (22 s against 92 s for a fresh `make setup` on an idle 2-core machine); where uv cannot be
@@ -22,17 +22,13 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# NAF + Sensor Dropout: over 8 seeds its distilled sub-policies lap from about twice as many held-out
-# starts without the camera as cpu-default's DDPG, and no subset does worse (docs/presets.md).
-train: $(STAMP)
-	$(BIN)/mjx-racer train --config cpu-naf --out runs/default
-
-# `make train` with a teacher of its own for the physical sub-policy: a policy of the physical
-# sensor alone, trained first (runs/physical, kept for later runs), teaches it on its own replay
-# ring (docs/sensor-dropout.md#the-teacher-runs-own-states---distill-teacher-rings---distill-ring-steps).
-train-robust: $(STAMP) runs/physical/checkpoint.npz
+# NAF + Sensor Dropout on all three sensors, its best evaluated policy distilled into every
+# sub-policy; the physical sub-policy learns from a policy of the physical sensor alone, trained
+# first (runs/physical, kept for later runs), on that policy's own replay ring; the distillation
+# leaves the camera's convolutions as they are (docs/sensor-dropout.md#make-train).
+train: $(STAMP) runs/physical/checkpoint.npz
 	$(BIN)/mjx-racer train --config cpu-naf --distill-config-teachers physical=runs/physical \
-	  --distill-teacher-rings --distill-ring-steps 1 --out runs/robust
+	  --distill-teacher-rings --distill-ring-steps 1 --distill-frozen camera --out runs/default
 
 runs/physical/checkpoint.npz: | $(STAMP)
 	$(BIN)/mjx-racer train --config cpu-default --sensors physical --gamma 0.999 --batch-size 128 \
