@@ -524,21 +524,10 @@ def test_the_presets_distil_only_where_it_applies():
     presets.resolve("cpu-default", dropout="none", distill_updates=100)  # asked for: an error, not ignored
 
 
-def test_make_train_runs_a_preset_that_trains_and_distils_sensor_dropout():
-  """`make train` names a preset whose run distils into every sub-policy of all three sensors."""
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  with open(os.path.join(root, "Makefile")) as f:
-    lines = f.read().splitlines()
-  recipe = lines[lines.index("train: $(STAMP)") + 1].split()
-  assert recipe[:2] == ["$(BIN)/mjx-racer", "train"] and "--out" in recipe
-  config = presets.resolve(recipe[recipe.index("--config") + 1])
-  assert config.sensors == ("physical", "laser", "camera") and config.agent.dropout == "sensor"
-  assert config.distill_updates > 0 and config.distill_teacher == "best" and config.stop_when_lapped
-
-
-def test_make_train_robust_trains_a_physical_teacher_and_distils_on_its_ring(monkeypatch, tmp_path):
-  """`make train-robust`: a physical-sensor run first, then make train's preset with that run as
-  the physical sub-policy's teacher, on its ring, with ring steps."""
+def test_make_train_trains_a_physical_teacher_then_distils_every_sub_policy_on_its_ring(monkeypatch, tmp_path):
+  """`make train`: a physical-sensor run first, then a preset whose run distils its best policy into
+  every sub-policy of all three sensors, the physical one from that run on its ring, with ring
+  steps and the camera's convolutions frozen."""
   from mjx_racer import cli
   from mjx_racer.cli import train as train_cli
 
@@ -546,15 +535,19 @@ def test_make_train_robust_trains_a_physical_teacher_and_distils_on_its_ring(mon
   with open(os.path.join(root, "Makefile")) as f:
     text = f.read().replace("\\\n", " ")
   lines = text.splitlines()
-  recipe = lambda target: lines[next(i for i, line in enumerate(lines) if line.startswith(target + ":")) + 1].split()
-  robust, teacher = recipe("train-robust"), recipe("runs/physical/checkpoint.npz")
-  assert "runs/physical/checkpoint.npz" in lines[next(i for i, x in enumerate(lines) if x.startswith("train-robust:"))]
+  target = lambda name: next(i for i, line in enumerate(lines) if line.startswith(name + ":"))
+  recipe = lambda name: lines[target(name) + 1].split()
+  train, teacher = recipe("train"), recipe("runs/physical/checkpoint.npz")
+  assert "runs/physical/checkpoint.npz" in lines[target("train")].split()
+  assert train[:2] == ["$(BIN)/mjx-racer", "train"] and train[train.index("--out") + 1] == "runs/default"
   monkeypatch.chdir(tmp_path)
   resolve = lambda argv: train_cli.resolve_args(cli.build_parser().parse_args(argv[1:]))
   teacher_config, _, teacher_dir, _, _ = resolve(teacher)
   assert teacher_config.sensors == ("physical",) and teacher_config.gamma == 0.999
   assert teacher_dir == "runs/physical" and teacher_config.stop_when_lapped
-  config = resolve(robust)[0]
-  assert robust[robust.index("--config") + 1] == recipe("train")[recipe("train").index("--config") + 1]
+  config = resolve(train)[0]
+  assert config.sensors == ("physical", "laser", "camera") and config.agent.dropout == "sensor"
+  assert config.distill_updates > 0 and config.distill_teacher == "best" and config.stop_when_lapped
   assert config.distill_config_teachers == (f"physical={teacher_dir}",) and config.distill_teacher_rings
   assert config.distill_ring_steps > 0 and config.seeds == teacher_config.seeds
+  assert config.distill_frozen == ("camera",)
