@@ -222,6 +222,11 @@ def test_a_frozen_extractor_stays_as_it_is_and_the_layers_after_it_still_learn(t
   for frozen in (("physical",), ("camera",)):  # no extractor / not a sensor of the agent
     with pytest.raises(ValueError, match="frozen"):
       distill.make_distill(agent, UNIFORM, 5, 16, 1e-3, frozen=frozen)
+  shared = agents.make_agent(dataclasses.replace(SHORT.agent, shared_encoder=True), SHORT.sensors)
+  with pytest.raises(ValueError, match="frozen.*shared encoder"):  # the actor reads the critic's extractors
+    distill.make_distill(shared, UNIFORM, 2, 16, 1e-3, frozen=("laser",))(
+      shared.init(jax.random.PRNGKey(6)), buffer, jax.random.PRNGKey(7)
+    )
 
 
 def test_distillation_changes_the_policy_network_only(trained):

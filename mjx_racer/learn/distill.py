@@ -80,7 +80,7 @@ def make_distill(
   ring alone, read with its teacher's sensors only (without a camera to encode they cost little),
   so that those configurations learn in more steps than the others at little more cost. Only
   the policy network's parameters change, less the feature extractors of the sensors in `frozen`
-  (with "camera" no gradient runs back through the camera's convolutions, most of a step's cost);
+  (with "camera" no gradient runs back through the camera's convolutions, whose forward passes remain);
   targets, batch-norm statistics, the critic and the optimiser state of training are left as they
   are."""
   if updates < 1 or batch_size < 1 or not lr > 0 or not 0 < throttle_expectile < 1 or ring_steps < 0:
@@ -131,6 +131,10 @@ def make_distill(
         f"ring_steps needs them), got {len(teacher_states)} (and {len(teacher_rings)})"
       )
 
+    if not set(frozen) <= set(train_state.params[name]):
+      raise ValueError(
+        f"frozen {frozen}: the {name} network holds no extractor of its own for some (a shared encoder?)"
+      )
     fixed = {s: train_state.params[name][s] for s in frozen}  # left as they are: no gradient reaches them
 
     def act(params, obs, mask):
