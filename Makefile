@@ -25,7 +25,8 @@ setup: $(STAMP)
 # NAF + Sensor Dropout on all three sensors, its best evaluated policy distilled into every
 # sub-policy; the physical sub-policy learns from a policy of the physical sensor alone, trained
 # first (runs/physical, kept for later runs), on that policy's own replay ring; the distillation
-# leaves the camera's convolutions as they are (docs/sensor-dropout.md#make-train).
+# leaves the camera's convolutions as they are
+# (docs/sensor-dropout.md#frozen-camera-convolutions---distill-frozen-camera-and-what-make-train-runs).
 train: $(STAMP) runs/physical/checkpoint.npz
 	$(BIN)/mjx-racer train --config cpu-naf --distill-config-teachers physical=runs/physical \
 	  --distill-teacher-rings --distill-ring-steps 1 --distill-frozen camera --out runs/default
