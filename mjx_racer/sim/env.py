@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import hashlib
+import json
 from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import jax
@@ -368,7 +368,7 @@ def _static_parts(track: Track, sensors: tuple, config: EnvConfig) -> _StaticPar
   # this process's first device: under jax.distributed, jax.devices()[0] may be on another host
   device = jax.local_devices()[0]
   key = (
-    _track_digest(track),
+    json.dumps(track.to_json(), sort_keys=True),  # a track's name, width and points build all of it
     config.timestep,
     "laser" in sensors and config.lidar_range,
     "camera" in sensors and config.image_size,
@@ -406,14 +406,6 @@ def _build_static_parts(track: Track, sensors: tuple, config: EnvConfig, device)
     lidar=lidar,
     camera=camera,
   )
-
-
-def _track_digest(track: Track) -> str:
-  """A digest of everything a Track's static parts are built from."""
-  h = hashlib.sha1(f"{track.name}|{track.width!r}|{track.length!r}".encode())
-  for a in (track.points, track.xy, track.s, track.heading, track.curvature):
-    h.update(np.ascontiguousarray(a).tobytes())
-  return h.hexdigest()
 
 
 def _push(ring, new):
