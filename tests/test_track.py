@@ -240,3 +240,46 @@ def test_bad_dict_and_missing_file_and_unreadable_file(tmp_path):
     load_track(binary)
   with pytest.raises(TrackError, match="no such file"):
     load_track(tmp_path)  # a directory
+
+
+def _every_pair_first_crossing(p, q=None):
+  """The first segment of p crossing a segment of q (or a non-adjacent one of p), every pair tested."""
+  same = q is None
+  q = p if same else q
+  a, b, c, d = p[:, None], np.roll(p, -1, 0)[:, None], q[None], np.roll(q, -1, 0)[None]
+
+  def orient(u, v, w):
+    return (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0])
+
+  cross = (orient(a, b, c) * orient(a, b, d) < 0) & (orient(c, d, a) * orient(c, d, b) < 0)
+  if same:
+    gap = np.abs(np.arange(len(p))[:, None] - np.arange(len(q))[None])
+    cross &= (gap > 1) & (gap < len(p) - 1)
+  rows = np.nonzero(cross.any(axis=1))[0]
+  return int(rows[0]) if len(rows) else None
+
+
+def test_first_crossing_finds_the_segment_that_every_pair_finds():
+  """The bounding-box prefilter of track._first_crossing drops only pairs that cannot cross: on
+  random closed polylines of 300-700 points (blocks of 256 and a partial one), with and without a
+  second polyline, it returns the index a test of every pair returns."""
+  from mjx_racer.sim.track import _first_crossing
+
+  rng = np.random.default_rng(0)
+  found = 0
+  for k in range(12):
+    n = int(rng.integers(300, 700))
+    th = np.sort(rng.uniform(0, 2 * np.pi, n))
+    radius = 100 + np.cumsum(rng.normal(0, 0.4 + k, n))  # wobbles more as k grows: some cross
+    p = np.stack([radius * np.cos(th), radius * np.sin(th)], -1)
+    q = p[::-1] * 0.97 + rng.normal(0, 1, 2)
+    for args in ((p,), (p, q)):
+      expected = _every_pair_first_crossing(*args)
+      assert _first_crossing(*args) == expected
+      found += expected is not None
+  assert 0 < found < 24, "the cases include polylines that cross and ones that do not"
+  th = 2 * np.pi * np.arange(512) / 512  # a figure eight: its lobes, blocks of 256, meet where they cross
+  eight = np.stack([100 * np.sin(th), 50 * np.sin(2 * th)], -1)
+  for shift in range(-8, 9):
+    rolled = np.roll(eight, shift, axis=0)
+    assert _first_crossing(rolled) == _every_pair_first_crossing(rolled) is not None

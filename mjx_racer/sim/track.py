@@ -237,15 +237,25 @@ def _check_geometry(track: Track, src: str) -> None:
 
 
 def _first_crossing(p: np.ndarray, q: np.ndarray | None = None):
-  """Index of the first segment of closed polyline p crossing a segment of q (or of p, non-adjacent)."""
+  """Index of the first segment of closed polyline p crossing a segment of q (or of p, non-adjacent).
+
+  Each block of 256 segments of p is tested against the segments of q whose bounding boxes
+  overlap the block's: two segments that cross share a point, so no other pair can cross, and a
+  circuit's 256 m stretch overlaps few of its segments (the full test of every pair took 1.4 s
+  per track of 3.7 km).
+  """
   same = q is None
   q = p if same else q
   a, b = p, np.roll(p, -1, axis=0)
   c, d = q, np.roll(q, -1, axis=0)
-  n, m = len(p), len(q)
+  n = len(p)
+  q_lo, q_hi = np.minimum(c, d), np.maximum(c, d)  # (len(q), 2) segment bounding boxes
   for start in range(0, n, 256):
-    i = np.arange(start, min(start + 256, n))[:, None]
-    j = np.arange(m)[None, :]
+    rows = np.arange(start, min(start + 256, n))
+    lo = np.minimum(a[rows], b[rows]).min(axis=0)
+    hi = np.maximum(a[rows], b[rows]).max(axis=0)
+    near = np.nonzero(np.all((q_lo <= hi) & (q_hi >= lo), axis=1))[0]
+    i, j = rows[:, None], near[None, :]
     o1 = _orient(a[i], b[i], c[j])
     o2 = _orient(a[i], b[i], d[j])
     o3 = _orient(c[j], d[j], a[i])
@@ -254,9 +264,9 @@ def _first_crossing(p: np.ndarray, q: np.ndarray | None = None):
     if same:
       gap = np.abs(i - j)
       cross &= (gap > 1) & (gap < n - 1)
-    rows = np.nonzero(cross.any(axis=1))[0]
-    if len(rows):
-      return int(start + rows[0])
+    hits = np.nonzero(cross.any(axis=1))[0]
+    if len(hits):
+      return int(start + hits[0])
   return None
 
 
