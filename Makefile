@@ -27,9 +27,10 @@ setup: $(STAMP)
 # first (runs/physical, kept for later runs), on that policy's own replay ring; the distillation
 # leaves the camera's convolutions as they are
 # (docs/sensor-dropout.md#frozen-camera-convolutions---distill-frozen-camera-and-what-make-train-runs).
+# It writes its 0.8 GB checkpoint at the end only (and on Ctrl-C), not every 32k env steps.
 train: $(STAMP) runs/physical/checkpoint.npz
 	$(BIN)/mjx-racer train --config cpu-naf --distill-config-teachers physical=runs/physical \
-	  --distill-teacher-rings --distill-ring-steps 1 --distill-frozen camera --out runs/default
+	  --distill-teacher-rings --distill-ring-steps 1 --distill-frozen camera --checkpoint-every 0 --out runs/default
 
 runs/physical/checkpoint.npz: | $(STAMP)
 	$(BIN)/mjx-racer train --config cpu-default --sensors physical --gamma 0.999 --batch-size 128 \

@@ -555,4 +555,4 @@ def test_make_train_trains_a_physical_teacher_then_distils_every_sub_policy_on_i
   assert config.distill_updates > 0 and config.distill_teacher == "best" and config.stop_when_lapped
   assert config.distill_config_teachers == (f"physical={teacher_dir}",) and config.distill_teacher_rings
   assert config.distill_ring_steps > 0 and config.seeds == teacher_config.seeds
-  assert config.distill_frozen == ("camera",)
+  assert config.distill_frozen == ("camera",) and config.checkpoint_every == 0  # the end's checkpoint only
