@@ -239,10 +239,9 @@ def _check_geometry(track: Track, src: str) -> None:
 def _first_crossing(p: np.ndarray, q: np.ndarray | None = None):
   """Index of the first segment of closed polyline p crossing a segment of q (or of p, non-adjacent).
 
-  Each block of 256 segments of p is tested against the segments of q whose bounding boxes
-  overlap the block's: two segments that cross share a point, so no other pair can cross, and a
-  circuit's 256 m stretch overlaps few of its segments (the full test of every pair took 1.4 s
-  per track of 3.7 km).
+  Each block of 256 segments of p is tested only against the segments of q whose bounding boxes
+  overlap the block's: segments that cross share a point, so no other pair can cross, and a
+  block of a circuit overlaps few of its segments (a tenth of the cost of testing every pair).
   """
   same = q is None
   q = p if same else q
