@@ -456,9 +456,11 @@ def test_laser_only_runs_of_the_cpu_presets_take_four_updates_of_128_per_step():
   for name, gamma in (("cpu-default", 0.995), ("cpu-naf", 0.97)):  # DDPG's laser policy looks further ahead
     config = presets.resolve(name, sensors="laser")
     assert (config.batch_size, config.updates_per_step, config.gamma) == (128, 4, gamma), name
+    assert config.stop_patience == 0 and config.stop_when_lapped, name  # it trains until every start laps
     for sensors in ("physical", "physical,laser", "physical,laser,camera", "laser,camera", "camera"):
       config = presets.resolve(name, sensors=sensors)
       assert (config.batch_size, config.updates_per_step, config.gamma) == (16, 1, 0.97), (name, sensors)
+      assert config.stop_patience == presets.PRESETS[name].stop_patience, (name, sensors)
     config = presets.resolve(name, sensors="laser", batch_size=32, gamma=0.9)  # an override wins, field by field
     assert (config.batch_size, config.updates_per_step, config.gamma) == (32, 4, 0.9)
   assert (presets.resolve("smoke").batch_size, presets.resolve("smoke").updates_per_step) == (64, 2)  # its own

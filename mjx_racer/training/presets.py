@@ -144,7 +144,7 @@ PAPER = TrainConfig(
 PRESETS = {"smoke": SMOKE, "cpu-default": CPU_DEFAULT, "cpu-naf": CPU_NAF, "paper": PAPER}
 
 LASER_ONLY = {
-  "cpu-default": dict(batch_size=128, updates_per_step=4, gamma=0.995),
+  "cpu-default": dict(batch_size=128, updates_per_step=4, gamma=0.995, stop_patience=0),
   "cpu-naf": dict(batch_size=128, updates_per_step=4),
 }
 """The learner of these presets for a run of the laser alone: 4 updates of 128 per vectorized step of
@@ -154,7 +154,9 @@ held-out starts. Measured as no better elsewhere, so not applied there: NAF's ph
 Dropout runs lapped from fewer starts, and DDPG's physical ones no more. DDPG's laser policy also
 discounts by 0.995 instead of 0.97: at 0.97 it drives into the corners too fast and leaves the
 track, with the longer horizon it leaves the track less often and laps from more held-out
-starts; NAF's laps from fewer at 0.99 (docs/presets.md, "The laser alone")."""
+starts; NAF's laps from fewer at 0.99. And it does not stop on patience (as cpu-naf does not):
+its evaluations can fall for two evaluations and then rise above their best, and the seeds that
+stopped there lapped from fewer held-out starts (docs/presets.md, "The laser alone")."""
 
 
 def resolve(preset: str = "cpu-default", **overrides) -> TrainConfig:
